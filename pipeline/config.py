@@ -1,0 +1,131 @@
+"""Camera configs (configs/cameras/NAME.yaml): loaded, validated, defaults documented.
+
+An unknown key is an error, never silently ignored (plate-io.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, asdict
+from pathlib import Path
+
+import yaml
+
+from pipeline.errors import ConfigError
+
+REPO = Path(__file__).resolve().parent.parent
+CAMERA_DIR = REPO / "configs" / "cameras"
+
+# key: (type, default or REQUIRED, meaning)
+REQUIRED = object()
+CAMERA_KEYS = {
+    "name": (str, REQUIRED, "camera identifier, matches the plate's TELESCOP"),
+    "c_mm": (float, REQUIRED, "nominal camera constant, mm"),
+    "plate_size_mm": (list, REQUIRED, "plate size [x, y], mm"),
+    "R_cm": (float, REQUIRED, "zero radius of the decorrelated distortion, cm (fixed for the camera)"),
+    "max_degree": (int, 9, "highest odd degree of the distortion polynomial tried"),
+    "wavelength_um": (float, 0.45, "effective wavelength for refraction, um (blue emulsion)"),
+    "mag_limit": (float, 9.0, "faintest catalogue stars used, mag"),
+    "polarity": (str, "auto", "star images dark on bright ('negative'), bright on dark ('positive') or 'auto'"),
+    "position_sigma_um": (float, 2.0, "a-priori std of a measured coordinate when the star list gives none, um"),
+    "axis_uncertainty_deg": (float, 3.0, "how far the approximate axis may be off, degrees"),
+    "terms": (dict, None, "extra plate terms, off unless switched on"),
+}
+TERM_KEYS = {
+    "decentering": False,
+    "affinity": False,
+    "symmetry_point": False,
+}
+
+
+@dataclass(frozen=True)
+class Camera:
+    name: str
+    c_mm: float
+    plate_size_mm: tuple
+    R_cm: float
+    max_degree: int = 9
+    wavelength_um: float = 0.45
+    mag_limit: float = 9.0
+    polarity: str = "auto"
+    position_sigma_um: float = 2.0
+    axis_uncertainty_deg: float = 3.0
+    terms: dict = field(default_factory=lambda: dict(TERM_KEYS))
+    source: str = ""
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d.pop("source")
+        d["plate_size_mm"] = list(self.plate_size_mm)
+        return d
+
+
+def _coerce(src, key, typ, value):
+    if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if typ is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if typ in (str, list, dict) and isinstance(value, typ):
+        return value
+    raise ConfigError(src, f"key '{key}' must be of type {typ.__name__}, got {value!r}")
+
+
+def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
+    """Validate a camera mapping and fill in the documented defaults."""
+    if not isinstance(data, dict):
+        raise ConfigError(source, "a camera config must be a mapping of keys")
+    unknown = sorted(set(data) - set(CAMERA_KEYS))
+    if unknown:
+        raise ConfigError(source, f"unknown key(s) {', '.join(unknown)}; known: {', '.join(CAMERA_KEYS)}")
+    values = {}
+    for key, (typ, default, _) in CAMERA_KEYS.items():
+        if key not in data or data[key] is None:
+            if default is REQUIRED:
+                raise ConfigError(source, f"missing required key '{key}'")
+            continue
+        values[key] = _coerce(source, key, typ, data[key])
+    size = values["plate_size_mm"]
+    if len(size) != 2 or not all(isinstance(s, (int, float)) and s > 0 for s in size):
+        raise ConfigError(source, "plate_size_mm must be two positive numbers [x, y]")
+    values["plate_size_mm"] = (float(size[0]), float(size[1]))
+    if values["c_mm"] <= 0 or values["R_cm"] <= 0:
+        raise ConfigError(source, "c_mm and R_cm must be positive")
+    deg = values.get("max_degree", 9)
+    if deg < 1 or deg % 2 == 0:
+        raise ConfigError(source, f"max_degree must be an odd number >= 1, got {deg}")
+    if values.get("polarity", "auto") not in ("auto", "negative", "positive"):
+        raise ConfigError(source, "polarity must be one of auto, negative, positive")
+    terms = dict(TERM_KEYS)
+    for k, v in (values.pop("terms", None) or {}).items():
+        if k not in TERM_KEYS:
+            raise ConfigError(source, f"unknown plate term '{k}'; known: {', '.join(TERM_KEYS)}")
+        if not isinstance(v, bool):
+            raise ConfigError(source, f"plate term '{k}' must be true or false")
+        terms[k] = v
+    return Camera(terms=terms, source=str(source), **values)
+
+
+def load_camera(path_or_name) -> Camera:
+    """Load a camera config by path, or by name from configs/cameras/."""
+    path = Path(path_or_name)
+    if not path.suffix and not path.exists():
+        path = CAMERA_DIR / f"{path_or_name}.yaml"
+    if not path.is_file():
+        raise ConfigError(path, "camera config not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    return camera_from_dict(data, source=str(path))
+
+
+def load_yaml(path) -> dict:
+    """Read a YAML mapping, with a one-line error naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(path, "file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(path, "expected a mapping of keys")
+    return data
