@@ -1,0 +1,331 @@
+"""The orientation adjustment of one plate: Gauss-Newton, data snooping, degree selection.
+
+Observations are the measured plate coordinates of identified stars; the
+unknowns are those of ``pipeline.model.Layout``. Weights are
+``p = 1 / sigma^2`` from the per-star position uncertainties.
+
+Conventions of the reported figures (docs/adjustment.md):
+
+* ``variance_factor`` = v'Pv / dof, dimensionless; 1 when the a-priori
+  sigmas are right. The covariance of the unknowns is
+  ``variance_factor * (J'PJ)^-1`` (a-posteriori).
+* ``sigma0_um`` = sqrt(variance_factor) * sigma_ref, the a-posteriori standard
+  deviation of a coordinate of reference weight (sigma_ref = median a-priori
+  sigma), in um: with equal a-priori sigmas it is the residual scatter
+  corrected for the degrees of freedom.
+* Outliers: Baarda's data snooping on standardised residuals
+  ``w = v / (sigma sqrt(variance_factor) sqrt(r))`` with the redundancy numbers
+  ``r = 1 - h``; a star is rejected when a coordinate exceeds ``k_crit``
+  (3.29: alpha0 = 0.001 two-sided), the worst ones first, and re-admitted when
+  it fits again. Rejected stars stay in the output with their flag.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import linalg, stats
+
+from pipeline import model
+
+K_CRIT = 3.29
+INFLUENCE_LIMIT_UM = 0.1
+
+
+@dataclass
+class Observations:
+    """Identified stars of one plate: measured (x, y) mm, their sigmas um, observed directions (N,3 ENU)."""
+
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    sigma_x_um: np.ndarray
+    sigma_y_um: np.ndarray
+    e: np.ndarray
+
+    def __len__(self):
+        return len(self.x_mm)
+
+
+@dataclass
+class Fit:
+    """Result of one adjustment (one distortion degree)."""
+
+    layout: model.Layout
+    params: np.ndarray            # internal units (rad, mm, A units)
+    cov: np.ndarray               # a-posteriori covariance, internal units
+    parity: int
+    R_cm: float
+    A_fixed: np.ndarray | None
+    used: np.ndarray              # bool (N,): star kept
+    vx_um: np.ndarray             # residual observed - computed, um, every star
+    vy_um: np.ndarray
+    wx: np.ndarray                # standardised residuals (|w| > K_CRIT flagged)
+    wy: np.ndarray
+    rx: np.ndarray                # redundancy numbers (used stars; nan otherwise)
+    ry: np.ndarray
+    variance_factor: float
+    sigma_ref_um: float
+    dof: int
+    n_iter: int
+    converged: bool
+    linearisation_um: float = 0.0  # max |model at solution - linearised prediction|, um
+    snooping_rounds: int = 0
+    notes: list = field(default_factory=list)
+
+    @property
+    def names(self):
+        return self.layout.names
+
+    @property
+    def std(self):
+        return np.sqrt(np.diag(self.cov))
+
+    @property
+    def sigma0_um(self):
+        return float(np.sqrt(self.variance_factor) * self.sigma_ref_um)
+
+    @property
+    def n_used(self):
+        return int(self.used.sum())
+
+    @property
+    def rms_um(self):
+        """Residual RMS per coordinate of the used stars, um."""
+        u = self.used
+        return float(np.sqrt(np.mean(np.r_[self.vx_um[u], self.vy_um[u]] ** 2)))
+
+    @property
+    def A(self):
+        return self.params[6:] if self.A_fixed is None else np.asarray(self.A_fixed)
+
+    @property
+    def A_cov(self):
+        n = self.layout.n_distortion
+        return self.cov[6:6 + n, 6:6 + n]
+
+    def value(self, name):
+        """Value of a named unknown in reporting units (angles in degrees)."""
+        v = self.params[self.layout.index(name)]
+        return float(np.degrees(v)) if name in model.ANGLE_NAMES else float(v)
+
+    def stddev(self, name):
+        s = self.std[self.layout.index(name)]
+        return float(np.degrees(s)) if name in model.ANGLE_NAMES else float(s)
+
+    def correlation(self):
+        s = self.std
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return self.cov / np.outer(s, s)
+
+    def global_test(self):
+        """Chi-square test of the variance factor against 1: (statistic, dof, two-sided p)."""
+        chi2 = self.variance_factor * self.dof
+        p = 2 * min(stats.chi2.cdf(chi2, self.dof), stats.chi2.sf(chi2, self.dof))
+        return float(chi2), self.dof, float(p)
+
+    def top_significance(self):
+        """(t, p) of the highest distortion coefficient against zero, normal approximation."""
+        n = self.layout.n_distortion
+        if n == 0 or self.A_fixed is not None:
+            return None, None
+        t = self.params[5 + n] / np.sqrt(self.cov[5 + n, 5 + n])
+        return float(t), float(2 * stats.norm.sf(abs(t)))
+
+
+def _normal_solve(J, p, v):
+    """Solve the weighted normal equations with column scaling; returns (dx, N^-1) in parameter units."""
+    scale = np.sqrt((J**2 * p[:, None]).sum(axis=0))
+    scale[scale == 0] = 1.0
+    Js = J / scale
+    N = Js.T @ (Js * p[:, None])
+    cond = np.linalg.cond(N)
+    if not np.isfinite(cond) or cond > 1e14:
+        raise np.linalg.LinAlgError(f"normal equations singular (condition {cond:.1e})")
+    cf = linalg.cho_factor(N)
+    dx = linalg.cho_solve(cf, Js.T @ (p * v)) / scale
+    Ninv = linalg.cho_solve(cf, np.eye(len(scale))) / np.outer(scale, scale)
+    return dx, Ninv
+
+
+def _stack(obs, params, parity, R_cm, A_fixed):
+    x, y = model.project(params, obs.e, parity, R_cm, A_fixed)
+    Jx, Jy = model.jacobian(params, obs.e, parity, R_cm, A_fixed)
+    return x, y, Jx, Jy
+
+
+def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, max_iter=30, tol=1e-10):
+    """Weighted Gauss-Newton (Levenberg damping on a cost increase) on the used stars.
+
+    Returns (params, Ninv, n_iter, converged); Ninv in internal units, not yet scaled by the variance factor.
+    """
+    sx_mm, sy_mm = obs.sigma_x_um[used] / 1000.0, obs.sigma_y_um[used] / 1000.0
+    p = np.r_[1 / sx_mm**2, 1 / sy_mm**2]
+    sub = Observations(obs.x_mm[used], obs.y_mm[used], obs.sigma_x_um[used], obs.sigma_y_um[used], obs.e[used])
+    params = np.array(params0, float)
+
+    def cost(par):
+        x, y = model.project(par, sub.e, parity, R_cm, A_fixed)
+        v = np.r_[sub.x_mm - x, sub.y_mm - y]
+        return float(v @ (p * v))
+
+    current = cost(params)
+    lam = 0.0
+    for it in range(1, max_iter + 1):
+        x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed)
+        J = np.vstack([Jx, Jy])
+        v = np.r_[sub.x_mm - x, sub.y_mm - y]
+        dx, Ninv = _normal_solve(J, p, v)
+        trial = params + dx
+        new = cost(trial)
+        while new > current * (1 + 1e-12) and lam < 1e6:
+            # damped step: shrink towards the gradient direction
+            lam = max(lam * 10, 1e-3)
+            Jw = J * np.sqrt(p)[:, None]
+            N = Jw.T @ Jw
+            dx = np.linalg.solve(N + lam * np.diag(np.diag(N)), J.T @ (p * v))
+            trial = params + dx
+            new = cost(trial)
+        params, previous, current = trial, current, new
+        lam = lam / 10 if lam > 1e-3 else 0.0
+        if abs(previous - current) <= tol * max(current, 1.0) or np.all(np.abs(dx) < 1e-13):
+            x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed)
+            _, Ninv = _normal_solve(np.vstack([Jx, Jy]), p, np.zeros(len(p)))
+            return params, Ninv, it, True
+    return params, Ninv, max_iter, False
+
+
+def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed):
+    """Residuals (um), redundancy numbers, variance factor and standardised residuals."""
+    x, y, Jx, Jy = _stack(obs, params, parity, R_cm, A_fixed)
+    sx, sy = obs.sigma_x_um / 1000.0, obs.sigma_y_um / 1000.0
+    vx, vy = (obs.x_mm - x) * 1000.0, (obs.y_mm - y) * 1000.0
+    hx = np.einsum("ij,jk,ik->i", Jx, Ninv, Jx) / sx**2
+    hy = np.einsum("ij,jk,ik->i", Jy, Ninv, Jy) / sy**2
+    n_par = len(params)
+    dof = 2 * int(used.sum()) - n_par
+    vtpv = np.sum((vx[used] / obs.sigma_x_um[used]) ** 2 + (vy[used] / obs.sigma_y_um[used]) ** 2)
+    vf = vtpv / dof
+    s = np.sqrt(vf)
+    # used stars: r = 1 - h; rejected ones are predicted, their residual variance grows: 1 + h
+    rx = np.where(used, 1 - hx, 1 + hx)
+    ry = np.where(used, 1 - hy, 1 + hy)
+    wx = vx / (obs.sigma_x_um * s * np.sqrt(np.clip(rx, 1e-9, None)))
+    wy = vy / (obs.sigma_y_um * s * np.sqrt(np.clip(ry, 1e-9, None)))
+    return vx, vy, rx, ry, wx, wy, vf, dof
+
+
+def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=None,
+              used=None, robust=True, k_crit=K_CRIT, max_rounds=60) -> Fit:
+    """Adjust one plate at the degree implied by ``len(params0)``; data snooping if ``robust``.
+
+    ``params0`` is the start vector of ``Layout`` (internal units); its length
+    fixes the distortion degree (6 + (degree - 1) / 2).
+    """
+    n_par = len(params0)
+    layout = model.Layout(degree=2 * (n_par - 6) + 1)
+    used = np.ones(len(obs), bool) if used is None else np.array(used, bool)
+    if 2 * used.sum() <= n_par + 2:
+        raise ValueError(f"too few stars ({int(used.sum())}) for {n_par} unknowns")
+    params = np.array(params0, float)
+    total_iter, rounds, converged = 0, 0, False
+    sigma_ref = float(np.median(np.r_[obs.sigma_x_um[used], obs.sigma_y_um[used]]))
+    while True:
+        params, Ninv, it, converged = gauss_newton(obs, used, params, parity, R_cm, A_fixed)
+        total_iter += it
+        vx, vy, rx, ry, wx, wy, vf, dof = _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed)
+        if not robust or rounds >= max_rounds:
+            break
+        wmax = np.maximum(np.abs(wx), np.abs(wy))
+        worst = wmax[used].max() if used.any() else 0.0
+        # reject the worst stars (within 30% of the worst one), re-admit those that fit again
+        reject = used & (wmax > k_crit) & (wmax >= 0.7 * worst)
+        readmit = ~used & (wmax < k_crit * 0.9)
+        if not reject.any() and not readmit.any():
+            break
+        used = (used & ~reject) | readmit
+        rounds += 1
+    fit = Fit(layout=layout, params=params, cov=vf * Ninv, parity=parity, R_cm=R_cm,
+              A_fixed=None if A_fixed is None else np.asarray(A_fixed, float), used=used,
+              vx_um=vx, vy_um=vy, wx=wx, wy=wy, rx=np.where(used, rx, np.nan), ry=np.where(used, ry, np.nan),
+              variance_factor=float(vf), sigma_ref_um=sigma_ref, dof=int(dof), n_iter=total_iter,
+              converged=converged, snooping_rounds=rounds)
+    fit.linearisation_um = linearisation_check(obs, fit)
+    return fit
+
+
+def linearisation_check(obs: Observations, fit: Fit) -> float:
+    """Largest difference (um) between the model and its linearisation at the solution, over a 1-sigma step.
+
+    The adjustment is trusted when this is small against sigma0: the model is
+    then linear enough over the uncertainty of the unknowns.
+    """
+    u = fit.used
+    e = obs.e[u]
+    step = fit.std
+    x0, y0 = model.project(fit.params, e, fit.parity, fit.R_cm, fit.A_fixed)
+    Jx, Jy = model.jacobian(fit.params, e, fit.parity, fit.R_cm, fit.A_fixed)
+    x1, y1 = model.project(fit.params + step, e, fit.parity, fit.R_cm, fit.A_fixed)
+    dx = x1 - (x0 + Jx @ step)
+    dy = y1 - (y0 + Jy @ step)
+    return float(1000.0 * max(np.abs(dx).max(), np.abs(dy).max()))
+
+
+def star_radii_cm(obs: Observations, fit: Fit) -> np.ndarray:
+    """Radii rho (cm) of the used stars' ideal images: the radii that carry stars."""
+    xi, eta = model.ideal_coordinates(obs.e[fit.used], *fit.params[:4])
+    return np.hypot(xi, eta) / 10.0
+
+
+def trial_record(obs: Observations, fit: Fit) -> dict:
+    """One degree's trial as kept in solution.json."""
+    rho = star_radii_cm(obs, fit)
+    t, p = fit.top_significance()
+    n = fit.layout.n_distortion
+    return {
+        "degree": fit.layout.degree,
+        "top_influence_um": model.top_term_influence_um(rho, fit.R_cm, fit.A) if n else 0.0,
+        "rms_um": fit.rms_um,
+        "sigma0_um": fit.sigma0_um,
+        "n_used": fit.n_used,
+        "top_t": t,
+        "top_p": p,
+        "A": [float(a) for a in fit.A],
+        "A_std": [float(s) for s in np.sqrt(np.diag(fit.A_cov))],
+        "A_cov": fit.A_cov.tolist(),
+        "camera_constant_mm": fit.value("c"),
+        "camera_constant_std_mm": fit.stddev("c"),
+    }
+
+
+def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_degree: int = 9,
+                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True):
+    """Palman's degree selection (plate-model.md).
+
+    Fit degree 3, 5, 7, ...; the first degree 2n+1 whose top coefficient's
+    influence (``top_term_influence_um`` over the radii carrying stars) is below
+    ``limit_um`` stops the search and the optimal degree is 2n-1. If no degree
+    up to ``max_degree`` stops it, ``max_degree`` is taken; if degree 3 already
+    stops it, the optimal degree is 1 (no distortion).
+
+    Returns (chosen Fit, list of trial records, dict of every Fit by degree).
+    """
+    fits, trials = {}, []
+    params = np.array(base0[:6], float)
+    used = None
+    chosen = None
+    for degree in range(3, max_degree + 1, 2):
+        params = np.r_[params[:6], params[6:], 0.0]
+        fit = fit_plate(obs, params, parity, R_cm, used=used, robust=robust)
+        fits[degree] = fit
+        rec = trial_record(obs, fit)
+        trials.append(rec)
+        params, used = fit.params, fit.used
+        if rec["top_influence_um"] < limit_um:
+            chosen = degree - 2
+            break
+    if chosen is None:
+        chosen = max_degree
+    if chosen == 1:
+        fits[1] = fit_plate(obs, fits[3].params[:6], parity, R_cm, used=fits[3].used, robust=robust)
+        trials.insert(0, trial_record(obs, fits[1]))
+    return fits[chosen], trials, fits

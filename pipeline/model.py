@@ -1,0 +1,229 @@
+"""The camera model of plate-model.md and its analytic partial derivatives.
+
+Everything here is a pure function of arrays. The unknowns of a plate are
+named (``PARAMETER_UNITS``) and carried as one vector in *internal* units:
+
+==========  ============================  =========================
+name        meaning                       internal unit
+==========  ============================  =========================
+azimuth     axis azimuth A0 (N through E) rad
+altitude    axis altitude h0              rad
+swing       swing k in the image plane    rad
+c           camera constant               mm
+x0, y0      principal point               mm
+A1, A3, ..  decorrelated distortion       um/cm^3, um/cm^5, ...
+==========  ============================  =========================
+
+Model (plate-model.md)::
+
+    xi  = c (e.u')/(e.w),  eta = c (e.v')/(e.w),  r = sqrt(xi^2 + eta^2)   [mm]
+    rho = r / 10  [cm];  dr(rho) = rho (rho^2 - R^2)(A1 + A3 rho^2 + ...)  [um]
+    x = x0 + xi s,  y = y0 + p eta s,   s = 1 + dr/(1000 r) = 1 + (rho^2 - R^2) P(rho^2) / 1e4
+
+Writing the scale factor ``s`` through ``rho^2`` keeps it smooth at the axis
+(no division by r) and makes every derivative a polynomial.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+BASE_NAMES = ("azimuth", "altitude", "swing", "c", "x0", "y0")
+ANGLE_NAMES = ("azimuth", "altitude", "swing")
+
+
+def distortion_names(degree: int) -> tuple[str, ...]:
+    """Names of the unknowns of the decorrelated polynomial of odd ``degree`` (3 -> A1, 5 -> A1, A3...)."""
+    if degree < 1 or degree % 2 == 0:
+        raise ValueError(f"distortion degree must be odd and >= 1, got {degree}")
+    return tuple(f"A{2 * j + 1}" for j in range((degree - 1) // 2))
+
+
+def parameter_unit(name: str) -> str:
+    """Reporting unit of a named unknown (angles in degrees; internal radians)."""
+    if name in ANGLE_NAMES:
+        return "deg"
+    if name in ("c", "x0", "y0"):
+        return "mm"
+    if name.startswith("A"):
+        return f"um/cm^{int(name[1:]) + 2}"
+    raise KeyError(name)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Names of the parameter vector, in order: the six base unknowns then A1, A3, ..."""
+
+    degree: int
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return BASE_NAMES + distortion_names(self.degree)
+
+    @property
+    def n_distortion(self) -> int:
+        return (self.degree - 1) // 2
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+
+def pack(az_rad, alt_rad, swing_rad, c_mm, x0_mm, y0_mm, A=()) -> np.ndarray:
+    """Parameter vector in internal units from its named parts."""
+    return np.array([az_rad, alt_rad, swing_rad, c_mm, x0_mm, y0_mm, *A], dtype=float)
+
+
+# --------------------------------------------------------------------------------------------
+# Camera frame
+# --------------------------------------------------------------------------------------------
+
+def camera_frame(az_rad: float, alt_rad: float, swing_rad: float):
+    """Unit vectors (u', v', w) of the camera frame in east-north-up, each shape (3,)."""
+    sa, ca = np.sin(az_rad), np.cos(az_rad)
+    sh, ch = np.sin(alt_rad), np.cos(alt_rad)
+    sk, ck = np.sin(swing_rad), np.cos(swing_rad)
+    w = np.array([ch * sa, ch * ca, sh])
+    u = np.array([ca, -sa, 0.0])
+    v = np.array([-sa * sh, -ca * sh, ch])  # u x w
+    return ck * u + sk * v, -sk * u + ck * v, w
+
+
+def _frame_derivatives(az_rad, alt_rad, swing_rad):
+    """d(u', v', w)/d(azimuth, altitude, swing): a (3 angles, 3 vectors, 3 components) array."""
+    sa, ca = np.sin(az_rad), np.cos(az_rad)
+    sh, ch = np.sin(alt_rad), np.cos(alt_rad)
+    sk, ck = np.sin(swing_rad), np.cos(swing_rad)
+    w = np.array([ch * sa, ch * ca, sh])
+    u = np.array([ca, -sa, 0.0])
+    v = np.array([-sa * sh, -ca * sh, ch])
+    du_a = sh * v - ch * w          # d u / d A0
+    dv_a = -sh * u                  # d v / d A0
+    dw_a = ch * u                   # d w / d A0
+    dv_h = -w                       # d v / d h0 (d u / d h0 = 0)
+    dw_h = v
+    up, vp = ck * u + sk * v, -sk * u + ck * v
+    d = np.empty((3, 3, 3))
+    d[0] = [ck * du_a + sk * dv_a, -sk * du_a + ck * dv_a, dw_a]
+    d[1] = [sk * dv_h, ck * dv_h, dw_h]
+    d[2] = [vp, -up, np.zeros(3)]
+    return d
+
+
+def ideal_coordinates(e: np.ndarray, az_rad, alt_rad, swing_rad, c_mm):
+    """Ideal image coordinates (xi, eta) in mm of directions ``e`` (N,3, east-north-up)."""
+    up, vp, w = camera_frame(az_rad, alt_rad, swing_rad)
+    d = e @ w
+    return c_mm * (e @ up) / d, c_mm * (e @ vp) / d
+
+
+def axis_angle_deg(e: np.ndarray, az_rad, alt_rad) -> np.ndarray:
+    """Axis angle tau = arccos(e . w) of directions ``e`` (N,3), degrees."""
+    _, _, w = camera_frame(az_rad, alt_rad, 0.0)
+    return np.degrees(np.arccos(np.clip(e @ w, -1.0, 1.0)))
+
+
+# --------------------------------------------------------------------------------------------
+# Distortion
+# --------------------------------------------------------------------------------------------
+
+def radial_distortion_um(rho_cm, R_cm: float, A) -> np.ndarray:
+    """dr(rho) = rho (rho^2 - R^2)(A1 + A3 rho^2 + ...), um, for rho and R in cm."""
+    rho = np.asarray(rho_cm, dtype=float)
+    return rho * (rho**2 - R_cm**2) * np.polyval(np.asarray(A, float)[::-1], rho**2) if len(A) else 0.0 * rho
+
+
+def expanded_coefficients(R_cm: float, A) -> np.ndarray:
+    """a1, a3, ..., a(n) of dr = a1 rho + a3 rho^3 + ... from the decorrelated A (plate-model.md table)."""
+    A = np.asarray(A, dtype=float)
+    m = len(A)
+    a = np.zeros(m + 1)
+    a[1:] += A                      # rho^2 * A_j rho^(2j) raises the power by 2
+    a[:-1] -= R_cm**2 * A
+    return a
+
+
+def top_term_influence_um(rho_cm, R_cm: float, A) -> float:
+    """Largest |A_top rho^(n-3) rho (rho^2 - R^2)| over the radii given, um (the degree-selection criterion)."""
+    A = np.asarray(A, dtype=float)
+    if len(A) == 0 or len(np.atleast_1d(rho_cm)) == 0:
+        return 0.0
+    rho = np.asarray(rho_cm, dtype=float)
+    m = len(A) - 1
+    return float(np.max(np.abs(A[-1] * rho ** (2 * m) * rho * (rho**2 - R_cm**2))))
+
+
+def distortion_scale(rho2_cm2, R_cm: float, A):
+    """s = 1 + dr/(1000 r) and ds/d(rho^2) (1/cm^2), for rho^2 in cm^2."""
+    A = np.asarray(A, dtype=float)
+    q = rho2_cm2 - R_cm**2
+    if len(A) == 0:
+        return np.ones_like(rho2_cm2), np.zeros_like(rho2_cm2)
+    P = np.polyval(A[::-1], rho2_cm2)
+    dP = np.polyval((A[1:] * np.arange(1, len(A)))[::-1], rho2_cm2) if len(A) > 1 else 0.0 * rho2_cm2
+    return 1.0 + q * P / 1e4, (P + q * dP) / 1e4
+
+
+# --------------------------------------------------------------------------------------------
+# Measured plate coordinates and their partial derivatives
+# --------------------------------------------------------------------------------------------
+
+def project(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixed=None):
+    """Measured plate coordinates (x, y) in mm of directions ``e`` (N,3).
+
+    ``params`` is the vector of ``Layout`` (internal units). ``A_fixed``, if
+    given, is a distortion applied instead of the vector's A (a pooled series
+    distortion held fixed).
+    """
+    az, alt, k, c, x0, y0 = params[:6]
+    A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
+    xi, eta = ideal_coordinates(e, az, alt, k, c)
+    s, _ = distortion_scale((xi**2 + eta**2) / 100.0, R_cm, A)
+    return x0 + xi * s, y0 + parity * eta * s
+
+
+def jacobian(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixed=None):
+    """Partial derivatives of (x, y) by the parameter vector: two arrays (N, P), mm per internal unit."""
+    az, alt, k, c, x0, y0 = params[:6]
+    A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
+    n, P = len(e), len(params)
+    up, vp, w = camera_frame(az, alt, k)
+    a, b, d = e @ up, e @ vp, e @ w
+    xi, eta = c * a / d, c * b / d
+    rho2 = (xi**2 + eta**2) / 100.0
+    s, ds = distortion_scale(rho2, R_cm, A)
+    # chain through (xi, eta): d(x, y)/d(xi, eta)
+    gx, gy = 2.0 * xi / 100.0, 2.0 * eta / 100.0
+    x_xi, x_eta = s + xi * ds * gx, xi * ds * gy
+    y_xi, y_eta = parity * eta * ds * gx, parity * (s + eta * ds * gy)
+    Jx, Jy = np.zeros((n, P)), np.zeros((n, P))
+    dframe = _frame_derivatives(az, alt, k)
+    for j in range(3):
+        da, db, dd = e @ dframe[j, 0], e @ dframe[j, 1], e @ dframe[j, 2]
+        dxi = c * (da * d - a * dd) / d**2
+        deta = c * (db * d - b * dd) / d**2
+        Jx[:, j] = x_xi * dxi + x_eta * deta
+        Jy[:, j] = y_xi * dxi + y_eta * deta
+    Jx[:, 3] = x_xi * xi / c + x_eta * eta / c
+    Jy[:, 3] = y_xi * xi / c + y_eta * eta / c
+    Jx[:, 4] = 1.0
+    Jy[:, 5] = 1.0
+    if A_fixed is None:
+        q = rho2 - R_cm**2
+        for j in range(P - 6):
+            dsj = q * rho2**j / 1e4
+            Jx[:, 6 + j] = xi * dsj
+            Jy[:, 6 + j] = parity * eta * dsj
+    return Jx, Jy
+
+
+def invert_to_ideal(x_mm, y_mm, params: np.ndarray, parity: int, R_cm: float, A_fixed=None, n_iter: int = 4):
+    """Ideal coordinates (xi, eta) mm of measured (x, y): undo principal point, parity and distortion."""
+    x0, y0 = params[4], params[5]
+    A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
+    xd, yd = np.asarray(x_mm) - x0, parity * (np.asarray(y_mm) - y0)
+    xi, eta = xd.copy(), yd.copy()
+    for _ in range(n_iter):  # fixed point: distortion is < 1e-4 relative
+        s, _ = distortion_scale((xi**2 + eta**2) / 100.0, R_cm, A)
+        xi, eta = xd / s, yd / s
+    return xi, eta

@@ -1,0 +1,122 @@
+"""The orientation adjustment against known truth: exact recovery, Monte Carlo of the standard errors,
+data snooping, and Palman's degree selection on a case whose answer is known."""
+import numpy as np
+import pytest
+
+from pipeline import adjust, model
+
+R_CM = 7.0
+C_MM = 304.5
+
+
+def _directions(n, az, alt, rng, half_plate_mm=88.0):
+    """Directions whose images fill a square plate of +-half_plate_mm (uniform on the plate)."""
+    up, vp, w = model.camera_frame(az, alt, 0.0)
+    xi = rng.uniform(-half_plate_mm, half_plate_mm, n)
+    eta = rng.uniform(-half_plate_mm, half_plate_mm, n)
+    e = w * C_MM + xi[:, None] * up + eta[:, None] * vp
+    return e / np.linalg.norm(e, axis=1, keepdims=True)
+
+
+def _truth(A):
+    return model.pack(np.radians(140.0), np.radians(62.0), np.radians(25.0), C_MM + 0.031, 0.021, -0.013, A)
+
+
+def _observe(truth, e, parity, sigma_um, rng):
+    x, y = model.project(truth, e, parity, R_CM)
+    n = len(e)
+    s = np.full(n, sigma_um)
+    return adjust.Observations(x + rng.normal(0, sigma_um / 1000, n), y + rng.normal(0, sigma_um / 1000, n), s, s, e)
+
+
+def _start(truth, degree):
+    p0 = truth[:6].copy()
+    p0[:3] += np.radians([0.3, -0.2, 0.5])
+    p0[3] = C_MM
+    p0[4:6] = 0.0
+    return np.r_[p0, np.zeros((degree - 1) // 2)]
+
+
+def test_noise_free_recovery_is_exact():
+    rng = np.random.default_rng(0)
+    truth = _truth([1.0e-2, -2.0e-5])
+    e = _directions(300, truth[0], truth[1], rng)
+    obs = _observe(truth, e, -1, 1e-6, rng)
+    fit = adjust.fit_plate(obs, _start(truth, 5), -1, R_CM)
+    assert fit.converged
+    assert np.allclose(fit.params, truth, rtol=0, atol=1e-9 * np.maximum(1, np.abs(truth)))
+
+
+def test_monte_carlo_standard_errors_are_honest():
+    """(estimate - truth) / reported std: mean ~ 0, std ~ 1, for c, x0, y0 and A."""
+    rng = np.random.default_rng(42)
+    truth = _truth([1.0e-2, -2.0e-5, 2.0e-8])
+    e = _directions(400, truth[0], truth[1], rng)
+    names = ["c", "x0", "y0", "A1", "A3", "A5"]
+    idx = [model.Layout(7).index(n) for n in names]
+    z = []
+    for _ in range(120):
+        obs = _observe(truth, e, 1, 1.5, rng)
+        fit = adjust.fit_plate(obs, _start(truth, 7), 1, R_CM, robust=False)
+        z.append((fit.params[idx] - truth[idx]) / fit.std[idx])
+    z = np.array(z)
+    n = len(z)
+    assert np.all(np.abs(z.mean(axis=0)) < 3.5 / np.sqrt(n)), z.mean(axis=0)
+    # std of 120 standard-normal draws is known to ~ 1/sqrt(2n) = 6.5%: allow 3.5 of that
+    assert np.all(np.abs(z.std(axis=0) - 1) < 0.23), z.std(axis=0)
+
+
+def test_data_snooping_finds_the_outliers():
+    rng = np.random.default_rng(5)
+    truth = _truth([1.0e-2, -2.0e-5])
+    e = _directions(500, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 1.5, rng)
+    bad = rng.choice(len(e), 10, replace=False)
+    obs.x_mm[bad] += rng.choice([-1, 1], 10) * rng.uniform(0.015, 0.06, 10)
+    fit = adjust.fit_plate(obs, _start(truth, 5), 1, R_CM)
+    rejected = np.flatnonzero(~fit.used)
+    assert set(bad) <= set(rejected)
+    assert len(rejected) <= len(bad) + 4          # few good stars lost (alpha0 = 0.001 per coordinate)
+    assert fit.rms_um == pytest.approx(1.5, rel=0.1)
+    assert abs(fit.value("c") - truth[3]) < 4 * fit.stddev("c")
+
+
+def test_degree_selection_picks_the_simulated_degree():
+    """Truth of degree 5 whose A3 term reaches ~4 um: degree 7's top influence falls below 0.1 um.
+
+    The criterion is absolute (0.1 um at the largest radius), so it needs precise
+    measurements to stop below the maximum degree: 0.02 um on 2000 stars here.
+    """
+    rng = np.random.default_rng(9)
+    truth = _truth([1.0e-2, -2.0e-5])
+    e = _directions(2000, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 0.02, rng)
+    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
+    degrees = [t["degree"] for t in trials]
+    assert degrees[:3] == [3, 5, 7]
+    assert trials[1]["top_influence_um"] > 1.0       # A3 matters
+    assert trials[2]["top_influence_um"] < 0.1       # A5 does not: stop at 7, choose 5
+    assert fit.layout.degree == 5
+    assert np.allclose(fit.A, truth[6:], rtol=0.05)
+
+
+def test_degree_one_when_there_is_no_distortion():
+    rng = np.random.default_rng(11)
+    truth = _truth([])
+    e = _directions(1500, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 0.2, rng)
+    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
+    assert fit.layout.degree == 1 and fit.layout.n_distortion == 0
+    assert trials[0]["degree"] == 1
+
+
+def test_fixed_distortion_is_applied_not_estimated():
+    rng = np.random.default_rng(2)
+    A = [1.0e-2, -2.0e-5, 2.0e-8]
+    truth = _truth(A)
+    e = _directions(400, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 1.0, rng)
+    fit = adjust.fit_plate(obs, _start(truth, 1), 1, R_CM, A_fixed=A)
+    assert fit.layout.n_distortion == 0
+    assert abs(fit.value("c") - truth[3]) < 4 * fit.stddev("c")
+    assert fit.rms_um == pytest.approx(1.0, rel=0.1)

@@ -1,0 +1,92 @@
+"""The camera model: closed-form cases, distortion algebra, analytic derivatives vs finite differences."""
+import numpy as np
+import pytest
+
+from pipeline import model
+
+
+def _directions(n, az, alt, half_field_deg, rng):
+    """Random unit vectors (ENU) within half_field_deg of the axis (az, alt), radians."""
+    up, vp, w = model.camera_frame(az, alt, 0.0)
+    t = np.radians(half_field_deg) * np.sqrt(rng.uniform(0, 1, n))
+    phi = rng.uniform(0, 2 * np.pi, n)
+    e = np.cos(t)[:, None] * w + np.sin(t)[:, None] * (np.cos(phi)[:, None] * up + np.sin(phi)[:, None] * vp)
+    return e / np.linalg.norm(e, axis=1, keepdims=True)
+
+
+def test_frame_is_right_handed_and_per_spec():
+    up, vp, w = model.camera_frame(np.radians(30), np.radians(50), 0.0)
+    assert np.allclose(np.cross(up, w), vp)          # v = u x w
+    assert np.allclose([up @ w, vp @ w, up @ vp], 0)
+    assert up[2] == 0 and vp[2] > 0                  # u horizontal, v up along the vertical circle
+    # looking north at the horizon, u points east
+    up, vp, w = model.camera_frame(0.0, 0.0, 0.0)
+    assert np.allclose(up, [1, 0, 0]) and np.allclose(vp, [0, 0, 1]) and np.allclose(w, [0, 1, 0])
+
+
+def test_star_at_axis_angle_tau_lands_at_c_tan_tau():
+    az, alt, c = np.radians(120), np.radians(65), 304.5
+    rng = np.random.default_rng(1)
+    e = _directions(200, az, alt, 20, rng)
+    xi, eta = model.ideal_coordinates(e, az, alt, np.radians(37), c)
+    tau = np.radians(model.axis_angle_deg(e, az, alt))
+    assert np.allclose(np.hypot(xi, eta), c * np.tan(tau), rtol=1e-12, atol=1e-12)
+
+
+def test_distortion_zeros_and_expanded_coefficients():
+    R, A = 7.0, [1.0e-2, -2.0e-5, 2.0e-8]
+    assert model.radial_distortion_um(0.0, R, A) == 0.0
+    assert abs(model.radial_distortion_um(R, R, A)) < 1e-12
+    a = model.expanded_coefficients(R, A)
+    # plate-model.md, degree 7: a1 = -R^2 A1, a3 = A1 - R^2 A3, a5 = A3 - R^2 A5, a7 = A5
+    assert np.allclose(a, [-R**2 * A[0], A[0] - R**2 * A[1], A[1] - R**2 * A[2], A[2]])
+    rho = np.linspace(0, 13, 50)
+    assert np.allclose(sum(ak * rho ** (2 * k + 1) for k, ak in enumerate(a)),
+                       model.radial_distortion_um(rho, R, A))
+
+
+def test_scale_factor_equals_dr_over_r():
+    R, A = 7.0, [1.0e-2, -2.0e-5, 2.0e-8]
+    r_mm = np.linspace(1, 120, 30)
+    s, _ = model.distortion_scale((r_mm / 10) ** 2, R, A)
+    assert np.allclose(s, 1 + model.radial_distortion_um(r_mm / 10, R, A) / (1000 * r_mm), rtol=1e-14)
+
+
+@pytest.mark.parametrize("parity", [1, -1])
+@pytest.mark.parametrize("alt_deg", [35.0, 89.0])
+def test_jacobian_matches_finite_differences(parity, alt_deg):
+    rng = np.random.default_rng(7)
+    az, alt = np.radians(210.0), np.radians(alt_deg)
+    e = _directions(300, az, alt, 18, rng)
+    p = model.pack(az + 0.01, alt - 0.005, np.radians(12.0), 304.4, 0.03, -0.02, [1e-2, -2e-5, 2e-8, -1e-11])
+    Jx, Jy = model.jacobian(p, e, parity, 7.0)
+    # steps scaled to each unknown so that the central difference is accurate to ~1e-9 relative
+    steps = np.array([1e-6, 1e-6, 1e-6, 1e-5, 1e-6, 1e-6, 1e-4, 1e-6, 1e-8, 1e-10])
+    for j, h in enumerate(steps):
+        dp = np.zeros_like(p)
+        dp[j] = h
+        xp, yp = model.project(p + dp, e, parity, 7.0)
+        xm, ym = model.project(p - dp, e, parity, 7.0)
+        nx, ny = (xp - xm) / (2 * h), (yp - ym) / (2 * h)
+        scale = max(np.abs(nx).max(), np.abs(ny).max(), 1e-12)
+        assert np.abs(Jx[:, j] - nx).max() < 1e-6 * scale, model.Layout(9).names[j]
+        assert np.abs(Jy[:, j] - ny).max() < 1e-6 * scale, model.Layout(9).names[j]
+
+
+def test_invert_to_ideal_round_trip():
+    rng = np.random.default_rng(3)
+    az, alt = np.radians(10.0), np.radians(70.0)
+    e = _directions(100, az, alt, 18, rng)
+    p = model.pack(az, alt, 0.3, 304.5, 0.02, 0.01, [1e-2, -2e-5, 2e-8])
+    x, y = model.project(p, e, -1, 7.0)
+    xi, eta = model.invert_to_ideal(x, y, p, -1, 7.0)
+    xi0, eta0 = model.ideal_coordinates(e, az, alt, 0.3, 304.5)
+    assert np.abs(xi - xi0).max() < 1e-9 and np.abs(eta - eta0).max() < 1e-9
+
+
+def test_top_term_influence():
+    R = 7.0
+    rho = np.array([2.0, 9.0, 12.0])
+    # degree 5: A3 rho^2 * rho (rho^2 - R^2)
+    expect = np.max(np.abs(3e-5 * rho**2 * rho * (rho**2 - R**2)))
+    assert model.top_term_influence_um(rho, R, [0.01, 3e-5]) == pytest.approx(expect)
