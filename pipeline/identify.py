@@ -1,0 +1,191 @@
+"""Identification of measured star images with catalogue stars, given an approximate axis.
+
+The axis may be a few degrees off, the swing and the parity unknown:
+
+1. for each parity and each swing on a 1-degree grid, project the brightest
+   catalogue stars with the nominal camera constant and vote for the plate
+   translation with the displacement vectors between them and the brightest
+   detections (a 2-D histogram); the hypothesis with the strongest peak wins;
+2. match every star by a k-d tree (mutual nearest neighbours within a
+   tolerance), fit the orientation and camera constant, re-predict, and
+   shrink the tolerance until the set of pairs no longer changes.
+
+Blind identification (no axis) is not done here (issue 4).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from pipeline import adjust, model
+
+
+class IdentificationError(Exception):
+    """The field could not be identified."""
+
+
+@dataclass
+class Identification:
+    det_index: np.ndarray          # indices into the measured stars
+    cat_index: np.ndarray          # indices into the catalogue directions
+    parity: int
+    params: np.ndarray             # (azimuth, altitude, swing rad, c, x0, y0 mm): a start for the adjustment
+    method: str
+    n_candidates: int              # catalogue stars predicted on the plate
+    votes: int                     # peak count of the translation vote
+    votes_second: int              # best count of any other hypothesis (for the margin)
+    tolerance_mm: float
+    history: list = field(default_factory=list)
+    chance_pairs: float = 0.0      # pairs expected by chance at the final tolerance
+
+    def to_dict(self) -> dict:
+        return {
+            "method": self.method, "parity": self.parity, "n_matched": int(len(self.det_index)),
+            "n_candidates": self.n_candidates, "votes": self.votes, "votes_second_best": self.votes_second,
+            "final_tolerance_mm": self.tolerance_mm, "chance_pairs": self.chance_pairs,
+            "iterations": self.history,
+        }
+
+
+def _on_plate(x, y, half_mm, margin_mm=0.0):
+    return (np.abs(x) < half_mm[0] + margin_mm) & (np.abs(y) < half_mm[1] + margin_mm)
+
+
+def vote_translation(det_xy, cat_xy, *, bin_mm, range_mm):
+    """Peak of the 2-D histogram of displacements det - cat: (count, dx_mm, dy_mm)."""
+    d = (det_xy[:, None, :] - cat_xy[None, :, :]).reshape(-1, 2)
+    keep = np.all(np.abs(d) < range_mm, axis=1)
+    d = d[keep]
+    nb = int(np.ceil(2 * range_mm / bin_mm))
+    # two interleaved grids so that a cluster on a bin edge is not split
+    best = (0, 0.0, 0.0)
+    for off in (0.0, 0.5 * bin_mm):
+        edges = np.linspace(-range_mm - off, range_mm - off + bin_mm, nb + 2)
+        h, ex, ey = np.histogram2d(d[:, 0], d[:, 1], bins=(edges, edges))
+        i, j = np.unravel_index(np.argmax(h), h.shape)
+        if h[i, j] > best[0]:
+            sel = (d[:, 0] >= ex[i]) & (d[:, 0] < ex[i + 1]) & (d[:, 1] >= ey[j]) & (d[:, 1] < ey[j + 1])
+            best = (int(h[i, j]), float(np.median(d[sel, 0])), float(np.median(d[sel, 1])))
+    return best
+
+
+def mutual_matches(det_xy, pred_xy, tol_mm):
+    """Pairs (i_det, j_cat) that are each other's nearest neighbours within ``tol_mm``, unambiguous."""
+    if len(det_xy) == 0 or len(pred_xy) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    tree_c = cKDTree(pred_xy)
+    d1, j = tree_c.query(det_xy, k=2 if len(pred_xy) > 1 else 1, distance_upper_bound=tol_mm)
+    if d1.ndim == 1:
+        d1, j = d1[:, None], j[:, None]
+    ok = np.isfinite(d1[:, 0])
+    # ambiguous: a second catalogue star inside the tolerance too (close pairs)
+    if d1.shape[1] > 1:
+        ok &= ~np.isfinite(d1[:, 1])
+    i = np.flatnonzero(ok)
+    jj = j[ok, 0]
+    tree_d = cKDTree(det_xy)
+    _, back = tree_d.query(pred_xy[jj], k=1)
+    mutual = back == i
+    return i[mutual], jj[mutual]
+
+
+def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axis_alt_deg,
+             det_flux=None, axis_uncertainty_deg=3.0, R_cm=7.0, n_bright=60, swing_step_deg=1.0):
+    """Identify measured stars (N,2 mm) with catalogue directions ``e_cat`` (M,3 ENU).
+
+    Parameters
+    ----------
+    det_xy_mm : (N, 2) measured plate coordinates, mm (artefacts already removed).
+    e_cat : (M, 3) observed directions of the catalogue stars, unit vectors east-north-up.
+    cat_mag : (M,) magnitudes, for choosing the brightest for the vote.
+    c_mm : nominal camera constant, mm.
+    half_plate_mm : (2,) half the plate size, mm.
+    axis_az_deg, axis_alt_deg : approximate axis, degrees.
+    det_flux : (N,) brightness of the detections (larger is brighter); None: use all in given order.
+    axis_uncertainty_deg : how far the axis may be off, degrees (sets the vote's range).
+    """
+    det_xy = np.asarray(det_xy_mm, float)
+    half = np.asarray(half_plate_mm, float)
+    az0, alt0 = np.radians(axis_az_deg), np.radians(axis_alt_deg)
+    if len(det_xy) < 6:
+        raise IdentificationError(f"only {len(det_xy)} star images: too few to identify")
+    order_d = np.argsort(-np.asarray(det_flux)) if det_flux is not None else np.arange(len(det_xy))
+    bright_det = det_xy[order_d[:n_bright]]
+    range_mm = c_mm * np.tan(np.radians(axis_uncertainty_deg)) + 5.0
+    margin = range_mm
+    _, _, w = model.camera_frame(az0, alt0, 0.0)
+    front = e_cat @ w > np.cos(np.radians(80))
+    order_c = np.flatnonzero(front)[np.argsort(np.asarray(cat_mag)[front], kind="stable")]
+    hypotheses = []
+    for parity in (1, -1):
+        for k_deg in np.arange(0.0, 360.0, swing_step_deg):
+            xi, eta = model.ideal_coordinates(e_cat[order_c], az0, alt0, np.radians(k_deg), c_mm)
+            y = parity * eta
+            on = _on_plate(xi, y, half, margin)
+            cat_xy = np.c_[xi[on], y[on]][: int(n_bright * 1.5)]
+            votes, dx, dy = vote_translation(bright_det, cat_xy, bin_mm=2.5, range_mm=range_mm)
+            hypotheses.append((votes, parity, k_deg, dx, dy))
+    hypotheses.sort(key=lambda h: -h[0])
+    votes, parity, k_deg, dx, dy = hypotheses[0]
+    # the runner-up that is not a neighbour of the winner (same parity, adjacent swing)
+    second = next((h[0] for h in hypotheses[1:]
+                   if h[1] != parity or abs(((h[2] - k_deg + 180) % 360) - 180) > 3 * swing_step_deg), 0)
+    if votes < 6:
+        raise IdentificationError(f"no consistent pattern between stars and catalogue (best vote {votes})")
+
+    # translation -> axis: the plate point (dx, dy) is where the approximate axis lands; turn the axis there
+    k = np.radians(k_deg)
+    params = model.pack(az0, alt0, k, c_mm, 0.0, 0.0)
+    xi_all, eta_all = model.ideal_coordinates(e_cat, az0, alt0, k, c_mm)
+    pred = np.c_[xi_all + dx, parity * eta_all + dy]
+    tol = 3.0
+    i, j = mutual_matches(det_xy, pred, tol)
+    history = []
+    obs_all = None
+    for it in range(12):
+        if len(i) < 6:
+            raise IdentificationError(f"only {len(i)} stars matched at tolerance {tol:.2f} mm")
+        obs_all = adjust.Observations(det_xy[i, 0], det_xy[i, 1], np.ones(len(i)), np.ones(len(i)), e_cat[j])
+        if it == 0:
+            params = _fit_start(obs_all, params, parity, dx, dy)
+        degree = 1 if it < 2 else 3
+        p0 = np.r_[params[:6], np.zeros((degree - 1) // 2)]
+        fit = adjust.fit_plate(obs_all, p0, parity, R_cm, robust=True)
+        params = fit.params
+        xs, ys = model.project(params, e_cat, parity, R_cm)
+        pred = np.c_[xs, ys]
+        resid_mm = fit.rms_um / 1000.0
+        new_tol = float(np.clip(6 * resid_mm, 0.05, tol))
+        i2, j2 = mutual_matches(det_xy, pred, new_tol)
+        history.append({"iteration": it, "tolerance_mm": round(tol, 4), "n_pairs": int(len(i)),
+                        "rms_um": round(fit.rms_um, 3)})
+        stable = len(i2) == len(i) and np.array_equal(np.sort(i2 * len(e_cat) + j2), np.sort(i * len(e_cat) + j))
+        i, j, tol = i2, j2, new_tol
+        if stable and it >= 2:
+            break
+    n_cand = int(_on_plate(pred[:, 0], pred[:, 1], half).sum())
+    # verification: chance pairs at the final tolerance between as many random points on the plate
+    chance = len(det_xy) * n_cand * np.pi * tol**2 / (4 * half[0] * half[1])
+    rms_um = history[-1]["rms_um"]
+    if len(i) < max(10.0, 5 * chance + 5 * np.sqrt(chance)) or rms_um > 100.0:
+        raise IdentificationError(f"no reliable solution: {len(i)} pairs (chance alone gives {chance:.1f}) "
+                                  f"with residual RMS {rms_um:.0f} um")
+    return Identification(det_index=i, cat_index=j, parity=parity, params=params[:6].copy(),
+                          method="approximate-axis", n_candidates=n_cand, votes=votes, votes_second=second,
+                          tolerance_mm=tol, history=history, chance_pairs=float(chance))
+
+
+def _fit_start(obs, params, parity, dx, dy):
+    """First orientation from the voted translation: a fit of axis, swing, c with the principal point held at 0."""
+    p = params.copy()
+    # the shift (dx, dy) of the image means the axis points at the plate point -(dx, p dy) of the old frame
+    up, vp, w = model.camera_frame(*p[:3])
+    c = p[3]
+    t = w * c - dx * up - parity * dy * vp
+    t /= np.linalg.norm(t)
+    p[0] = np.arctan2(t[0], t[1]) % (2 * np.pi)
+    p[1] = np.arcsin(np.clip(t[2], -1, 1))
+    fit = adjust.fit_plate(obs, p, parity, 7.0, robust=True)
+    return fit.params

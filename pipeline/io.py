@@ -1,0 +1,223 @@
+"""Plates in: a scanned image (FITS, or TIFF with a YAML sidecar) or a measured star list (CSV/ECSV).
+
+``read_plate(path)`` returns a ``Plate`` with its keywords (plate-io.md) parsed
+into ``PlateMeta``. Every problem raises ``PlateError("<file>: <problem>")``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from astropy.io import fits
+from astropy.table import Table
+from astropy.time import Time
+
+from pipeline.errors import PlateError
+
+IMAGE_SUFFIXES = (".fits", ".fit", ".fts", ".tif", ".tiff")
+LIST_SUFFIXES = (".csv", ".ecsv")
+PLATE_SUFFIXES = IMAGE_SUFFIXES + LIST_SUFFIXES
+KEYWORDS = ("DATE-OBS", "SITELAT", "SITELONG", "SITEELEV", "PIXSIZE1", "PIXSIZE2", "SCANRES1", "SCANRES2",
+            "PLATENUM", "TELESCOP", "OBJCTAZ", "OBJCTALT", "RA", "DEC", "PRESSURE", "TEMPERAT", "HUMIDITY",
+            "EXPTIME")
+DEFAULT_TEMPERATURE_C = 10.0
+DEFAULT_HUMIDITY_PCT = 50.0
+
+
+@dataclass
+class PlateMeta:
+    """Keywords of one plate, in the units of plate-io.md."""
+
+    plate: str
+    source: str
+    epoch: Time                    # mid-exposure, UTC
+    lat_deg: float
+    lon_deg: float                 # east positive
+    height_m: float
+    telescop: str | None = None
+    pixsize_um: tuple | None = None  # (PIXSIZE1, PIXSIZE2) for images
+    axis_az_deg: float | None = None
+    axis_alt_deg: float | None = None
+    ra_deg: float | None = None
+    dec_deg: float | None = None
+    pressure_hpa: float | None = None  # None: standard atmosphere at height_m
+    temperature_c: float = DEFAULT_TEMPERATURE_C
+    humidity_pct: float = DEFAULT_HUMIDITY_PCT
+    exptime_s: float | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "plate": self.plate, "source": self.source, "epoch_utc": self.epoch.utc.isot,
+            "site": {"lat_deg": self.lat_deg, "lon_deg": self.lon_deg, "height_m": self.height_m},
+            "telescop": self.telescop, "pixsize_um": list(self.pixsize_um) if self.pixsize_um else None,
+            "approx_axis": {"azimuth_deg": self.axis_az_deg, "altitude_deg": self.axis_alt_deg,
+                            "ra_deg": self.ra_deg, "dec_deg": self.dec_deg},
+            "weather": {"pressure_hpa": self.pressure_hpa, "temperature_c": self.temperature_c,
+                        "humidity_pct": self.humidity_pct},
+            "exptime_s": self.exptime_s,
+        }
+
+
+@dataclass
+class Plate:
+    """A plate: its keywords and either an image (img[row, col]) or a star table (x_mm, y_mm, ...)."""
+
+    meta: PlateMeta
+    kind: str                      # "image" or "starlist"
+    image: np.ndarray | None = None
+    stars: Table | None = None
+
+
+def plate_stem(path) -> str:
+    return Path(path).name.rsplit(".", 1)[0]
+
+
+def _number(src, kw, value, lo=-math.inf, hi=math.inf):
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise PlateError(src, f"keyword {kw} is not a number: {value!r}") from None
+    if not (lo <= x <= hi) or not math.isfinite(x):
+        raise PlateError(src, f"keyword {kw} = {x} is out of range [{lo}, {hi}]")
+    return x
+
+
+def parse_keywords(keys: dict, source, *, image: bool) -> PlateMeta:
+    """Validate a mapping of plate keywords (any case) into ``PlateMeta``."""
+    k = {str(key).upper(): v for key, v in keys.items() if v is not None and v != ""}
+    src = str(source)
+    for need in ("DATE-OBS", "SITELAT", "SITELONG", "SITEELEV"):
+        if need not in k:
+            raise PlateError(src, f"missing keyword {need}")
+    try:
+        epoch = Time(str(k["DATE-OBS"]).strip(), format="isot", scale="utc")
+    except ValueError:
+        try:
+            epoch = Time(str(k["DATE-OBS"]).strip(), scale="utc")
+        except ValueError:
+            raise PlateError(src, f"DATE-OBS is not an ISO 8601 date: {k['DATE-OBS']!r}") from None
+    meta = PlateMeta(
+        plate=str(k.get("PLATENUM", plate_stem(source))),
+        source=src,
+        epoch=epoch,
+        lat_deg=_number(src, "SITELAT", k["SITELAT"], -90, 90),
+        lon_deg=_number(src, "SITELONG", k["SITELONG"], -360, 360),
+        height_m=_number(src, "SITEELEV", k["SITEELEV"], -500, 9000),
+        telescop=str(k["TELESCOP"]).strip() if "TELESCOP" in k else None,
+    )
+    if image:
+        if "PIXSIZE1" in k:
+            p1 = _number(src, "PIXSIZE1", k["PIXSIZE1"], 0.01, 1000)
+            p2 = _number(src, "PIXSIZE2", k.get("PIXSIZE2", p1), 0.01, 1000)
+        elif "SCANRES1" in k:
+            r1 = _number(src, "SCANRES1", k["SCANRES1"], 10, 1e6)
+            r2 = _number(src, "SCANRES2", k.get("SCANRES2", r1), 10, 1e6)
+            p1, p2 = 25400.0 / r1, 25400.0 / r2
+        else:
+            raise PlateError(src, "missing keyword PIXSIZE1 (or SCANRES1): the scan's pixel size is needed")
+        meta.pixsize_um = (p1, p2)
+    if "OBJCTAZ" in k or "OBJCTALT" in k:
+        if not ("OBJCTAZ" in k and "OBJCTALT" in k):
+            raise PlateError(src, "OBJCTAZ and OBJCTALT must be given together")
+        meta.axis_az_deg = _number(src, "OBJCTAZ", k["OBJCTAZ"], -360, 360) % 360.0
+        meta.axis_alt_deg = _number(src, "OBJCTALT", k["OBJCTALT"], -90, 90)
+    if "RA" in k and "DEC" in k:
+        meta.ra_deg = _number(src, "RA", k["RA"], -360, 360) % 360.0
+        meta.dec_deg = _number(src, "DEC", k["DEC"], -90, 90)
+    if "PRESSURE" in k:
+        meta.pressure_hpa = _number(src, "PRESSURE", k["PRESSURE"], 0, 1200)
+    if "TEMPERAT" in k:
+        meta.temperature_c = _number(src, "TEMPERAT", k["TEMPERAT"], -90, 60)
+    if "HUMIDITY" in k:
+        meta.humidity_pct = _number(src, "HUMIDITY", k["HUMIDITY"], 0, 100)
+    if "EXPTIME" in k:
+        meta.exptime_s = _number(src, "EXPTIME", k["EXPTIME"], 0)
+    return meta
+
+
+def _sidecar(path: Path, required: bool) -> dict:
+    side = path.with_name(plate_stem(path) + ".yaml")
+    if not side.is_file():
+        if required:
+            raise PlateError(path, f"the keywords' sidecar {side.name} is missing")
+        return {}
+    try:
+        data = yaml.safe_load(side.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise PlateError(side, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise PlateError(side, "the sidecar must be a mapping of keywords")
+    return data
+
+
+def _read_fits_image(path: Path):
+    try:
+        with fits.open(path, memmap=True) as hdul:
+            hdu = next((h for h in hdul if h.is_image and h.data is not None and h.data.ndim == 2), None)
+            if hdu is None:
+                raise PlateError(path, "no 2-D image in the primary or any image HDU")
+            header = dict(hdu.header)
+            if hdu is not hdul[0]:
+                header = {**dict(hdul[0].header), **header}
+            raw = hdu.data  # BZERO/BSCALE applied by astropy (16-bit with BZERO=32768 comes as uint16)
+            small_int = raw.dtype.kind == "u" and raw.dtype.itemsize <= 2
+            data = np.array(raw, dtype=raw.dtype if small_int else np.float32)
+    except PlateError:
+        raise
+    except (OSError, ValueError, TypeError) as exc:
+        raise PlateError(path, f"cannot read FITS ({exc})") from None
+    return data, header
+
+
+def read_plate(path) -> Plate:
+    """Read a plate file of any supported kind with its keywords."""
+    path = Path(path)
+    if not path.is_file():
+        raise PlateError(path, "file not found")
+    suffix = path.suffix.lower()
+    if suffix in (".fits", ".fit", ".fts"):
+        data, header = _read_fits_image(path)
+        keys = {**{k: header[k] for k in KEYWORDS if k in header}, **_sidecar(path, required=False)}
+        return Plate(meta=parse_keywords(keys, path, image=True), kind="image", image=data)
+    if suffix in (".tif", ".tiff"):
+        import tifffile
+        try:
+            data = tifffile.imread(path)
+        except Exception as exc:  # tifffile raises many kinds
+            raise PlateError(path, f"cannot read TIFF ({exc})") from None
+        if data.ndim != 2:
+            raise PlateError(path, f"expected a 2-D grey-scale scan, got shape {data.shape}")
+        return Plate(meta=parse_keywords(_sidecar(path, required=True), path, image=True), kind="image",
+                     image=data)
+    if suffix in LIST_SUFFIXES:
+        try:
+            table = Table.read(path, format="ascii.ecsv" if suffix == ".ecsv" else "ascii.csv")
+        except Exception as exc:
+            raise PlateError(path, f"cannot read star list ({str(exc).splitlines()[0]})") from None
+        return Plate(meta=parse_keywords({**dict(table.meta), **_sidecar(path, required=False)}, path,
+                                         image=False), kind="starlist", stars=validate_star_list(table, path))
+    raise PlateError(path, f"unknown plate format '{suffix}' (expected one of {', '.join(PLATE_SUFFIXES)})")
+
+
+def validate_star_list(table: Table, source) -> Table:
+    """Check the contract's columns of a star list; returns it with float columns."""
+    for col in ("x_mm", "y_mm"):
+        if col not in table.colnames:
+            raise PlateError(source, f"star list has no column {col}")
+    if len(table) == 0:
+        raise PlateError(source, "star list is empty")
+    for col in ("x_mm", "y_mm", "flux", "sigma_x_um", "sigma_y_um"):
+        if col in table.colnames:
+            try:
+                values = np.asarray(table[col], dtype=float)
+            except (TypeError, ValueError):
+                raise PlateError(source, f"column {col} is not numeric") from None
+            if col in ("x_mm", "y_mm") and not np.all(np.isfinite(values)):
+                raise PlateError(source, f"column {col} has missing or non-finite values")
+            if col.startswith("sigma") and np.any(~(values > 0)):
+                raise PlateError(source, f"column {col} must be positive")
+            table[col] = values
+    return table
