@@ -1,0 +1,227 @@
+"""The pipeline's access to the local star catalogue, and the ``catalog`` sub-commands.
+
+``python -m pipeline catalog build [--out PATH] [--source hip2.dat] [--user FILE --epoch YEAR]``
+    build the catalogue (default: Hipparcos-2 into ``catalogs/data/hip2.npz``);
+``python -m pipeline catalog info [PATH]``
+    print its name, size, epochs and magnitude range;
+``python -m pipeline catalog query RA DEC RADIUS [--mag-max M] [--out FILE.csv] [--catalog PATH]``
+    print (or write as CSV) the stars of a cone, brightest first.
+
+Importing this module has no side effects; :func:`add_catalog_parser`
+registers the commands on the CLI's argparse sub-parsers, each with
+``func(args) -> int`` as its default.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from catalogs.catalog import COLUMNS, Catalog
+from catalogs.query import ConeIndex
+from pipeline.errors import PipelineError
+
+REPO = Path(__file__).resolve().parent.parent
+
+_CACHE: dict = {}
+
+
+def default_catalog_path() -> Path:
+    """``catalogs/data/hip2.npz`` in the repository (built by ``catalog build``)."""
+    return REPO / "catalogs" / "data" / "hip2.npz"
+
+
+def open_catalog(path=None) -> tuple[Catalog, ConeIndex]:
+    """Load a catalogue (.npz) and its cone index.
+
+    Parameters
+    ----------
+    path : path-like, optional
+        Default :func:`default_catalog_path`.
+
+    Returns
+    -------
+    (Catalog, ConeIndex)
+        Cached per file (path and modification time): callers must not
+        modify the arrays.
+
+    Raises
+    ------
+    PipelineError
+        The file is missing or unreadable; the message says how to build it.
+    """
+    path = Path(path) if path is not None else default_catalog_path()
+    try:
+        key = (str(path.resolve()), path.stat().st_mtime_ns)
+    except FileNotFoundError:
+        build = "python -m pipeline catalog build"
+        if path != default_catalog_path():
+            build += f" --out {path}"
+        raise PipelineError(f"{path}: catalogue not found; run `{build}`") from None
+    if key not in _CACHE:
+        try:
+            cat = Catalog.load(path)
+        except Exception as exc:
+            raise PipelineError(f"{path}: cannot read catalogue ({exc}); rebuild it with "
+                                f"`python -m pipeline catalog build`") from None
+        _CACHE.clear()  # one catalogue at a time is plenty
+        _CACHE[key] = (cat, ConeIndex(cat))
+    return _CACHE[key]
+
+
+def cmd_build(out=None, source=None, user=None, epoch=None) -> Path:
+    """Build a catalogue and save it.
+
+    Parameters
+    ----------
+    out : path-like, optional
+        Output .npz; default :func:`default_catalog_path`.
+    source : path-like, optional
+        A ``hip2.dat`` other than the packaged one.
+    user : path-like, optional
+        A user's CSV/ECSV/FITS catalogue instead of Hipparcos-2.
+    epoch : float, optional
+        Epoch of the user's positions, Julian years (if the table has no
+        ``epoch_jyear`` column).
+
+    Returns
+    -------
+    Path of the written file.
+    """
+    from catalogs.build import build_hipparcos, read_user_catalog
+
+    if user is not None and source is not None:
+        raise PipelineError("catalog build: give either --source (hip2.dat) or --user, not both")
+    cat = read_user_catalog(user, epoch) if user is not None else build_hipparcos(source)
+    out = Path(out) if out is not None else default_catalog_path()
+    cat.save(out)
+    print(f"{out}: {len(cat)} stars ({cat.name})")
+    return out
+
+
+def catalog_summary(cat: Catalog) -> dict:
+    """Name, size, epoch range and magnitude range of a catalogue."""
+    mag = cat.mag[np.isfinite(cat.mag)]
+    return {
+        "name": cat.name, "n_stars": int(len(cat)),
+        "epoch_jyear": [float(np.min(cat.epoch_jyear)), float(np.max(cat.epoch_jyear))] if len(cat) else [],
+        "mag": [float(mag.min()), float(mag.max())] if mag.size else [],
+        "n_parallax_positive": int(np.sum(cat.plx_mas > 0)),
+    }
+
+
+def cmd_info(path=None) -> dict:
+    """Print a summary of a catalogue file; return it as a dict."""
+    cat, _ = open_catalog(path)
+    s = catalog_summary(cat)
+    path = Path(path) if path is not None else default_catalog_path()
+    ep = "-".join(f"{e:g}" for e in sorted(set(s["epoch_jyear"])))
+    mag = " to ".join(f"{m:.2f}" for m in s["mag"])
+    print(f"{path}: {s['name']}, {s['n_stars']} stars, epoch J{ep}, mag {mag}, "
+          f"{s['n_parallax_positive']} with positive parallax")
+    return s
+
+
+def cmd_query(path, ra, dec, radius, mag_max=None, out=None) -> Catalog:
+    """Cone query: print the stars (brightest first) or write them as CSV to ``out``.
+
+    Parameters
+    ----------
+    path : path-like or None
+        Catalogue .npz (None: the default).
+    ra, dec, radius : float
+        Cone centre (ICRS) and radius, degrees.
+    mag_max : float, optional
+        Faintest magnitude kept.
+    out : path-like, optional
+        CSV file with the Catalog column names (readable by ``catalog build --user``).
+    """
+    _, index = open_catalog(path)
+    sel = index.cone(ra, dec, radius, mag_max)
+    if out is not None:
+        from astropy.table import Table
+
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        Table({c: getattr(sel, c) for c in COLUMNS}).write(out, format="ascii.csv", overwrite=True)
+        print(f"{out}: {len(sel)} stars")
+    else:
+        print(f"# {len(sel)} stars within {radius:g} deg of ({ra:g}, {dec:g})"
+              + (f", mag <= {mag_max:g}" if mag_max is not None else ""))
+        print(f"{'id':>8} {'ra_deg':>11} {'dec_deg':>11} {'mag':>7} {'bv':>6} {'plx_mas':>8}")
+        for i in range(len(sel)):
+            print(f"{sel.id[i]:>8d} {sel.ra_deg[i]:11.6f} {sel.dec_deg[i]:11.6f} "
+                  f"{sel.mag[i]:7.3f} {sel.bv[i]:6.3f} {sel.plx_mas[i]:8.2f}")
+    return sel
+
+
+def _run_build(args) -> int:
+    cmd_build(args.out, source=args.source, user=args.user, epoch=args.epoch)
+    return 0
+
+
+def _run_info(args) -> int:
+    cmd_info(args.path)
+    return 0
+
+
+def _run_query(args) -> int:
+    cmd_query(args.path, args.ra, args.dec, args.radius, args.mag_max, args.out)
+    return 0
+
+
+def add_catalog_parser(subparsers):
+    """Register ``catalog build|info|query`` on an argparse sub-parsers object.
+
+    Each leaf parser sets ``func(args) -> int``; the CLI calls
+    ``args.func(args)`` and prints a :class:`PipelineError` as one line.
+    Returns the ``catalog`` parser.
+    """
+    p = subparsers.add_parser("catalog", help="build, inspect or query the local star catalogue")
+    sub = p.add_subparsers(dest="catalog_command", metavar="{build,info,query}")
+    sub.required = True
+
+    b = sub.add_parser("build", help="build the catalogue (Hipparcos-2 or a user's table)")
+    b.add_argument("--out", default=None,
+                   help=f"output .npz (default {default_catalog_path().relative_to(REPO)})")
+    b.add_argument("--source", default=None, help="a hip2.dat other than the packaged one")
+    b.add_argument("--user", default=None, help="a user's catalogue (.csv, .ecsv or .fits)")
+    b.add_argument("--epoch", type=float, default=None,
+                   help="epoch of the user's positions, Julian years (if no epoch_jyear column)")
+    b.set_defaults(func=_run_build)
+
+    i = sub.add_parser("info", help="summarise a catalogue file")
+    i.add_argument("path", nargs="?", default=None, help="catalogue .npz (default: the built one)")
+    i.set_defaults(func=_run_info)
+
+    q = sub.add_parser("query", help="stars in a cone, brightest first")
+    q.add_argument("ra", type=float, help="centre RA, deg (ICRS)")
+    q.add_argument("dec", type=float, help="centre Dec, deg (ICRS)")
+    q.add_argument("radius", type=float, help="radius, deg")
+    q.add_argument("--mag-max", dest="mag_max", type=float, default=None, help="faintest magnitude")
+    q.add_argument("--out", default=None, help="write the stars as CSV instead of printing")
+    q.add_argument("--catalog", dest="path", default=None, help="catalogue .npz (default: the built one)")
+    q.set_defaults(func=_run_query)
+    return p
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry: ``python -m pipeline.catalog build|info|query ...``."""
+    import argparse
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] != ["catalog"]:
+        argv = ["catalog"] + argv
+    parser = argparse.ArgumentParser(prog="python -m pipeline")
+    add_catalog_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,346 @@
+"""Observed places: catalogue stars carried to the plate epoch and to topocentric az/alt.
+
+The chain, all ERFA (IAU 2006/2000A, the same functions astropy uses):
+
+1. space motion from each star's catalogue epoch to the plate epoch,
+   ``erfa.pmsafe`` (proper motion, parallax, radial velocity, light time);
+2. one ``erfa.apco13`` for the plate epoch and site: Earth's barycentric
+   position and velocity (``epv00``), precession-nutation (CIP X, Y, s),
+   Earth rotation angle from UT1, polar motion, the site's position and
+   velocity, and the refraction constants of ``erfa.refco``;
+3. ``erfa.atciq`` for all stars at once: parallax (from the observer's
+   barycentric position), light deflection by the Sun, annual + diurnal
+   aberration, bias-precession-nutation to CIRS;
+4. ``erfa.atioq``: Earth rotation, polar motion, diurnal aberration, the
+   site's horizon, refraction ``A tan z + B tan^3 z``.
+
+UT1-UTC and the pole coordinates come from astropy's IERS table
+(``astropy.utils.iers.earth_orientation_table``, which with the settings of
+``pipeline/__init__.py`` is the bundled IERS-B/A data, never downloaded),
+with astropy's own fallbacks outside the table: UT1-UTC from the table's
+edge (``Time.delta_ut1_utc``; 0 if that raises) and the 50-year mean pole.
+See docs/places.md for the agreement with astropy's SkyCoord path.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import erfa
+import numpy as np
+from astropy.time import Time
+
+import pipeline  # noqa: F401  (its IERS settings: no downloads)
+from astropy.utils import iers
+
+_MAS2RAD = np.pi / (180.0 * 3600.0 * 1000.0)
+_DJ00 = 2451545.0  # J2000.0, JD
+# astropy's 50-year mean pole, used outside the IERS table (arcsec)
+_DEFAULT_PM_ARCSEC = (0.035, 0.29)
+# fixed-point steps that make observed_to_icrs the inverse of icrs_to_observed
+_INVERSE_ITERATIONS = 3
+
+
+@dataclass(frozen=True)
+class Site:
+    """An observing site on the WGS84 ellipsoid.
+
+    Parameters
+    ----------
+    lat_deg : float
+        Geodetic latitude, degrees, north positive.
+    lon_deg : float
+        Longitude, degrees, east positive.
+    height_m : float
+        Height above the ellipsoid, m.
+    """
+
+    lat_deg: float
+    lon_deg: float
+    height_m: float = 0.0
+
+    def __post_init__(self):
+        if not -90.0 <= float(self.lat_deg) <= 90.0:
+            raise ValueError(f"site latitude {self.lat_deg} deg outside [-90, 90]")
+
+
+@dataclass(frozen=True)
+class Weather:
+    """Ambient conditions for refraction.
+
+    Parameters
+    ----------
+    pressure_hpa : float
+        Air pressure at the site, hPa; 0 switches refraction off. When it is
+        unknown use :func:`standard_pressure_hpa` of the site height.
+    temperature_c : float
+        Air temperature, deg C (default 10, plate-io.md).
+    humidity_pct : float
+        Relative humidity, percent 0-100 (default 50).
+    wavelength_um : float
+        Effective wavelength, micrometres (default 0.45, a blue emulsion).
+    """
+
+    pressure_hpa: float
+    temperature_c: float = 10.0
+    humidity_pct: float = 50.0
+    wavelength_um: float = 0.45
+
+    def __post_init__(self):
+        if not float(self.pressure_hpa) >= 0.0:
+            raise ValueError(f"pressure {self.pressure_hpa} hPa must be >= 0")
+        if not 0.0 <= float(self.humidity_pct) <= 100.0:
+            raise ValueError(f"relative humidity {self.humidity_pct} % outside [0, 100]")
+        if not float(self.wavelength_um) > 0.0:
+            raise ValueError(f"wavelength {self.wavelength_um} um must be > 0")
+
+
+def standard_pressure_hpa(height_m) -> float | np.ndarray:
+    """Pressure of the ICAO standard atmosphere at a height, hPa.
+
+    ``p = 1013.25 (1 - 0.0065 H / 288.15) ** 5.25588`` with the geopotential
+    height ``H = r h / (r + h)``, ``r = 6356766 m`` (troposphere: sea level
+    1013.25 hPa and 15 deg C, lapse rate 6.5 K/km; valid to 11 km). The site
+    height ``h`` above the ellipsoid is used for the height above sea level
+    (the geoid is within 100 m of it: 1 % in pressure at most). At 1000 m it
+    gives 898.76 hPa. Real pressure varies by a few percent about it, and the
+    refraction with it (1 arcsec at 45 deg altitude per 1.7 %).
+    """
+    h = np.asarray(height_m, dtype=np.float64)
+    geopotential_m = 6356766.0 * h / (6356766.0 + h)
+    p = 1013.25 * (1.0 - 0.0065 * geopotential_m / 288.15) ** 5.25588
+    return float(p) if p.ndim == 0 else p
+
+
+def plate_weather(site: Site, pressure_hpa=None, temperature_c=None, humidity_pct=None,
+                  wavelength_um=0.45) -> Weather:
+    """Weather from a plate's keywords, with the defaults of plate-io.md for those missing.
+
+    ``PRESSURE`` missing: :func:`standard_pressure_hpa` of ``site.height_m``;
+    ``TEMPERAT`` 10 deg C; ``HUMIDITY`` 50 %; the wavelength is the camera's.
+    """
+    return Weather(
+        pressure_hpa=standard_pressure_hpa(site.height_m) if pressure_hpa is None else float(pressure_hpa),
+        temperature_c=10.0 if temperature_c is None else float(temperature_c),
+        humidity_pct=50.0 if humidity_pct is None else float(humidity_pct),
+        wavelength_um=float(wavelength_um),
+    )
+
+
+@dataclass
+class ObservedPlaces:
+    """Observed (topocentric, apparent, refracted) directions of catalogue stars.
+
+    Attributes
+    ----------
+    id : ndarray of int64
+        Catalogue ids, in the catalogue's row order.
+    az_deg : ndarray
+        Azimuth, degrees in [0, 360), from north through east.
+    alt_deg : ndarray
+        Observed (refracted) altitude, degrees.
+    enu : ndarray (N, 3)
+        Unit vectors east-north-up, ``(cos h sin A, cos h cos A, sin h)``.
+    mag : ndarray
+        Catalogue magnitudes (carried along for the identification).
+    """
+
+    id: np.ndarray
+    az_deg: np.ndarray
+    alt_deg: np.ndarray
+    enu: np.ndarray
+    mag: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.id)
+
+    def subset(self, index) -> "ObservedPlaces":
+        """The places selected by a boolean mask or an index array."""
+        return ObservedPlaces(self.id[index], self.az_deg[index], self.alt_deg[index],
+                              self.enu[index], self.mag[index])
+
+    def above(self, alt_min_deg: float) -> "ObservedPlaces":
+        """The places with observed altitude >= ``alt_min_deg`` degrees."""
+        return self.subset(self.alt_deg >= float(alt_min_deg))
+
+
+def enu_vectors(az_deg, alt_deg) -> np.ndarray:
+    """East-north-up unit vectors (..., 3) of azimuths (from north through east) and altitudes, degrees."""
+    a = np.radians(np.asarray(az_deg, dtype=np.float64))
+    h = np.radians(np.asarray(alt_deg, dtype=np.float64))
+    ch = np.cos(h)
+    return np.stack([ch * np.sin(a), ch * np.cos(a), np.sin(h)], axis=-1)
+
+
+def enu_to_azalt(enu) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth in [0, 360) and altitude, degrees, of east-north-up vectors (any length)."""
+    v = np.asarray(enu, dtype=np.float64)
+    az = np.degrees(np.arctan2(v[..., 0], v[..., 1])) % 360.0
+    alt = np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1])))
+    return az, alt
+
+
+def _as_time(epoch_utc) -> Time:
+    t = epoch_utc if isinstance(epoch_utc, Time) else Time(epoch_utc, scale="utc")
+    if not t.isscalar:
+        raise ValueError("epoch_utc must be a single time")
+    return t
+
+
+def earth_orientation(epoch_utc) -> tuple[float, float, float]:
+    """UT1-UTC (s) and the pole coordinates xp, yp (radians) at an epoch.
+
+    From astropy's IERS table, with astropy's fallbacks (so that the chain
+    matches astropy everywhere): outside the table UT1-UTC is the table's
+    edge value (0 if astropy raises) and the pole is the 50-year mean
+    (0.035", 0.29"), each with a warning.
+    """
+    t = _as_time(epoch_utc)
+    try:
+        dut1 = float(t.delta_ut1_utc)
+    except iers.IERSRangeError as exc:
+        warnings.warn(f"{exc.args[0]} Assuming UT1-UTC = 0.", stacklevel=2)
+        dut1 = 0.0
+    table = iers.earth_orientation_table.get()
+    xp, yp, status = table.pm_xy(t, return_status=True)
+    if status in (iers.TIME_BEFORE_IERS_RANGE, iers.TIME_BEYOND_IERS_RANGE):
+        warnings.warn(f"no IERS polar motion for {t.isot}; using the 50-year mean pole",
+                      stacklevel=2)
+        xp_rad, yp_rad = (np.radians(v / 3600.0) for v in _DEFAULT_PM_ARCSEC)
+    else:
+        xp_rad, yp_rad = xp.to_value("rad"), yp.to_value("rad")
+    return dut1, float(xp_rad), float(yp_rad)
+
+
+def astrometry_context(epoch_utc, site: Site, weather: Weather):
+    """The ERFA astrometry context (``erfa.apco13``) for an epoch, site and weather.
+
+    Returns
+    -------
+    astrom : numpy structured scalar (erfa ASTROM)
+    eo : float
+        Equation of the origins, radians.
+    """
+    t = _as_time(epoch_utc).utc
+    dut1, xp, yp = earth_orientation(t)
+    return erfa.apco13(
+        t.jd1, t.jd2, dut1,
+        np.radians(float(site.lon_deg)), np.radians(float(site.lat_deg)), float(site.height_m),
+        xp, yp,
+        float(weather.pressure_hpa), float(weather.temperature_c),
+        float(weather.humidity_pct) / 100.0, float(weather.wavelength_um),
+    )
+
+
+def space_motion(cat, epoch_utc):
+    """Catalogue positions carried from each star's epoch to ``epoch_utc`` (``erfa.pmsafe``).
+
+    Parameters
+    ----------
+    cat : Catalog
+    epoch_utc : astropy Time
+
+    Returns
+    -------
+    ra_rad, dec_rad : ndarray
+        ICRS (barycentric) direction at the epoch, radians.
+    px_arcsec : ndarray
+        Parallax at the epoch, arcsec; 0 for stars whose catalogue parallax
+        is zero or negative (they are taken to lie at infinity).
+
+    Notes
+    -----
+    A zero or negative catalogue parallax is passed to pmsafe as 0, which
+    then assumes a distance that keeps the space velocity small (< 1% of c)
+    for the motion only, exactly as astropy's ``apply_space_motion`` without
+    distance. Catalogue epochs are Julian years taken as TDB.
+    """
+    t = _as_time(epoch_utc).tdb
+    dec1 = np.radians(cat.dec_deg)
+    # pmsafe wants d(RA)/dt, not the catalogue's pmRA * cos(dec)
+    pmr = cat.pmra_masyr * _MAS2RAD / np.cos(dec1)
+    pmd = cat.pmdec_masyr * _MAS2RAD
+    plx_ok = cat.plx_mas > 0
+    px1 = np.where(plx_ok, cat.plx_mas, 0.0) / 1000.0
+    ep1b = (np.asarray(cat.epoch_jyear, dtype=np.float64) - 2000.0) * 365.25
+    with warnings.catch_warnings():
+        # status +1 'distance overridden' is the designed handling of tiny parallaxes
+        warnings.filterwarnings("ignore", message=".*distance overridden.*", category=erfa.ErfaWarning)
+        ra2, dec2, _, _, px2, _ = erfa.pmsafe(
+            np.radians(cat.ra_deg), dec1, pmr, pmd, px1, cat.rv_kms,
+            _DJ00, ep1b, t.jd1, t.jd2)
+    return ra2, dec2, np.where(plx_ok, px2, 0.0)
+
+
+def _observe(ra_rad, dec_rad, px_arcsec, astrom) -> tuple[np.ndarray, np.ndarray]:
+    """ICRS directions (at the epoch) to observed az, alt in degrees with a ready context."""
+    zeros = np.zeros_like(ra_rad)
+    # proper motion already applied: atciq only does parallax, deflection, aberration, NPB
+    ri, di = erfa.atciq(ra_rad, dec_rad, zeros, zeros, px_arcsec, zeros, astrom)
+    aob, zob, _, _, _ = erfa.atioq(ri, di, astrom)
+    return np.degrees(aob) % 360.0, 90.0 - np.degrees(zob)
+
+
+def observed_places(cat, epoch_utc, site: Site, weather: Weather) -> ObservedPlaces:
+    """Observed topocentric places of all catalogue stars at an epoch.
+
+    Parameters
+    ----------
+    cat : Catalog
+        Catalogue (positions at ``cat.epoch_jyear``, proper motions,
+        parallaxes, radial velocities).
+    epoch_utc : astropy Time
+        Plate epoch (mid-exposure), any scale.
+    site : Site
+    weather : Weather
+
+    Returns
+    -------
+    ObservedPlaces
+        In catalogue row order; stars below the horizon are included (their
+        refraction is not meaningful, see docs/places.md).
+    """
+    t = _as_time(epoch_utc)
+    ra2, dec2, px2 = space_motion(cat, t)
+    astrom, _ = astrometry_context(t, site, weather)
+    az, alt = _observe(ra2, dec2, px2, astrom)
+    return ObservedPlaces(id=np.asarray(cat.id), az_deg=az, alt_deg=alt,
+                          enu=enu_vectors(az, alt), mag=np.asarray(cat.mag))
+
+
+def icrs_to_observed(ra_deg, dec_deg, epoch_utc, site: Site, weather: Weather):
+    """Observed az, alt (degrees) of ICRS astrometric directions at infinity at an epoch.
+
+    For a plate whose ``RA``/``DEC`` keywords give its approximate centre:
+    no proper motion, no parallax; deflection, aberration, precession-
+    nutation, Earth rotation, polar motion and refraction apply.
+    """
+    ra = np.radians(np.asarray(ra_deg, dtype=np.float64))
+    dec = np.radians(np.asarray(dec_deg, dtype=np.float64))
+    astrom, _ = astrometry_context(epoch_utc, site, weather)
+    return _observe(ra, dec, np.zeros_like(ra), astrom)
+
+
+def observed_to_icrs(az_deg, alt_deg, epoch_utc, site: Site, weather: Weather):
+    """ICRS astrometric RA, Dec (degrees) of observed directions at an epoch.
+
+    The inverse of :func:`icrs_to_observed` (``erfa.atoiq``, refined by a
+    few fixed-point steps against ``erfa.atioq``, then the iterative
+    ``erfa.aticq``): for a plate axis given as ``OBJCTAZ``,
+    ``OBJCTALT``, the centre of the catalogue cone. ``alt_deg`` is the
+    observed (refracted) altitude.
+    """
+    az = np.radians(np.asarray(az_deg, dtype=np.float64))
+    zd = np.radians(90.0 - np.asarray(alt_deg, dtype=np.float64))
+    astrom, _ = astrometry_context(epoch_utc, site, weather)
+    # atoiq's inverse refraction is approximate (1 mas at 20 deg altitude, 20 mas at
+    # 10 deg): iterate on the observed input until atioq reproduces the target
+    qa, qz = az.copy(), zd.copy()
+    for _ in range(_INVERSE_ITERATIONS):
+        ri, di = erfa.atoiq("A", qa, qz, astrom)
+        fa, fz, _, _, _ = erfa.atioq(ri, di, astrom)
+        qa = qa + (np.remainder(az - fa + np.pi, 2 * np.pi) - np.pi)
+        qz = qz + (zd - fz)
+    ri, di = erfa.atoiq("A", qa, qz, astrom)
+    rc, dc = erfa.aticq(ri, di, astrom)
+    return np.degrees(rc) % 360.0, np.degrees(dc)
