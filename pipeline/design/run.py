@@ -1,0 +1,453 @@
+"""Design configs (configs/design/NAME.yaml), the pre-analysis of their variants, outputs, CLI.
+
+``run_design(config) -> dict`` validates a design config (an unknown key is an
+error naming the file), builds each variant's error equations with
+:mod:`pipeline.design.stereo`, solves them with the generic engine
+:mod:`pipeline.design.core`, and returns the mean errors of the unknowns
+(translations in the configured length unit, rotations in the configured angle
+unit) and their ratios to the reference variant. ``write_design`` writes
+``design.json``, ``design.csv`` and ``design.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import load_yaml
+from pipeline.design import core, stereo
+from pipeline.errors import ConfigError, PipelineError
+
+REQUIRED = object()
+
+# key: (accepted types, default or REQUIRED, meaning)
+DESIGN_KEYS = {
+    "name": ((str,), REQUIRED, "design identifier"),
+    "description": ((str,), "", "free text"),
+    "b_m": ((float,), REQUIRED, "stereo base, m"),
+    "c_k_mm": ((float,), REQUIRED, "camera constant, mm"),
+    "m_px_um": ((float,), REQUIRED, "mean error of a measured (parallax) coordinate, um"),
+    "weight_k": ((float,), stereo.K_PAPER, "multiplier of all weights (5,t)-(7,t); the paper's 10^6/1.23"),
+    "m0": ((str, dict), {"distance": 3},
+           "mean error of unit weight: {distance: NO} (that distance's mean error by (8), the paper), "
+           "'unit_weight' (sqrt(k) m_px/(b c_k)) or {value_mm: X}"),
+    "unknowns": ((list,), ["db", "dck", "dphi", "domega", "dchi"], "unknowns solved for"),
+    "dphi_image": ((int,), 2, "which image's phi the unknown 'dphi' is (the other held fixed)"),
+    "height_differences": ((str,), "full", "(5a)/(6a): 'full' from (1c) or 'tilt_only' as printed"),
+    "distance_forms": ((str,), "derived", "(5)/(7): 'derived' from (1a)-(1c) or 'printed' (diagnostic)"),
+    "undetermined": ((str,), "free", "'free': null-space combinations left free; 'fixed': undetermined held at 0"),
+    "translation_unit": ((str,), "mm", "output unit of db, dck: m, mm, um"),
+    "rotation_unit": ((str,), "cc", "output unit of rotations: rad, mrad, arcsec, cc"),
+    "reference": ((str,), None, "variant the ratios refer to (default: the first)"),
+    "distances": ((list,), [], "measured distances"),
+    "points": ((list,), [], "control points"),
+    "variants": ((list,), REQUIRED, "subsets of distances and points"),
+}
+DISTANCE_FIXED = {"x": ("y_m", "z_m"), "y": ("x_m", "z_m"), "z": ("x_m", "y_m")}
+DISTANCE_KEYS = {"id", "axis", "s_m", "mid_m", "x_m", "y_m", "z_m", "height_difference"}
+POINT_KEYS = {"name", "x_m", "y_m", "z_m", "control"}
+VARIANT_KEYS = {"name", "distances", "points", "expected_equations", "description"}
+UNKNOWN_VOCAB = {"db": "db", "dck": "dck", "dphi1": "dphi1", "dphi2": "dphi2",
+                 "domega": "domega", "dchi": "dchi"}
+ROTATIONS = {"dphi", "dphi1", "dphi2", "domega", "dchi"}
+
+
+def _num(src, where, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+        raise ConfigError(src, f"{where} must be a number, got {value!r}")
+    return float(value)
+
+
+def _check_keys(src, where, data, allowed):
+    if not isinstance(data, dict):
+        raise ConfigError(src, f"{where} must be a mapping, got {data!r}")
+    unknown = sorted(set(data) - set(allowed))
+    if unknown:
+        raise ConfigError(src, f"{where}: unknown key(s) {', '.join(map(str, unknown))}; "
+                               f"known: {', '.join(sorted(allowed))}")
+
+
+def _distance(src, i, d):
+    where = f"distances[{i}]"
+    if isinstance(d, dict) and False in d:  # YAML 1.1 reads a bare key 'no' as false
+        raise ConfigError(src, f"{where}: a key reads as 'false' (YAML takes 'no' for false); use 'id'")
+    _check_keys(src, where, d, DISTANCE_KEYS)
+    for key in ("id", "axis", "s_m", "mid_m"):
+        if key not in d:
+            raise ConfigError(src, f"{where}: missing key '{key}'")
+    no = d["id"]
+    if isinstance(no, bool) or not isinstance(no, int):
+        raise ConfigError(src, f"{where}: 'id' must be an integer, got {no!r}")
+    ax = d["axis"]
+    if ax not in DISTANCE_FIXED:
+        raise ConfigError(src, f"distance {no}: axis must be x, y or z, got {ax!r}")
+    fixed = DISTANCE_FIXED[ax]
+    extra = {"x_m", "y_m", "z_m"} - set(fixed) - {f"{ax}_m"}
+    bad = sorted((extra | {f"{ax}_m"}) & set(d))
+    if bad:
+        raise ConfigError(src, f"distance {no} (parallel to {ax}): {bad[0]} does not apply "
+                               f"(give mid_m and {', '.join(fixed)})")
+    out = {"id": no, "axis": ax, "s_m": _num(src, f"distance {no}: s_m", d["s_m"]),
+           "mid_m": _num(src, f"distance {no}: mid_m", d["mid_m"])}
+    for key in fixed:
+        if key not in d:
+            raise ConfigError(src, f"distance {no} (parallel to {ax}): missing key '{key}'")
+        out[key] = _num(src, f"distance {no}: {key}", d[key])
+    if out["s_m"] <= 0:
+        raise ConfigError(src, f"distance {no}: s_m must be positive")
+    hd = d.get("height_difference", ax != "z")
+    if not isinstance(hd, bool):
+        raise ConfigError(src, f"distance {no}: height_difference must be true or false")
+    if ax == "z" and hd:
+        raise ConfigError(src, f"distance {no}: a distance parallel to z has no levelled height difference")
+    out["height_difference"] = hd
+    # the depth of every end point must be non-zero (the equations divide by y)
+    if ax == "y":
+        ends = (out["mid_m"] - out["s_m"] / 2, out["mid_m"] + out["s_m"] / 2)
+    else:
+        ends = (out["y_m"],)
+    if any(e <= 0 for e in ends):
+        raise ConfigError(src, f"distance {no}: its end points must lie in front of the cameras (y > 0)")
+    return out
+
+
+def _point(src, i, pt):
+    where = f"points[{i}]"
+    _check_keys(src, where, pt, POINT_KEYS)
+    for key in ("name", "x_m", "y_m", "z_m"):
+        if key not in pt:
+            raise ConfigError(src, f"{where}: missing key '{key}'")
+    out = {"name": str(pt["name"])}
+    for key in ("x_m", "y_m", "z_m"):
+        out[key] = _num(src, f"point {out['name']}: {key}", pt[key])
+    if out["y_m"] <= 0:
+        raise ConfigError(src, f"point {out['name']}: y_m must be positive (in front of the cameras)")
+    ctrl = pt.get("control", ["x", "y", "z"])
+    if not isinstance(ctrl, list) or not ctrl or any(c not in ("x", "y", "z") for c in ctrl) \
+            or len(set(ctrl)) != len(ctrl):
+        raise ConfigError(src, f"point {out['name']}: control must be a non-empty list of x, y, z")
+    var = stereo.point_variance_factors(out["x_m"], out["y_m"], out["z_m"])
+    for c in ctrl:
+        if var["xyz".index(c)] == 0:
+            raise ConfigError(src, f"point {out['name']}: (8) gives {c} a zero mean error "
+                                   f"({c} = 0); it cannot be weighted")
+    out["control"] = list(ctrl)
+    return out
+
+
+def validate_design(data: dict, source: str = "<dict>") -> dict:
+    """Check a design mapping and fill in the documented defaults; returns a new dict."""
+    src = str(source)
+    _check_keys(src, "design", data, DESIGN_KEYS)
+    cfg = {}
+    for key, (types, default, _) in DESIGN_KEYS.items():
+        if key not in data or data[key] is None:
+            if default is REQUIRED:
+                raise ConfigError(src, f"missing required key '{key}'")
+            cfg[key] = default
+            continue
+        v = data[key]
+        if float in types:
+            cfg[key] = _num(src, key, v)
+        elif int in types:
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(src, f"key '{key}' must be an integer, got {v!r}")
+            cfg[key] = v
+        elif not isinstance(v, types):
+            raise ConfigError(src, f"key '{key}' must be {' or '.join(t.__name__ for t in types)}, got {v!r}")
+        else:
+            cfg[key] = v
+    for key in ("b_m", "c_k_mm", "m_px_um", "weight_k"):
+        if cfg[key] <= 0:
+            raise ConfigError(src, f"{key} must be positive")
+    choices = {"dphi_image": (1, 2), "height_differences": ("full", "tilt_only"),
+               "distance_forms": ("derived", "printed"), "undetermined": ("free", "fixed")}
+    for key, allowed in choices.items():
+        if cfg[key] not in allowed:
+            raise ConfigError(src, f"{key} must be one of {', '.join(map(str, allowed))}, got {cfg[key]!r}")
+    for key, kind in (("translation_unit", "length"), ("rotation_unit", "angle")):
+        try:
+            core.unit_factor(cfg[key], kind)
+        except ValueError as exc:
+            raise ConfigError(src, f"{key}: {exc}") from None
+
+    # unknowns: 'dphi' is the configured image's phi
+    cols, names = [], []
+    for u in cfg["unknowns"]:
+        col = f"dphi{cfg['dphi_image']}" if u == "dphi" else UNKNOWN_VOCAB.get(u)
+        if col is None:
+            raise ConfigError(src, f"unknown '{u}' not in the model; known: dphi, {', '.join(UNKNOWN_VOCAB)}")
+        if col in cols:
+            raise ConfigError(src, f"unknown '{u}' given twice (as {col})")
+        cols.append(col)
+        names.append(u)
+    if not names:
+        raise ConfigError(src, "no unknowns")
+    cfg["columns"] = cols
+    cfg["unknowns"] = names
+
+    dists = [_distance(src, i, d) for i, d in enumerate(cfg["distances"])]
+    nos = [d["id"] for d in dists]
+    if len(set(nos)) != len(nos):
+        raise ConfigError(src, "distance numbers ('id') must be unique")
+    cfg["distances"] = dists
+    pts = [_point(src, i, p) for i, p in enumerate(cfg["points"])]
+    if len({p["name"] for p in pts}) != len(pts):
+        raise ConfigError(src, "point names must be unique")
+    cfg["points"] = pts
+
+    variants = []
+    for i, v in enumerate(cfg["variants"]):
+        _check_keys(src, f"variants[{i}]", v, VARIANT_KEYS)
+        if "name" not in v:
+            raise ConfigError(src, f"variants[{i}]: missing key 'name'")
+        name = str(v["name"])
+        dv = v.get("distances") or []
+        pv = [str(p) for p in (v.get("points") or [])]
+        if not isinstance(dv, list):
+            raise ConfigError(src, f"variant {name}: distances must be a list of numbers")
+        for no in dv:
+            if no not in nos:
+                raise ConfigError(src, f"variant {name}: distance {no!r} is not among the distances")
+        for pn in pv:
+            if pn not in {p['name'] for p in pts}:
+                raise ConfigError(src, f"variant {name}: point {pn!r} is not among the points")
+        if len(set(dv)) != len(dv) or len(set(pv)) != len(pv):
+            raise ConfigError(src, f"variant {name}: a distance or point is listed twice")
+        exp = v.get("expected_equations")
+        if exp is not None and (isinstance(exp, bool) or not isinstance(exp, int)):
+            raise ConfigError(src, f"variant {name}: expected_equations must be an integer")
+        variants.append({"name": name, "distances": list(dv), "points": pv, "expected_equations": exp,
+                         "description": str(v.get("description", ""))})
+    if not variants:
+        raise ConfigError(src, "no variants")
+    if len({v["name"] for v in variants}) != len(variants):
+        raise ConfigError(src, "variant names must be unique")
+    cfg["variants"] = variants
+    if cfg["reference"] is None:
+        cfg["reference"] = variants[0]["name"]
+    elif cfg["reference"] not in {v["name"] for v in variants}:
+        raise ConfigError(src, f"reference variant {cfg['reference']!r} is not among the variants")
+
+    m0 = cfg["m0"]
+    if m0 == "unit_weight":
+        cfg["m0"] = {"unit_weight": True}
+    elif isinstance(m0, dict) and set(m0) == {"distance"}:
+        if m0["distance"] not in nos:
+            raise ConfigError(src, f"m0: distance {m0['distance']!r} is not among the distances")
+    elif isinstance(m0, dict) and set(m0) == {"value_mm"}:
+        if _num(src, "m0: value_mm", m0["value_mm"]) <= 0:
+            raise ConfigError(src, "m0: value_mm must be positive")
+    else:
+        raise ConfigError(src, f"m0 must be {{distance: NO}}, 'unit_weight' or {{value_mm: X}}, got {m0!r}")
+    cfg["source"] = src
+    return cfg
+
+
+def load_design(path) -> dict:
+    """Read and validate a design config file."""
+    return validate_design(load_yaml(path), source=str(path))
+
+
+def _m0_m(cfg) -> tuple[float, str]:
+    """Mean error of unit weight in m and a sentence saying where it came from."""
+    b, c, mp = cfg["b_m"], cfg["c_k_mm"] * 1e-3, cfg["m_px_um"] * 1e-6
+    unit = stereo.mean_error_unit_weight_m(mp, b, c, cfg["weight_k"])
+    m0 = cfg["m0"]
+    if "unit_weight" in m0:
+        return unit, "unit weight: sqrt(k) m_px / (b c_k)"
+    if "value_mm" in m0:
+        return float(m0["value_mm"]) * 1e-3, "given"
+    d = next(x for x in cfg["distances"] if x["id"] == m0["distance"])
+    _, p, _ = stereo.equations([dict(d, height_difference=False)], [], b, c, k=cfg["weight_k"])
+    return unit / np.sqrt(p[0]), (f"mean error of distance no. {d['id']} by (8) "
+                                  f"(its weight p = {p[0]:.3f} taken as 1)")
+
+
+def run_design(config) -> dict:
+    """Pre-analysis of every variant of a design.
+
+    Parameters
+    ----------
+    config : dict or path
+        A design mapping or a YAML file (configs/design/NAME.yaml).
+
+    Returns
+    -------
+    dict
+        ``design``, ``reference``, ``unknowns``, ``units``, ``m0_mm``, ``options``,
+        ``weights`` (per equation of every distance/point), and ``variants``:
+        a list of ``{variant, equations, rank, mean_errors, ratio_to_reference,
+        undetermined, reasons, distances, points}``; mean errors of undetermined
+        unknowns are None.
+    """
+    cfg = validate_design(config) if isinstance(config, dict) else load_design(config)
+    b, c = cfg["b_m"], cfg["c_k_mm"] * 1e-3
+    names, cols = cfg["unknowns"], cfg["columns"]
+    colidx = [stereo.ALL_UNKNOWNS.index(col) for col in cols]
+    tf = core.unit_factor(cfg["translation_unit"])
+    rf = core.unit_factor(cfg["rotation_unit"])
+    units = {u: cfg["rotation_unit"] if u in ROTATIONS else cfg["translation_unit"] for u in names}
+    factors = {u: rf if u in ROTATIONS else tf for u in names}
+    m0, m0_how = _m0_m(cfg)
+    opts = dict(k=cfg["weight_k"], height_full=cfg["height_differences"] == "full",
+                printed=cfg["distance_forms"] == "printed")
+
+    _, p_all, lab_all = stereo.equations(cfg["distances"], cfg["points"], b, c, **opts)
+    dist_by_no = {d["id"]: d for d in cfg["distances"]}
+    pt_by_name = {p["name"]: p for p in cfg["points"]}
+
+    out_variants = []
+    for v in cfg["variants"]:
+        A, p, labels = stereo.equations([dist_by_no[n] for n in v["distances"]],
+                                        [pt_by_name[n] for n in v["points"]], b, c, **opts)
+        if v["expected_equations"] is not None and len(labels) != v["expected_equations"]:
+            raise ConfigError(cfg["source"], f"variant {v['name']}: {len(labels)} equations, "
+                                             f"expected_equations says {v['expected_equations']}")
+        cof = core.cofactors(A[:, colidx], p, names, policy=cfg["undetermined"])
+        out_variants.append({
+            "variant": v["name"],
+            "equations": len(labels),
+            "rank": cof.rank,
+            "mean_errors": core.mean_errors(cof, m0, factors),
+            "undetermined": list(cof.undetermined),
+            "reasons": dict(cof.reasons),
+            "distances": list(v["distances"]),
+            "points": list(v["points"]),
+        })
+    ref = next(x for x in out_variants if x["variant"] == cfg["reference"])
+    for x in out_variants:
+        x["ratio_to_reference"] = core.ratios(x["mean_errors"], ref["mean_errors"])
+    return {
+        "design": cfg["name"],
+        "description": cfg["description"],
+        "reference": cfg["reference"],
+        "unknowns": list(names),
+        "units": units,
+        "m0_mm": m0 * 1e3,
+        "m0_source": m0_how,
+        "options": {
+            "dphi": f"dphi{cfg['dphi_image']}", "height_differences": cfg["height_differences"],
+            "distance_forms": cfg["distance_forms"], "undetermined": cfg["undetermined"],
+            "weight_k": cfg["weight_k"], "b_m": b, "c_k_mm": cfg["c_k_mm"], "m_px_um": cfg["m_px_um"],
+        },
+        "weights": [{"equation": lab, "p": float(w)} for lab, w in zip(lab_all, p_all)],
+        "variants": out_variants,
+    }
+
+
+# ---- output ----
+
+def _fmt(v, digits=4) -> str:
+    return "-" if v is None else f"{v:.{digits}g}"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def design_csv(result: dict) -> str:
+    """One row per variant: equations, rank, mean errors, ratios, undetermined ('-' where not determined)."""
+    names, units = result["unknowns"], result["units"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["variant", "equations", "rank"] + [f"m_{n}_{units[n]}" for n in names]
+               + [f"ratio_{n}" for n in names] + ["undetermined"])
+    for v in result["variants"]:
+        w.writerow([v["variant"], v["equations"], v["rank"]]
+                   + ["-" if v["mean_errors"][n] is None else repr(v["mean_errors"][n]) for n in names]
+                   + ["-" if v["ratio_to_reference"][n] is None else repr(v["ratio_to_reference"][n])
+                      for n in names]
+                   + [";".join(v["undetermined"])])
+    return buf.getvalue()
+
+
+def design_markdown(result: dict) -> str:
+    """Markdown tables of the mean errors and of their ratios to the reference variant."""
+    names, units, ref = result["unknowns"], result["units"], result["reference"]
+    o = result["options"]
+    lines = [f"# Pre-analysis: {result['design']}", ""]
+    if result.get("description"):
+        lines += [result["description"], ""]
+    lines += [f"b = {o['b_m']:g} m, c_k = {o['c_k_mm']:g} mm, m_px = {o['m_px_um']:g} um, "
+              f"k = {o['weight_k']:.6g}; m0 = {result['m0_mm']:.4g} mm ({result['m0_source']}).",
+              f"dphi = {o['dphi']}; height differences: {o['height_differences']}; "
+              f"distance forms: {o['distance_forms']}; undetermined: {o['undetermined']}.", "",
+              "## Mean errors", ""]
+    head = "| variant | equations | " + " | ".join(f"m_{n} [{units[n]}]" for n in names) + " |"
+    lines += [head, "|" + "---|" * (2 + len(names))]
+    for v in result["variants"]:
+        lines.append(f"| {v['variant']} | {v['equations']} | "
+                     + " | ".join(_fmt(v["mean_errors"][n]) for n in names) + " |")
+    lines += ["", f"## Ratios to variant {ref}", "",
+              "| variant | " + " | ".join(n for n in names) + " |", "|" + "---|" * (1 + len(names))]
+    for v in result["variants"]:
+        lines.append(f"| {v['variant']} | " + " | ".join(_fmt(v["ratio_to_reference"][n], 3)
+                                                        for n in names) + " |")
+    und = [(v["variant"], n, v["reasons"][n]) for v in result["variants"] for n in v["undetermined"]]
+    if und:
+        lines += ["", "## Undetermined (\"-\")", ""]
+        lines += [f"- {var}: {n}: {why}" for var, n, why in und]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def write_design(result: dict, out_dir) -> list:
+    """Write design.json, design.csv and design.md into ``out_dir`` (each atomically).
+
+    Returns
+    -------
+    list of Path
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files = {
+        "design.json": json.dumps(result, indent=2, allow_nan=False) + "\n",
+        "design.csv": design_csv(result),
+        "design.md": design_markdown(result),
+    }
+    paths = []
+    for fname, text in files.items():
+        _atomic_write(out / fname, text)
+        paths.append(out / fname)
+    return paths
+
+
+# ---- command line ----
+
+def add_design_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``design DESIGN.yaml --out DIR`` to an argparse subparsers object."""
+    ap = subparsers.add_parser("design", help="pre-analysis of a design (variants of distances/points)",
+                               description="Mean errors of the orientation elements for each variant "
+                                           "of a design, from the design alone.")
+    ap.add_argument("config", help="design config (configs/design/NAME.yaml)")
+    ap.add_argument("--out", required=True, help="output folder for design.json/.csv/.md")
+    ap.set_defaults(func=cmd_design)
+    return ap
+
+
+def cmd_design(args) -> int:
+    """Run ``design``; one line on stderr and exit code 1 on a user error."""
+    try:
+        result = run_design(args.config)
+        paths = write_design(result, args.out)
+    except PipelineError as exc:
+        print(str(exc), file=sys.stderr)
+        return 1
+    print(design_markdown(result))
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
