@@ -342,5 +342,10 @@ def test_write_design_and_cli(tmp_path, result):
     md = (out / "design.md").read_text()
     assert "| E | 6 | - | - |" in md
     assert not list(out.glob(".*.tmp"))
+    # writing again replaces the files in place (same content for the same design)
+    before = (out / "design.json").read_text()
+    paths = write_design(result, out)
+    assert [p.name for p in paths] == ["design.json", "design.csv", "design.md"]
+    assert (out / "design.json").read_text() == before
     bad = ap.parse_args(["design", str(tmp_path / "missing.yaml"), "--out", str(out)])
     assert cmd_design(bad) == 1
