@@ -1,0 +1,55 @@
+"""Synthetic plate series with known truth, exactly per the plate model (plate-model.md).
+
+``python -m pipeline simulate SERIES.yaml --out DIR`` writes::
+
+    DIR/plates/<plate>.csv + <plate>.yaml   comparator star list + keywords (lower case)
+    DIR/plates/<plate>.fits                  scanned image (uint16, BZERO 32768), keywords in the header
+    DIR/truth/<plate>.json                   every true parameter of the plate
+    DIR/truth/<plate>_stars.ecsv             true position of every list entry / rendered star
+    DIR/truth/series.json                    the systematic distortion of the series
+
+Submodules: ``config`` (the series schema), ``geometry`` (the plate model,
+written independently of ``pipeline.model``), ``sky`` (catalogue and observed
+places from astropy), ``starlist``, ``image``, ``run`` (orchestration, files).
+"""
+from __future__ import annotations
+
+import sys
+
+from pipeline.errors import PipelineError
+from pipeline.simulate.config import load_series, series_from_dict
+from pipeline.simulate.geometry import (
+    camera_frame, enu_vectors, expanded_coefficients, ideal_coordinates, plate_coordinates, project,
+    true_distortion_um,
+)
+from pipeline.simulate.run import draw_plate_truth, plate_stars, simulate_plate, simulate_series
+
+__all__ = [
+    "simulate_series", "simulate_plate", "draw_plate_truth", "plate_stars", "load_series",
+    "series_from_dict", "true_distortion_um", "expanded_coefficients", "camera_frame", "enu_vectors",
+    "ideal_coordinates", "plate_coordinates", "project", "add_simulate_parser", "cmd_simulate",
+]
+
+
+def add_simulate_parser(subparsers):
+    """Register ``simulate SERIES.yaml --out DIR [--only PLATE ...]`` on an argparse subparsers object."""
+    p = subparsers.add_parser(
+        "simulate", help="make a synthetic plate series with known truth",
+        description="Simulate the plates of a series config (star lists and scanned images) with their truth.")
+    p.add_argument("series", help="series config (configs/series/NAME.yaml, or its NAME)")
+    p.add_argument("--out", required=True, help="output folder (plates/ and truth/ inside)")
+    p.add_argument("--only", nargs="+", metavar="PLATE", help="make only these plates")
+    p.set_defaults(func=cmd_simulate)
+    return p
+
+
+def cmd_simulate(args) -> int:
+    """Handler of ``simulate``: 0 on success, 1 with a one-line message on stderr otherwise."""
+    try:
+        paths = simulate_series(args.series, args.out, only=args.only)
+    except PipelineError as exc:
+        print(f"simulate: {exc}", file=sys.stderr)
+        return 1
+    for path in paths:
+        print(path)
+    return 0

@@ -1,0 +1,235 @@
+"""A scanned photographic plate: fog, grain, star images, saturation, dust and a hair.
+
+The plate is built in photographic density ``D`` (float32) and scanned in
+transmission: ``counts = max_counts * 10**(-D)`` for a negative (stars dark on
+a bright background), ``max_counts * (1 - 10**(-D))`` for a positive.
+
+* fog: a smooth gradient plus a little curvature across the plate;
+* grain: Gaussian noise in density;
+* stars: pixel-integrated 2-D Gaussians centred on the true plate positions,
+  peak density ``faint_density * 10**(0.4 (mag_limit - mag))``, FWHM growing
+  linearly from ``fwhm_px[0]`` at ``mag_limit`` to ``fwhm_px[1]`` at
+  ``bright_mag`` (photographic images of bright stars are wider);
+* saturation: the total density clips at ``density_limit`` (flat cores);
+* dust: specks much narrower than stars (sigma ~0.5 px) or irregular clusters
+  of them; a hair: a long thin curved line. Both are dark on a negative.
+
+Pixel frame (plate-model.md): ``x = (col - (NAXIS1-1)/2) PIXSIZE1/1000``,
+``y = (row - (NAXIS2-1)/2) PIXSIZE2/1000``, ``img[row, col]``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import erf
+
+FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
+_SQRT2PI = np.sqrt(2.0 * np.pi)
+
+
+def image_shape(size_mm, pixel_um) -> tuple[int, int]:
+    """(nrow, ncol) of a scan of a plate of size (x, y) mm at ``pixel_um``."""
+    return int(round(size_mm[1] * 1000.0 / pixel_um)), int(round(size_mm[0] * 1000.0 / pixel_um))
+
+
+def mm_to_pixel(x_mm, y_mm, shape, pixel_um):
+    """Plate (x, y) mm to (col, row) pixel coordinates of an image of ``shape`` (nrow, ncol)."""
+    nrow, ncol = shape
+    col = np.asarray(x_mm) * 1000.0 / pixel_um + (ncol - 1) / 2.0
+    row = np.asarray(y_mm) * 1000.0 / pixel_um + (nrow - 1) / 2.0
+    return col, row
+
+
+def pixel_to_mm(col, row, shape, pixel_um):
+    """(col, row) pixel coordinates to plate (x, y) mm (plate-model.md)."""
+    nrow, ncol = shape
+    x = (np.asarray(col) - (ncol - 1) / 2.0) * pixel_um / 1000.0
+    y = (np.asarray(row) - (nrow - 1) / 2.0) * pixel_um / 1000.0
+    return x, y
+
+
+def star_fwhm_px(mag, mag_limit, cfg) -> np.ndarray:
+    """FWHM of a star image, px: from ``fwhm_px[0]`` at mag_limit to ``fwhm_px[1]`` at bright_mag."""
+    f_faint, f_bright = cfg["fwhm_px"]
+    t = np.clip((mag_limit - np.asarray(mag, dtype=float)) / (mag_limit - cfg["bright_mag"]), 0.0, 1.0)
+    return f_faint + (f_bright - f_faint) * t
+
+
+def star_peak_density(mag, mag_limit, cfg) -> np.ndarray:
+    """Peak density of the (unclipped) star image: ``faint_density`` at mag_limit, x10 per 2.5 mag."""
+    return cfg["faint_density"] * 10.0 ** (0.4 * (mag_limit - np.asarray(mag, dtype=float)))
+
+
+def add_gaussians(density, col, row, sigma_px, peak, half: int) -> np.ndarray:
+    """Add pixel-integrated circular Gaussians to ``density`` in place (vectorised stamps).
+
+    ``peak`` is the peak of the continuous profile; each pixel receives the
+    mean of the profile over its area, so the centroid is exact for any width.
+
+    Returns
+    -------
+    ndarray
+        Each profile's value in the pixel nearest its centre.
+    """
+    col = np.asarray(col, float)
+    row = np.asarray(row, float)
+    if col.size == 0:
+        return np.zeros(0)
+    sigma = np.broadcast_to(np.asarray(sigma_px, float), col.shape)
+    peak = np.broadcast_to(np.asarray(peak, float), col.shape)
+    nrow, ncol = density.shape
+    offs = np.arange(-half, half + 1)
+    cols = np.rint(col).astype(np.int64)[:, None] + offs
+    rows = np.rint(row).astype(np.int64)[:, None] + offs
+    s2 = (np.sqrt(2.0) * sigma)[:, None]
+    norm = (_SQRT2PI * sigma / 2.0)[:, None]
+    gx = norm * (erf((cols - col[:, None] + 0.5) / s2) - erf((cols - col[:, None] - 0.5) / s2))
+    gy = norm * (erf((rows - row[:, None] + 0.5) / s2) - erf((rows - row[:, None] - 0.5) / s2))
+    vals = peak[:, None, None] * gy[:, :, None] * gx[:, None, :]
+    rr = np.broadcast_to(rows[:, :, None], vals.shape)
+    cc = np.broadcast_to(cols[:, None, :], vals.shape)
+    inside = (rr >= 0) & (rr < nrow) & (cc >= 0) & (cc < ncol)
+    np.add.at(density.reshape(-1), rr[inside] * ncol + cc[inside], vals[inside].astype(density.dtype))
+    return vals[:, half, half]
+
+
+def fog_and_grain(shape, cfg, rng, block_rows: int = 512) -> tuple[np.ndarray, dict]:
+    """Fog (smooth gradient + curvature) plus emulsion grain, as float32 density."""
+    nrow, ncol = shape
+    f0, f1 = cfg["fog_density"]
+    ang = rng.uniform(0.0, 2.0 * np.pi)
+    gx, gy = f1 * np.cos(ang), f1 * np.sin(ang)
+    curv = f1 * rng.uniform(-0.5, 0.5)
+    xn = ((np.arange(ncol) - (ncol - 1) / 2.0) / max((ncol - 1) / 2.0, 1.0)).astype(np.float32)
+    yn = ((np.arange(nrow) - (nrow - 1) / 2.0) / max((nrow - 1) / 2.0, 1.0)).astype(np.float32)
+    fx = (gx * xn + curv * xn * xn).astype(np.float32)
+    density = np.empty(shape, np.float32)
+    grain = np.float32(cfg["grain_density"])
+    for r0 in range(0, nrow, block_rows):
+        r1 = min(r0 + block_rows, nrow)
+        fy = (f0 + gy * yn[r0:r1] + curv * yn[r0:r1] ** 2).astype(np.float32)
+        block = density[r0:r1]
+        block[...] = rng.standard_normal((r1 - r0, ncol), dtype=np.float32)
+        block *= grain
+        block += fy[:, None]
+        block += fx[None, :]
+    fog = {"centre": f0, "gradient_x": gx, "gradient_y": gy, "curvature": curv}
+    return density, fog
+
+
+def fog_at(x_norm, y_norm, fog: dict) -> np.ndarray:
+    """Fog density at normalised plate coordinates (-1..1 across the scan)."""
+    return (fog["centre"] + fog["gradient_x"] * x_norm + fog["gradient_y"] * y_norm
+            + fog["curvature"] * (x_norm ** 2 + y_norm ** 2))
+
+
+def _dust(shape, pixel_um, n, rng):
+    """Dust specks: sharp single blobs or irregular clusters of tiny blobs (col, row, sigma, peak)."""
+    nrow, ncol = shape
+    cols, rows, sig, peak, specks = [], [], [], [], []
+    for _ in range(n):
+        c, r = rng.uniform(10, ncol - 10), rng.uniform(10, nrow - 10)
+        if rng.random() < 0.5:
+            k = 1
+            dc, dr = np.zeros(1), np.zeros(1)
+        else:
+            k = int(rng.integers(3, 7))
+            spread = rng.uniform(1.0, 3.0)
+            dc, dr = rng.normal(0, spread, k), rng.normal(0, spread, k)
+        s = rng.uniform(0.3, 0.55, k)
+        p = rng.uniform(0.8, 2.0, k)
+        cols.append(c + dc); rows.append(r + dr); sig.append(s); peak.append(p)
+        x, y = pixel_to_mm(c, r, shape, pixel_um)
+        specks.append({"x_mm": float(x), "y_mm": float(y), "blobs": k,
+                       "extent_px": float(np.max(np.hypot(dc, dr)) + 2 * s.max())})
+    if not specks:
+        return (np.zeros(0),) * 4 + ([],)
+    return (np.concatenate(cols), np.concatenate(rows), np.concatenate(sig),
+            np.concatenate(peak), specks)
+
+
+def _hair(shape, pixel_um, rng, step_px: float = 0.25):
+    """One hair: a quadratic Bezier curve, 10-40 mm long, sigma 0.5-0.8 px (sample points)."""
+    nrow, ncol = shape
+    length_px = rng.uniform(10.0, 40.0) * 1000.0 / pixel_um
+    length_px = min(length_px, 0.8 * min(nrow, ncol))
+    ang = rng.uniform(0.0, np.pi)
+    d = np.array([np.cos(ang), np.sin(ang)])
+    mid = np.array([rng.uniform(0.25, 0.75) * ncol, rng.uniform(0.25, 0.75) * nrow])
+    p0, p2 = mid - d * length_px / 2, mid + d * length_px / 2
+    bend = rng.uniform(0.1, 0.3) * length_px * rng.choice([-1.0, 1.0])
+    p1 = mid + bend * np.array([-d[1], d[0]])
+    n = int(np.ceil(1.2 * length_px / step_px))
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    pts = (1 - t) ** 2 * p0 + 2 * (1 - t) * t * p1 + t ** 2 * p2
+    seg = np.hypot(*np.diff(pts, axis=0).T)
+    ds = np.concatenate([[seg[0]], (seg[:-1] + seg[1:]) / 2, [seg[-1]]])
+    sigma = rng.uniform(0.5, 0.8)
+    density = rng.uniform(0.5, 1.0)
+    # samples ds apart add up to a line of peak density `density`
+    peak = density * ds / (_SQRT2PI * sigma)
+    xs, ys = pixel_to_mm(pts[::max(n // 40, 1), 0], pts[::max(n // 40, 1), 1], shape, pixel_um)
+    info = {"x_mm": [float(v) for v in xs], "y_mm": [float(v) for v in ys],
+            "sigma_px": float(sigma), "density": float(density),
+            "length_mm": float(seg.sum() * pixel_um / 1000.0)}
+    return pts[:, 0], pts[:, 1], sigma, peak, info
+
+
+def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
+    """Render the scan of one plate.
+
+    Parameters
+    ----------
+    x_mm, y_mm : ndarray
+        True plate positions of the stars (the PSF centres), mm.
+    mag : ndarray
+        Their magnitudes.
+    size_mm : (float, float)
+        Plate size (x, y), mm; the scan covers it exactly.
+    mag_limit : float
+        Camera magnitude limit (sets the density scale).
+    cfg : dict
+        The series' ``image`` section.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    counts : ndarray of uint16, shape (nrow, ncol)
+    info : dict
+        ``fwhm_px``, ``peak_density``, ``saturated`` (per star), ``fog``,
+        ``dust`` (list of specks), ``hairs`` (list of polylines), ``shape``.
+    """
+    pixel_um = cfg["pixel_size_um"]
+    shape = image_shape(size_mm, pixel_um)
+    nrow, ncol = shape
+    density, fog = fog_and_grain(shape, cfg, rng)
+
+    fwhm = star_fwhm_px(mag, mag_limit, cfg)
+    sigma = fwhm / FWHM_PER_SIGMA
+    peak = star_peak_density(mag, mag_limit, cfg)
+    col, row = mm_to_pixel(x_mm, y_mm, shape, pixel_um)
+    half = int(np.ceil(5.0 * (max(cfg["fwhm_px"]) / FWHM_PER_SIGMA)))
+    central = add_gaussians(density, col, row, sigma, peak, half)
+
+    # saturated: the noise-free density of the star's central pixel reaches the limit
+    xn = (np.rint(col) - (ncol - 1) / 2.0) / max((ncol - 1) / 2.0, 1.0)
+    yn = (np.rint(row) - (nrow - 1) / 2.0) / max((nrow - 1) / 2.0, 1.0)
+    saturated = fog_at(xn, yn, fog) + central >= cfg["density_limit"]
+
+    dc, dr, ds, dp, specks = _dust(shape, pixel_um, cfg["dust"], rng)
+    add_gaussians(density, dc, dr, ds, dp, 3)
+    hairs = []
+    for _ in range(cfg["hairs"]):
+        hc, hr, hs, hp, info = _hair(shape, pixel_um, rng)
+        add_gaussians(density, hc, hr, hs, hp, 3)
+        hairs.append(info)
+
+    counts = np.empty(shape, np.uint16)
+    top = np.float32(cfg["max_counts"])
+    for r0 in range(0, nrow, 512):
+        block = np.clip(density[r0:r0 + 512], 0.0, cfg["density_limit"])
+        trans = np.power(np.float32(10.0), -block)
+        value = top * trans if cfg["polarity"] == "negative" else top * (1.0 - trans)
+        counts[r0:r0 + 512] = np.clip(np.rint(value), 0, 65535).astype(np.uint16)
+    info = {"fwhm_px": fwhm, "peak_density": peak, "saturated": saturated, "fog": fog,
+            "dust": specks, "hairs": hairs, "shape": shape}
+    return counts, info

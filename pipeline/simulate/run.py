@@ -1,0 +1,401 @@
+"""Drawing the truth of a plate, projecting the field, writing plate and truth files."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pipeline.config import Camera, load_camera
+from pipeline.errors import ConfigError
+from pipeline.simulate import geometry, image, sky, starlist
+from pipeline.simulate.config import load_series
+
+FIELD_MARGIN_DEG = 1.5  # cone beyond the plate corner: refraction, distortion, axis/cone offsets
+
+
+def resolve_camera(cfg: dict) -> Camera:
+    """The series' camera: a path (against the config's folder) or a name in configs/cameras/."""
+    spec = str(cfg["camera"])
+    base = cfg.get("base_dir")
+    if base and Path(spec).suffix and not Path(spec).is_absolute() and (Path(base) / spec).is_file():
+        return load_camera(Path(base) / spec)
+    return load_camera(spec)
+
+
+def _round_epoch(mjd_utc: float) -> str:
+    from astropy.time import Time
+
+    t = Time(mjd_utc, format="mjd", scale="utc")
+    t.precision = 3
+    return t.isot
+
+
+def draw_plate_truth(cfg: dict, camera: Camera, index: int) -> dict:
+    """The true parameters of plate ``index`` of a series (deterministic from the seed).
+
+    All random numbers are drawn in a fixed order whatever the overrides, so
+    overriding one parameter of a plate leaves the others unchanged. Weather
+    and epoch are rounded to the precision the keywords are written with, so
+    the keywords describe the truth exactly.
+
+    Returns
+    -------
+    dict
+        ``plate``, ``kind``, ``epoch_utc``, ``site``, ``weather``,
+        ``axis_az_deg``, ``axis_alt_deg``, ``swing_deg``, ``parity``, ``c_mm``,
+        ``x0_mm``, ``y0_mm``, ``R_cm``, ``degree``, ``A``, ``approx_axis``, ...
+    """
+    from astropy.time import Time
+
+    entry = cfg["plates"][index]
+    rng = np.random.default_rng([int(cfg["seed"]), index, 0])
+    ep, site, wx, ax = cfg["epochs"], cfg["site"], cfg["weather"], cfg["axis"]
+
+    try:
+        mjd0 = math.floor(Time(ep["start"], scale="utc").mjd)
+        mjd1 = math.floor(Time(ep["end"], scale="utc").mjd)
+    except ValueError as exc:
+        raise ConfigError(cfg["source"], f"bad epochs.start/end ({exc})") from None
+    day = int(rng.integers(mjd0, max(mjd1, mjd0) + 1))
+    local_h = rng.uniform(*ep["local_hours"])
+    mjd = day + (local_h - site["lon_deg"] / 15.0) / 24.0
+    z = rng.standard_normal(3)
+    az = rng.uniform(*ax["az_deg"]) % 360.0
+    alt = rng.uniform(*ax["alt_deg"])
+    swing = rng.uniform(*ax["swing_deg"]) % 360.0
+    parity = int(rng.choice(ax["parity"]))
+    zc, zx, zy = rng.standard_normal(3)
+    zA = rng.standard_normal(len(cfg["distortion"]["A"]))
+    approx_off = rng.uniform(0.0, ax["approx_error_deg"])
+    approx_pa = rng.uniform(0.0, 360.0)
+
+    if "epoch" in entry:
+        try:
+            mjd = Time(entry["epoch"], scale="utc").mjd
+        except ValueError:
+            raise ConfigError(cfg["source"], f"plate {entry['name']}: bad epoch {entry['epoch']!r}") from None
+    def drawn(key, zk, ndig):
+        value = entry.get(key, wx[key][0] + wx[key][1] * zk)
+        return round(float(value), ndig)
+
+    weather = {
+        "pressure_hpa": drawn("pressure_hpa", z[0], 1),
+        "temperature_c": drawn("temperature_c", z[1], 1),
+        "humidity_pct": float(np.clip(drawn("humidity_pct", z[2], 0), 5.0, 100.0)),
+        "wavelength_um": camera.wavelength_um,
+    }
+    az = entry.get("az_deg", az)
+    alt = entry.get("alt_deg", alt)
+    swing = entry.get("swing_deg", swing)
+    parity = int(entry.get("parity", parity))
+    cc = cfg["camera_constant"]
+    dc_um = cc["temp_coeff_um_per_c"] * (weather["temperature_c"] - cc["ref_temperature_c"]) + cc["std_um"] * zc
+    c_mm = entry.get("c_mm", camera.c_mm + dc_um / 1000.0)
+    pp = cfg["principal_point"]["std_um"] / 1000.0
+    x0 = entry.get("x0_mm", pp * zx)
+    y0 = entry.get("y0_mm", pp * zy)
+    A_sys = list(cfg["distortion"]["A"])
+    A = entry.get("A", [a + s * q for a, s, q in zip(A_sys, cfg["distortion"]["plate_std"], zA)])
+    A = [float(a) for a in A]
+    apx_az, apx_alt = geometry.offset_direction(az, alt, approx_off, approx_pa)
+    apx_az = round(float(entry.get("approx_az_deg", apx_az)), 4)
+    apx_alt = round(float(min(entry.get("approx_alt_deg", apx_alt), 90.0)), 4)
+    w_true = geometry.enu_vectors(az, alt)
+    w_apx = geometry.enu_vectors(apx_az, apx_alt)
+    off = float(np.degrees(np.arccos(np.clip(w_true @ w_apx, -1.0, 1.0))))
+
+    return {
+        "plate": entry["name"], "series": cfg["name"], "kind": entry["kind"], "camera": camera.name,
+        "epoch_utc": _round_epoch(mjd),
+        "site": {"name": site["name"], "lat_deg": site["lat_deg"], "lon_deg": site["lon_deg"],
+                 "elevation_m": site["elevation_m"]},
+        "weather": weather,
+        "axis_az_deg": float(az), "axis_alt_deg": float(alt), "swing_deg": float(swing), "parity": parity,
+        "c_mm": float(c_mm), "x0_mm": float(x0), "y0_mm": float(y0),
+        "R_cm": camera.R_cm, "degree": 2 * len(A) + 1, "A": A,
+        "a": [float(v) for v in geometry.expanded_coefficients(camera.R_cm, A)],
+        "A_systematic": A_sys,
+        "approx_axis": {"az_deg": apx_az, "alt_deg": apx_alt, "offset_deg": off},
+        "exptime_s": cfg["exptime_s"],
+        "plate_size_mm": list(camera.plate_size_mm),
+        "mag_limit": camera.mag_limit,
+        "seed": [int(cfg["seed"]), index],
+    }
+
+
+def plate_stars(truth: dict, catalog_spec: str, camera: Camera) -> dict:
+    """The catalogue stars on the plate with their true positions.
+
+    Returns
+    -------
+    dict of ndarray
+        ``catalog_id``, ``mag``, ``az_deg``, ``alt_deg`` (observed), ``tau_deg``,
+        ``x_mm``, ``y_mm`` (noise-free, exactly per the plate model), sorted by mag.
+    """
+    from astropy.time import Time
+
+    site, wx = truth["site"], truth["weather"]
+    ra, dec = sky.axis_radec(truth["axis_az_deg"], truth["axis_alt_deg"], truth["epoch_utc"], site, wx,
+                             camera.wavelength_um)
+    half_diag = 0.5 * math.hypot(*camera.plate_size_mm)
+    radius = min(math.degrees(math.atan2(half_diag, truth["c_mm"])) + FIELD_MARGIN_DEG, 180.0)
+    epoch_jyear = Time(truth["epoch_utc"], scale="utc").jyear
+    cat = sky.field_catalog(catalog_spec, ra, dec, radius, camera.mag_limit, epoch_jyear)
+    az, alt = sky.observed_az_alt(cat, truth["epoch_utc"], site, wx, camera.wavelength_um)
+    e = geometry.enu_vectors(az, alt)
+    x, y, tau = geometry.project(
+        e, az0_deg=truth["axis_az_deg"], alt0_deg=truth["axis_alt_deg"], swing_deg=truth["swing_deg"],
+        c_mm=truth["c_mm"], x0_mm=truth["x0_mm"], y0_mm=truth["y0_mm"], parity=truth["parity"],
+        R_cm=truth["R_cm"], A=truth["A"])
+    hx, hy = 0.5 * camera.plate_size_mm[0], 0.5 * camera.plate_size_mm[1]
+    with np.errstate(invalid="ignore"):
+        on = np.isfinite(x) & np.isfinite(y) & (tau < 90.0) & (alt > 0.0) & (np.abs(x) < hx) & (np.abs(y) < hy)
+    idx = np.flatnonzero(on)
+    idx = idx[np.argsort(cat.mag[idx], kind="stable")]
+    return {"catalog_id": cat.id[idx], "mag": cat.mag[idx], "az_deg": az[idx], "alt_deg": alt[idx],
+            "tau_deg": tau[idx], "x_mm": x[idx], "y_mm": y[idx]}
+
+
+def keywords(truth: dict, pixel_um: float | None = None) -> dict:
+    """The plate keywords of plate-io.md (upper-case names) for a plate's truth."""
+    kw = {
+        "DATE-OBS": truth["epoch_utc"],
+        "SITELAT": truth["site"]["lat_deg"],
+        "SITELONG": truth["site"]["lon_deg"],
+        "SITEELEV": truth["site"]["elevation_m"],
+    }
+    if pixel_um is not None:
+        kw["PIXSIZE1"] = float(pixel_um)
+        kw["PIXSIZE2"] = float(pixel_um)
+    kw.update({
+        "PLATENUM": truth["plate"],
+        "TELESCOP": truth["camera"],
+        "OBJCTAZ": truth["approx_axis"]["az_deg"],
+        "OBJCTALT": truth["approx_axis"]["alt_deg"],
+        "PRESSURE": truth["weather"]["pressure_hpa"],
+        "TEMPERAT": truth["weather"]["temperature_c"],
+        "HUMIDITY": truth["weather"]["humidity_pct"],
+        "EXPTIME": truth["exptime_s"],
+    })
+    return kw
+
+
+KEYWORD_COMMENTS = {
+    "DATE-OBS": "mid-exposure, UTC", "SITELAT": "geodetic latitude, deg",
+    "SITELONG": "geodetic longitude, deg east", "SITEELEV": "height above ellipsoid, m",
+    "PIXSIZE1": "scan pixel size along axis 1, um", "PIXSIZE2": "scan pixel size along axis 2, um",
+    "PLATENUM": "plate identifier", "TELESCOP": "camera (names the camera config)",
+    "OBJCTAZ": "approximate axis azimuth, deg (N through E)", "OBJCTALT": "approximate axis altitude, deg",
+    "PRESSURE": "hPa", "TEMPERAT": "deg C", "HUMIDITY": "percent", "EXPTIME": "s",
+}
+
+
+def _write_stars_ecsv(path: Path, cols: dict, meta: dict) -> None:
+    from astropy.table import Table
+
+    t = Table(cols)
+    units = {"x_true_mm": "mm", "y_true_mm": "mm", "x_mm": "mm", "y_mm": "mm", "tau_deg": "deg",
+             "az_deg": "deg", "alt_deg": "deg", "sigma_um": "um", "displacement_um": "um", "fwhm_px": "pix"}
+    for name, unit in units.items():
+        if name in t.colnames:
+            t[name].unit = unit
+    t.meta.update(meta)
+    t.write(path, format="ascii.ecsv", overwrite=True)
+
+
+def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
+    rng = np.random.default_rng([int(cfg["seed"]), index, 1])
+    sl = cfg["starlist"]
+    rows = starlist.make_starlist(stars["x_mm"], stars["y_mm"], stars["mag"], camera.plate_size_mm,
+                                  camera.mag_limit, sl, rng)
+    name = truth["plate"]
+    data = np.column_stack([rows["x_mm"], rows["y_mm"], rows["flux"], rows["sigma_um"], rows["sigma_um"],
+                            rows["id"]])
+    np.savetxt(tmp / "plates" / f"{name}.csv", data, delimiter=",",
+               fmt=["%.5f", "%.5f", "%.2f", "%.3f", "%.3f", "%d"],
+               header="x_mm,y_mm,flux,sigma_x_um,sigma_y_um,id", comments="")
+    sidecar = {k.lower(): v for k, v in keywords(truth).items()}
+    (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
+
+    star = rows["star"]
+    real = star >= 0
+    pick = np.where(real, star, 0)
+
+    def from_star(col, fill):
+        return np.where(real, stars[col][pick], fill)
+
+    cols = {
+        "list_id": rows["id"],
+        "catalog_id": np.where(real, stars["catalog_id"][pick], -1),
+        "x_true_mm": rows["x_true_mm"], "y_true_mm": rows["y_true_mm"],
+        "x_mm": rows["x_mm"], "y_mm": rows["y_mm"],
+        "tau_deg": from_star("tau_deg", np.nan), "az_deg": from_star("az_deg", np.nan),
+        "alt_deg": from_star("alt_deg", np.nan), "mag": rows["mag"],
+        "sigma_um": rows["sigma_um"], "displacement_um": rows["displacement_um"],
+        "spurious": rows["spurious"], "outlier": rows["outlier"], "saturated": np.zeros(len(star), bool),
+    }
+    truth.update({
+        "noise_um": sl["noise_um"], "noise_slope_um_per_mag": sl["noise_slope_um_per_mag"],
+        "noise_ref_mag": sl["noise_ref_mag"], "pixel_size_um": None,
+        "n_on_plate": int(len(stars["x_mm"])), "n_entries": int(len(star)),
+        "n_missing": int(len(rows["missing"])), "n_spurious": int(rows["spurious"].sum()),
+        "n_outliers": int(rows["outlier"].sum()),
+        "missing_catalog_ids": [int(i) for i in stars["catalog_id"][rows["missing"]]],
+    })
+    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "starlist"})
+    return f"{name}.csv"
+
+
+def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
+    from astropy.io import fits
+
+    rng = np.random.default_rng([int(cfg["seed"]), index, 2])
+    im = cfg["image"]
+    counts, info = image.render_plate(stars["x_mm"], stars["y_mm"], stars["mag"], camera.plate_size_mm,
+                                      camera.mag_limit, im, rng)
+    name = truth["plate"]
+    hdu = fits.PrimaryHDU(counts)  # uint16 is stored as int16 with BZERO = 32768
+    for key, value in keywords(truth, im["pixel_size_um"]).items():
+        hdu.header[key] = (value, KEYWORD_COMMENTS[key])
+    hdu.header["POLARITY"] = (im["polarity"], "stars dark (negative) or bright (positive)")
+    hdu.header["COMMENT"] = "Simulated plate (pipeline.simulate); truth in ../truth/"
+    hdu.writeto(tmp / "plates" / f"{name}.fits", overwrite=True)
+
+    n = len(stars["x_mm"])
+    cols = {
+        "list_id": np.full(n, -1), "catalog_id": stars["catalog_id"],
+        "x_true_mm": stars["x_mm"], "y_true_mm": stars["y_mm"],
+        "tau_deg": stars["tau_deg"], "az_deg": stars["az_deg"], "alt_deg": stars["alt_deg"],
+        "mag": stars["mag"], "fwhm_px": info["fwhm_px"], "peak_density": info["peak_density"],
+        "spurious": np.zeros(n, bool), "outlier": np.zeros(n, bool), "saturated": info["saturated"],
+    }
+    truth.update({
+        "noise_um": None, "pixel_size_um": im["pixel_size_um"], "polarity": im["polarity"],
+        "image_shape": [int(s) for s in info["shape"]],
+        "n_on_plate": n, "n_saturated": int(np.sum(info["saturated"])),
+        "fog": info["fog"], "artefacts": {"dust": info["dust"], "hairs": info["hairs"]},
+        "density_limit": im["density_limit"],
+    })
+    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "image"})
+    return f"{name}.fits"
+
+
+def _catalog_spec(cfg: dict) -> str:
+    return sky.resolve_catalog_spec(cfg["catalog"], cfg.get("base_dir"))
+
+
+def _move_into(tmp: Path, out: Path, stale: list[Path]) -> None:
+    """Move every file of ``tmp`` into ``out`` (same file system: atomic per file)."""
+    for sub in ("plates", "truth"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+        for f in sorted((tmp / sub).iterdir()):
+            os.replace(f, out / sub / f.name)
+    for f in stale:
+        f.unlink(missing_ok=True)
+
+
+def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = None) -> Path:
+    """Simulate one plate of a series into ``out_dir`` (its plate file, sidecar and truth).
+
+    Parameters
+    ----------
+    series : dict or path-like
+        A series config (validated mapping, path or name).
+    index_or_name : int or str
+        Which plate (position in ``plates`` or its name).
+    out_dir : path-like
+        Files go to ``out_dir/plates/`` and ``out_dir/truth/``; they are written
+        into a temporary folder first and moved into place, so a failure leaves
+        the earlier files untouched.
+
+    Returns
+    -------
+    Path
+        The plate file (``.csv`` star list or ``.fits`` scan).
+    """
+    cfg = series if isinstance(series, dict) and "source" in series else load_series(series)
+    if isinstance(index_or_name, str):
+        names = [p["name"] for p in cfg["plates"]]
+        if index_or_name not in names:
+            raise ConfigError(cfg["source"], f"no plate named '{index_or_name}'")
+        index = names.index(index_or_name)
+    else:
+        index = int(index_or_name)
+    camera = camera or resolve_camera(cfg)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    truth = draw_plate_truth(cfg, camera, index)
+    stars = plate_stars(truth, _catalog_spec(cfg), camera)
+    tmp = out / f".tmp-simulate-{truth['plate']}-{uuid.uuid4().hex[:8]}"
+    try:
+        (tmp / "plates").mkdir(parents=True)
+        (tmp / "truth").mkdir()
+        writer = _write_image if truth["kind"] == "image" else _write_starlist
+        fname = writer(tmp, truth, stars, cfg, camera, index)
+        (tmp / "truth" / f"{truth['plate']}.json").write_text(json.dumps(truth, indent=1, default=_jsonable))
+        name = truth["plate"]
+        other = [".csv", ".yaml"] if truth["kind"] == "image" else [".fits"]
+        _move_into(tmp, out, [out / "plates" / f"{name}{ext}" for ext in other])
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out / "plates" / fname
+
+
+def _jsonable(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def simulate_series(series_config_path_or_dict, out_dir, *, only=None) -> list[Path]:
+    """Simulate the plates of a series with known truth.
+
+    Parameters
+    ----------
+    series_config_path_or_dict : path-like, str or dict
+        Series config (see :mod:`pipeline.simulate.config`), or its name in
+        ``configs/series/``.
+    out_dir : path-like
+        Output folder: ``plates/<plate>.csv|.yaml|.fits``, ``truth/<plate>.json``,
+        ``truth/<plate>_stars.ecsv`` and ``truth/series.json``.
+    only : iterable of str, optional
+        Names of the plates to (re)make; the others are left as they are.
+
+    Returns
+    -------
+    list of Path
+        The plate files written, in config order.
+    """
+    cfg = load_series(series_config_path_or_dict)
+    camera = resolve_camera(cfg)
+    names = [p["name"] for p in cfg["plates"]]
+    wanted = names if only is None else list(only)
+    unknown = [n for n in wanted if n not in names]
+    if unknown:
+        raise ConfigError(cfg["source"], f"no plate named {', '.join(unknown)}")
+    out = Path(out_dir)
+    paths = [simulate_plate(cfg, names.index(n), out, camera=camera) for n in names if n in wanted]
+    dist = cfg["distortion"]
+    summary = {
+        "series": cfg["name"], "camera": camera.name, "seed": cfg["seed"],
+        "R_cm": camera.R_cm, "degree": 2 * len(dist["A"]) + 1,
+        "A": dist["A"], "A_plate_std": dist["plate_std"],
+        "a": [float(v) for v in geometry.expanded_coefficients(camera.R_cm, dist["A"])],
+        "plates": [{"plate": p["name"], "kind": p["kind"],
+                    "file": f"plates/{p['name']}.{'fits' if p['kind'] == 'image' else 'csv'}"}
+                   for p in cfg["plates"]],
+        "config": {k: v for k, v in cfg.items() if k not in ("source", "base_dir")},
+    }
+    (out / "truth").mkdir(parents=True, exist_ok=True)
+    tmp = out / "truth" / f".series.json.{uuid.uuid4().hex[:8]}"
+    tmp.write_text(json.dumps(summary, indent=1, default=_jsonable))
+    os.replace(tmp, out / "truth" / "series.json")
+    return paths
