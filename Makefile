@@ -30,5 +30,59 @@ catalog: $(CATALOG)
 test: $(STAMP) $(CATALOG)
 	$(PY) -m pytest -n 2 tests
 
+# ---------------------------------------------------------------------------------------------
+# Batch reduction: one target per plate, only stale ones rebuilt, parallel under -j.
+#   make reduce PLATES=dir OUT=dir [CAMERA=cfg]     (use -k to go on past a bad plate)
+#   make series OUT=dir SERIES=dir [CAMERA=cfg]
+# ---------------------------------------------------------------------------------------------
+PLATES ?= data/demo/plates
+OUT ?= out/demo/plates
+SERIES ?= out/demo/series
+CAMERA ?=
+DEGREE ?=
+DISTORTION ?=
+REDUCE_OPTS = $(if $(CAMERA),--camera $(CAMERA)) $(if $(DEGREE),--degree $(DEGREE)) \
+	$(if $(DISTORTION),--distortion $(DISTORTION))
+PLATE_EXTS := fits fit fts tif tiff csv ecsv
+PLATE_FILES := $(foreach e,$(PLATE_EXTS),$(wildcard $(PLATES)/*.$(e)))
+SOLUTIONS := $(foreach f,$(PLATE_FILES),$(OUT)/$(basename $(notdir $(f)))/solution.json)
+CAMERA_CONFIGS := $(wildcard configs/cameras/*.yaml)
+
+.SECONDEXPANSION:
+$(OUT)/%/solution.json: $$(firstword $$(foreach e,$(PLATE_EXTS),$$(wildcard $(PLATES)/$$*.$$(e)))) \
+		$$(wildcard $(PLATES)/$$*.yaml) $(CAMERA_CONFIGS) $(DISTORTION) | $(STAMP) $(CATALOG)
+	$(PY) -m pipeline reduce $< $(REDUCE_OPTS) --out $(OUT)
+
+reduce: $(SOLUTIONS)
+	@echo "reduced $(words $(SOLUTIONS)) plate(s) into $(OUT)"
+
+$(SERIES)/series.json: $(SOLUTIONS)
+	$(PY) -m pipeline series $(OUT) $(if $(CAMERA),--camera $(CAMERA)) --out $(SERIES)
+
+series: $(SERIES)/series.json
+
+# ---------------------------------------------------------------------------------------------
+# The demonstration: simulate a series of 8 plates (6 star lists, 2 scans), reduce, pool.
+# ---------------------------------------------------------------------------------------------
+DEMO_DATA := data/demo
+DEMO_STAMP := $(DEMO_DATA)/.simulated
+
+$(DEMO_STAMP): configs/series/demo.yaml configs/cameras/bc4-demo.yaml $(wildcard pipeline/simulate/*.py) \
+		| $(STAMP) $(CATALOG)
+	$(PY) -m pipeline simulate configs/series/demo.yaml --out $(DEMO_DATA)
+	@touch $@
+
+demo: $(STAMP) $(CATALOG) $(DEMO_STAMP)
+	@$(MAKE) --no-print-directory -k -j2 reduce PLATES=$(DEMO_DATA)/plates OUT=out/demo/plates
+	@$(MAKE) --no-print-directory series OUT=out/demo/plates SERIES=out/demo/series
+	@$(PY) -m pipeline truth out/demo/plates --truth $(DEMO_DATA)/truth --series out/demo/series
+	@echo
+	@echo "Plate reports:  out/demo/plates/<plate>/report.html  (solution.json, stars.ecsv beside them)"
+	@echo "Series report:  out/demo/series/report.html  (series.json, series.csv, distortion.yaml)"
+
+bench: $(STAMP) $(CATALOG)
+	$(PY) -m pip install -q -c constraints.txt -e '.[bench]'
+	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
 clean:
 	rm -rf build out data/demo *.egg-info

@@ -154,22 +154,31 @@ def _sidecar(path: Path, required: bool) -> dict:
 
 
 def _read_fits_image(path: Path):
+    """The first 2-D image of a FITS file, as uint8/uint16 where the data allow it, else float32."""
     try:
-        with fits.open(path, memmap=True) as hdul:
+        with fits.open(path, memmap=True, do_not_scale_image_data=True) as hdul:
             hdu = next((h for h in hdul if h.is_image and h.data is not None and h.data.ndim == 2), None)
             if hdu is None:
                 raise PlateError(path, "no 2-D image in the primary or any image HDU")
             header = dict(hdu.header)
             if hdu is not hdul[0]:
                 header = {**dict(hdul[0].header), **header}
-            raw = hdu.data  # BZERO/BSCALE applied by astropy (16-bit with BZERO=32768 comes as uint16)
-            small_int = raw.dtype.kind == "u" and raw.dtype.itemsize <= 2
-            data = np.array(raw, dtype=raw.dtype if small_int else np.float32)
+            data = _scaled(hdu.data, float(hdu.header.get("BZERO", 0)), float(hdu.header.get("BSCALE", 1)))
     except PlateError:
         raise
     except (OSError, ValueError, TypeError) as exc:
         raise PlateError(path, f"cannot read FITS ({exc})") from None
     return data, header
+
+
+def _scaled(raw, bzero: float, bscale: float) -> np.ndarray:
+    """Apply BZERO/BSCALE, keeping 16-bit unsigned scans (int16 with BZERO = 32768) as uint16."""
+    if bscale == 1 and raw.dtype.kind == "i" and raw.dtype.itemsize == 2 and bzero == 32768:
+        # adding 32768 to a signed 16-bit value is flipping its sign bit
+        return np.bitwise_xor(raw.view(raw.dtype.str.replace("i", "u")), np.uint16(0x8000)).astype(np.uint16)
+    if bscale == 1 and bzero == 0 and raw.dtype.kind == "u" and raw.dtype.itemsize == 1:
+        return np.array(raw, dtype=np.uint8)
+    return (raw.astype(np.float32) * np.float32(bscale) + np.float32(bzero)).astype(np.float32)
 
 
 def read_plate(path) -> Plate:

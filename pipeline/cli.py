@@ -1,0 +1,105 @@
+"""The command line: ``python -m pipeline detect|reduce|series|design|catalog|simulate ...`` (plate-io.md)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import traceback
+from pathlib import Path
+
+from pipeline.errors import PipelineError
+
+
+def _cmd_reduce(args) -> int:
+    from pipeline.reduce import reduce_plate, write_reduction
+
+    failed = 0
+    for plate in args.plates:
+        try:
+            red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
+                               catalog_path=args.catalog)
+            folder = write_reduction(red, args.out)
+            s = red.solution
+            print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
+                  f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
+        except PipelineError as exc:
+            failed += 1
+            msg = str(exc)
+            print(msg if msg.startswith(str(plate)) else f"{plate}: {msg}", file=sys.stderr)
+        except Exception as exc:  # one bad plate never stops the batch
+            failed += 1
+            print(f"{plate}: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            if args.debug:
+                traceback.print_exc()
+    return 1 if failed else 0
+
+
+def _cmd_series(args) -> int:
+    from pipeline.series import load_solutions, pool_series, write_series
+
+    sols = load_solutions(args.dir)
+    result = pool_series(sols, camera=_camera_name(args.camera), degree=args.degree)
+    out = write_series(result, sols, args.out)
+    p = result["pooled"]
+    print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}; "
+          f"A = {', '.join(f'{a:.4g}' for a in p['A'])}")
+    return 0
+
+
+def _camera_name(camera):
+    if camera is None:
+        return None
+    from pipeline.config import load_camera
+    return load_camera(camera).name
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
+    parser.add_argument("--debug", action="store_true", help="print tracebacks of internal errors")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    from pipeline.detect import add_detect_parser
+    add_detect_parser(sub)
+
+    r = sub.add_parser("reduce", help="reduce plates: identification, orientation, distortion")
+    r.add_argument("plates", nargs="+", metavar="PLATE", help="FITS/TIFF scans or CSV/ECSV star lists")
+    r.add_argument("--camera", help="camera config (name in configs/cameras/ or path); default: TELESCOP")
+    r.add_argument("--degree", type=int, help="fix the odd distortion degree instead of selecting it")
+    r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
+    r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
+    r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
+    r.set_defaults(func=_cmd_reduce)
+
+    s = sub.add_parser("series", help="pool the plates of a series into the systematic distortion")
+    s.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
+    s.add_argument("--camera", help="pool only this camera's plates")
+    s.add_argument("--degree", type=int, help="common degree (default: the one selected most often)")
+    s.add_argument("--out", required=True, help="output folder of the series")
+    s.set_defaults(func=_cmd_series)
+
+    from pipeline.design import add_design_parser
+    add_design_parser(sub)
+    from pipeline.catalog import add_catalog_parser
+    add_catalog_parser(sub)
+    from pipeline.simulate import add_simulate_parser
+    add_simulate_parser(sub)
+    from pipeline.truth import add_truth_parser
+    add_truth_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "debug"):
+        args.debug = False
+    try:
+        return int(args.func(args) or 0)
+    except PipelineError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

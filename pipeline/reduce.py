@@ -1,0 +1,284 @@
+"""One plate from file to solution: read, detect, identify, observed places, adjust, write.
+
+The mathematics lives in the stage modules; this module only strings them
+together and owns the layout of a reduction folder (``PlateDir``).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from astropy.table import Table
+
+from pipeline import adjust, identify, model, places
+from pipeline.catalog import open_catalog
+from pipeline.config import CAMERA_DIR, Camera, load_camera
+from pipeline.errors import ConfigError, PipelineError, PlateError
+from pipeline.files import atomic_folder, dump_json
+from pipeline.io import Plate, plate_stem, read_plate
+
+MIN_ALTITUDE_DEG = 5.0  # below it the refraction model is not trusted
+
+
+@dataclass
+class Reduction:
+    plate: Plate
+    camera: Camera
+    stars: Table                     # every detection with match, residuals, flags
+    fit: adjust.Fit
+    trials: list
+    ident: identify.Identification
+    obs: adjust.Observations
+    solution: dict
+    fixed_distortion: dict | None = None
+
+
+class PlateDir:
+    """The files of one plate's reduction folder ``OUT/<plate>/``."""
+
+    def __init__(self, out_dir, plate: str):
+        self.root = Path(out_dir) / plate
+
+    solution = property(lambda self: self.root / "solution.json")
+    stars = property(lambda self: self.root / "stars.ecsv")
+    report = property(lambda self: self.root / "report.html")
+
+
+def resolve_camera(meta, camera=None) -> Camera:
+    """The camera of a plate: ``--camera`` (name or path) or its TELESCOP keyword."""
+    if isinstance(camera, Camera):
+        return camera
+    if camera is not None:
+        return load_camera(camera)
+    if meta.telescop:
+        path = CAMERA_DIR / f"{meta.telescop}.yaml"
+        if path.is_file():
+            return load_camera(path)
+        raise PlateError(meta.source, f"TELESCOP '{meta.telescop}' names no camera config ({path} missing); "
+                                      f"give --camera")
+    raise PlateError(meta.source, "no camera: the plate has no TELESCOP keyword and no --camera was given")
+
+
+def load_distortion(path, camera: Camera) -> dict:
+    """A pooled distortion (``distortion.yaml`` of the series stage) to apply as a fixed correction."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(path, "distortion file not found")
+    try:
+        d = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(d, dict) or "A" not in d or "R_cm" not in d:
+        raise ConfigError(path, "a distortion file needs keys R_cm and A")
+    if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
+        raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
+    return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
+            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+
+
+def weather_for(meta, camera: Camera) -> places.Weather:
+    p = meta.pressure_hpa if meta.pressure_hpa is not None else places.standard_pressure_hpa(meta.height_m)
+    return places.Weather(pressure_hpa=p, temperature_c=meta.temperature_c, humidity_pct=meta.humidity_pct,
+                          wavelength_um=camera.wavelength_um)
+
+
+def star_table(plate: Plate, camera: Camera, log=None) -> Table:
+    """The measured stars of a plate: its star list, or the detections on its scan."""
+    if plate.kind == "starlist":
+        t = plate.stars.copy()
+    else:
+        from pipeline.detect import detect_stars
+        t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity)
+        if len(t) == 0:
+            raise PlateError(plate.meta.source, "no star images detected on the scan")
+    if "id" not in t.colnames:
+        t["id"] = np.arange(1, len(t) + 1)
+    for col in ("sigma_x_um", "sigma_y_um"):
+        if col not in t.colnames:
+            t[col] = np.full(len(t), camera.position_sigma_um)
+    return t
+
+
+def _usable(t: Table) -> np.ndarray:
+    """Detections that may be stars (artefacts and edge images left out of the identification)."""
+    ok = np.ones(len(t), bool)
+    for col in ("artefact", "edge"):
+        if col in t.colnames:
+            ok &= ~np.asarray(t[col], bool)
+    return ok
+
+
+def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_path=None) -> Reduction:
+    """Reduce one plate file; raises PlateError (or PipelineError) naming the file on any failure."""
+    t0 = time.perf_counter()
+    plate = read_plate(path)
+    meta = plate.meta
+    cam = resolve_camera(meta, camera)
+    on = [k for k, v in cam.terms.items() if v]
+    if on:  # never silently reduce with a model other than the one the config asks for
+        raise ConfigError(cam.source, f"plate term(s) {', '.join(on)} are not implemented yet; switch them off")
+    if degree is not None and (degree < 1 or degree % 2 == 0):
+        raise PipelineError(f"--degree must be odd and >= 1, got {degree}")
+    fixed = load_distortion(distortion, cam) if distortion else None
+    stars = star_table(plate, cam)
+    site = places.Site(meta.lat_deg, meta.lon_deg, meta.height_m)
+    weather = weather_for(meta, cam)
+
+    # the approximate axis, as observed az/alt and as an ICRS cone centre
+    if meta.axis_az_deg is not None:
+        az0, alt0 = meta.axis_az_deg, meta.axis_alt_deg
+        ra0, dec0 = places.observed_to_icrs(az0, alt0, meta.epoch, site, weather)
+    elif meta.ra_deg is not None:
+        ra0, dec0 = meta.ra_deg, meta.dec_deg
+        az0, alt0 = places.icrs_to_observed(ra0, dec0, meta.epoch, site, weather)
+    else:
+        raise PlateError(meta.source, "no approximate axis (OBJCTAZ/OBJCTALT or RA/DEC); "
+                                      "blind identification is not available yet")
+    az0, alt0, ra0, dec0 = (float(np.squeeze(v)) for v in (az0, alt0, ra0, dec0))
+    half = np.asarray(cam.plate_size_mm) / 2
+    radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
+    cat, index = open_catalog(catalog_path)
+    sub = index.cone(ra0, dec0, radius, mag_max=cam.mag_limit)
+    obs_places = places.observed_places(sub, meta.epoch, site, weather)
+    keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
+    sub, obs_places = sub.subset(keep), obs_places.subset(keep)
+    if len(sub) < 6:
+        raise PlateError(meta.source, f"only {len(sub)} catalogue stars above {MIN_ALTITUDE_DEG} deg in the field")
+
+    usable = np.flatnonzero(_usable(stars))
+    xy = np.c_[np.asarray(stars["x_mm"])[usable], np.asarray(stars["y_mm"])[usable]]
+    flux = np.asarray(stars["flux"])[usable] if "flux" in stars.colnames else None
+    try:
+        ident = identify.identify(xy, obs_places.enu, obs_places.mag, c_mm=cam.c_mm, half_plate_mm=half,
+                                  axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux,
+                                  axis_uncertainty_deg=cam.axis_uncertainty_deg, R_cm=cam.R_cm)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"identification failed: {exc}") from None
+    det = usable[ident.det_index]
+    obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
+                              np.asarray(stars["sigma_x_um"], float)[det],
+                              np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
+    start = ident.params[:6]
+    try:
+        if fixed is not None:
+            fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"])
+            trials = []
+        elif degree is not None:
+            fit = adjust.fit_plate(obs, np.r_[start, np.zeros((degree - 1) // 2)], ident.parity, cam.R_cm)
+            trials = [adjust.trial_record(obs, fit)]
+        else:
+            fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise PlateError(meta.source, f"adjustment failed: {exc}") from None
+
+    table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
+    solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
+    return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
+
+
+def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:
+    """Every detection with its identification, axis angle, residuals and flags."""
+    n = len(stars)
+    t = stars.copy()
+    j = ident.cat_index
+
+    def full(values, fill=np.nan, dtype=float):
+        a = np.full(n, fill, dtype=dtype)
+        a[det] = values
+        return a
+
+    t["matched"] = full(True, False, bool)
+    t["catalog_id"] = full(sub.id[j], -1, np.int64)
+    t["mag"] = full(sub.mag[j])
+    t["az_deg"] = full(obs_places.az_deg[j])
+    t["alt_deg"] = full(obs_places.alt_deg[j])
+    t["tau_deg"] = full(model.axis_angle_deg(obs.e, *fit.params[:2]))
+    xc, yc = model.project(fit.params, obs.e, fit.parity, fit.R_cm, fit.A_fixed)
+    t["x_calc_mm"], t["y_calc_mm"] = full(xc), full(yc)
+    t["vx_um"], t["vy_um"] = full(fit.vx_um), full(fit.vy_um)
+    t["wx"], t["wy"] = full(fit.wx), full(fit.wy)
+    t["redundancy_x"], t["redundancy_y"] = full(fit.rx), full(fit.ry)
+    t["weight_x"] = full(1.0 / obs.sigma_x_um**2)
+    t["weight_y"] = full(1.0 / obs.sigma_y_um**2)
+    t["used"] = full(fit.used, False, bool)
+    t["rejected"] = full(~fit.used, False, bool)
+    units = {"x_mm": "mm", "y_mm": "mm", "sigma_x_um": "um", "sigma_y_um": "um", "mag": "mag", "az_deg": "deg",
+             "alt_deg": "deg", "tau_deg": "deg", "x_calc_mm": "mm", "y_calc_mm": "mm", "vx_um": "um",
+             "vy_um": "um", "weight_x": "1/um2", "weight_y": "1/um2"}
+    for col, unit in units.items():
+        t[col].unit = unit
+    t.meta["description"] = ("every measured star: matched to the catalogue (catalog_id >= 0) or not; "
+                             "residuals observed - computed; wx, wy standardised residuals; "
+                             "rejected: removed by data snooping")
+    return t
+
+
+def _param_block(fit):
+    return {"names": list(fit.names), "values": [fit.value(n) for n in fit.names],
+            "std": [fit.stddev(n) for n in fit.names], "units": [model.parameter_unit(n) for n in fit.names]}
+
+
+def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict:
+    chi2, dof, p_global = fit.global_test()
+    t_top, p_top = fit.top_significance()
+    corr = fit.correlation()
+    if fixed is not None:
+        degree, A, A_std = fixed["degree"], list(fixed["A"]), [0.0] * len(fixed["A"])
+    else:
+        degree, A = fit.layout.degree, [float(a) for a in fit.A]
+        A_std = [fit.stddev(n) for n in model.distortion_names(degree)]
+    return {
+        "plate": meta.plate,
+        "camera": cam.name,
+        "epoch_utc": meta.epoch.utc.isot,
+        "source": meta.source,
+        "kind": "image" if meta.pixsize_um else "starlist",
+        "n_detected": int(len(stars)),
+        "n_matched": int(len(ident.det_index)),
+        "n_used": fit.n_used,
+        "n_rejected": int((~fit.used).sum()),
+        "rms_um": fit.rms_um,
+        "sigma0_um": fit.sigma0_um,
+        "variance_factor": fit.variance_factor,
+        "global_test": {"chi2": chi2, "dof": dof, "p": p_global},
+        "camera_constant_mm": {"value": fit.value("c"), "std": fit.stddev("c")},
+        "principal_point_mm": {"x": fit.value("x0"), "y": fit.value("y0"),
+                               "std_x": fit.stddev("x0"), "std_y": fit.stddev("y0")},
+        "axis": {"azimuth_deg": fit.value("azimuth") % 360.0, "altitude_deg": fit.value("altitude"),
+                 "swing_deg": fit.value("swing") % 360.0, "parity": int(fit.parity),
+                 "std_azimuth_deg": fit.stddev("azimuth"), "std_altitude_deg": fit.stddev("altitude"),
+                 "std_swing_deg": fit.stddev("swing")},
+        "distortion": {
+            "R_cm": cam.R_cm, "degree": degree, "A": A, "A_std": A_std,
+            "a": [float(a) for a in model.expanded_coefficients(cam.R_cm, A)],
+            "fixed": fixed is not None, "fixed_source": fixed["source"] if fixed else None,
+            "top_t": t_top, "top_p": p_top,
+            "rho_max_cm": float(adjust.star_radii_cm(obs, fit).max()),
+            "rho_min_cm": float(adjust.star_radii_cm(obs, fit).min()),
+            "trials": trials,
+        },
+        "parameters": _param_block(fit),
+        "correlation": {"names": list(fit.names), "matrix": np.nan_to_num(corr).tolist()},
+        "identification": ident.to_dict(),
+        "adjustment": {"iterations": fit.n_iter, "converged": fit.converged, "k_crit": adjust.K_CRIT,
+                       "snooping_rounds": fit.snooping_rounds, "linearisation_um": fit.linearisation_um,
+                       "sigma_ref_um": fit.sigma_ref_um},
+        "metadata": meta.to_dict(),
+        "camera_config": cam.to_dict(),
+        "seconds": round(seconds, 3),
+    }
+
+
+def write_reduction(red: Reduction, out_dir) -> Path:
+    """Write solution.json, stars.ecsv and report.html into OUT/<plate>/, all or nothing."""
+    from pipeline.report import plate_report
+
+    final = PlateDir(out_dir, plate_stem(red.solution["source"])).root
+    with atomic_folder(final) as tmp:
+        (tmp / "solution.json").write_text(dump_json(red.solution))
+        red.stars.write(tmp / "stars.ecsv", format="ascii.ecsv", overwrite=True)
+        (tmp / "report.html").write_text(plate_report(red))
+    return final

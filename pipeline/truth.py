@@ -1,0 +1,127 @@
+"""Reductions of simulated plates against the simulator's truth (the demo's and the tests' yardstick).
+
+``python -m pipeline truth OUT/plates --truth DATA/truth [--series OUT/series]`` prints one
+row per plate and the checks of issue 2; it exits 1 when a check fails.
+
+Checks (thresholds as named constants):
+
+* camera constant and principal point within ``SIGMA_BOUND`` reported standard errors;
+* the plate's distortion curve within ``CURVE_BOUND_UM`` of its true curve over the radii that
+  carry stars;
+* residual RMS within ``RMS_BOUND`` (relative) of the simulated noise: the configured noise
+  for star lists, the RMS of the detected minus true positions of the used stars for scans;
+* the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+from pipeline import model
+
+SIGMA_BOUND = 3.5
+CURVE_BOUND_UM = 0.5
+RMS_BOUND = 0.15
+
+
+def _curve_error(rho_min, rho_max, R_cm, A_est, A_true, n=200):
+    rho = np.linspace(rho_min, rho_max, n)
+    return float(np.max(np.abs(model.radial_distortion_um(rho, R_cm, A_est) -
+                               model.radial_distortion_um(rho, R_cm, A_true))))
+
+
+def simulated_noise_um(truth: dict, stars: Table, truth_stars: Table) -> float:
+    """The noise the reduction should reach, per coordinate, um."""
+    if truth.get("noise_um") is not None:
+        return float(truth["noise_um"])
+    used = np.asarray(stars["used"], bool)
+    by_id = {int(c): i for i, c in enumerate(truth_stars["catalog_id"]) if c >= 0}
+    rows = [(k, by_id[int(c)]) for k, c in enumerate(stars["catalog_id"]) if used[k] and int(c) in by_id]
+    k, i = np.array(rows).T
+    dx = (np.asarray(stars["x_mm"])[k] - np.asarray(truth_stars["x_true_mm"])[i]) * 1000
+    dy = (np.asarray(stars["y_mm"])[k] - np.asarray(truth_stars["y_true_mm"])[i]) * 1000
+    return float(np.sqrt(np.mean(np.r_[dx, dy] ** 2)))
+
+
+def compare_plate(plate_dir, truth_dir) -> dict:
+    """Checks of one reduced plate against its truth files."""
+    plate_dir, truth_dir = Path(plate_dir), Path(truth_dir)
+    sol = json.loads((plate_dir / "solution.json").read_text())
+    stem = plate_dir.name
+    truth = json.loads((truth_dir / f"{stem}.json").read_text())
+    stars = Table.read(plate_dir / "stars.ecsv", format="ascii.ecsv")
+    tstars = Table.read(truth_dir / f"{stem}_stars.ecsv", format="ascii.ecsv")
+    c, pp, d = sol["camera_constant_mm"], sol["principal_point_mm"], sol["distortion"]
+    noise = simulated_noise_um(truth, stars, tstars)
+    # identifications against the truth: every matched star must be the right catalogue star
+    wrong = 0
+    if truth["kind"] == "starlist":
+        true_cat = {int(a): int(b) for a, b in zip(tstars["list_id"], tstars["catalog_id"])}
+        matched = np.asarray(stars["catalog_id"]) >= 0
+        wrong = int(sum(true_cat.get(int(i), -2) != int(cid)
+                        for i, cid in zip(np.asarray(stars["id"])[matched], np.asarray(stars["catalog_id"])[matched])))
+    row = {
+        "plate": stem, "kind": truth["kind"], "degree": d["degree"], "n_used": sol["n_used"],
+        "wrong_identifications": wrong,
+        "parity_ok": sol["axis"]["parity"] == truth["parity"],
+        "c_err_sigma": (c["value"] - truth["c_mm"]) / c["std"],
+        "x0_err_sigma": (pp["x"] - truth["x0_mm"]) / pp["std_x"],
+        "y0_err_sigma": (pp["y"] - truth["y0_mm"]) / pp["std_y"],
+        "curve_err_um": _curve_error(d["rho_min_cm"], d["rho_max_cm"], d["R_cm"], d["A"], truth["A"]),
+        "rms_um": sol["rms_um"], "noise_um": noise, "rms_ratio": sol["rms_um"] / noise,
+    }
+    row["ok"] = bool(row["parity_ok"] and wrong == 0 and
+                     max(abs(row["c_err_sigma"]), abs(row["x0_err_sigma"]), abs(row["y0_err_sigma"])) <= SIGMA_BOUND
+                     and row["curve_err_um"] <= CURVE_BOUND_UM and abs(row["rms_ratio"] - 1) <= RMS_BOUND)
+    return row
+
+
+def compare_series(series_dir, truth_dir) -> dict:
+    series = json.loads((Path(series_dir) / "series.json").read_text())
+    truth = json.loads((Path(truth_dir) / "series.json").read_text())
+    p = series["pooled"]
+    A_true = truth.get("A") or truth["distortion"]["A"]
+    rho = np.asarray(p["curve"]["r_cm"])
+    err = np.abs(np.asarray(p["curve"]["dr_um"]) - model.radial_distortion_um(rho, p["R_cm"], A_true))
+    band = np.asarray(p["curve"]["band_um"])
+    inside = err <= 2 * band + 1e-12
+    return {"pooled_curve_err_um": float(err.max()), "within_2_sigma_band": bool(inside.all()),
+            "degree": p["degree"], "n_used": series["n_used"], "ok": bool(err.max() <= CURVE_BOUND_UM)}
+
+
+def cmd_truth(args) -> int:
+    red = Path(args.dir)
+    rows = [compare_plate(d, args.truth) for d in sorted(red.iterdir())
+            if d.is_dir() and not d.name.startswith(".") and (d / "solution.json").exists()]
+    hdr = f"{'plate':<12}{'kind':<10}{'deg':>4}{'used':>6}{'c/σ':>7}{'x0/σ':>7}{'y0/σ':>7}" \
+          f"{'curve um':>9}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
+    print(hdr)
+    for r in rows:
+        print(f"{r['plate']:<12}{r['kind']:<10}{r['degree']:>4}{r['n_used']:>6}{r['c_err_sigma']:>7.2f}"
+              f"{r['x0_err_sigma']:>7.2f}{r['y0_err_sigma']:>7.2f}{r['curve_err_um']:>9.3f}{r['rms_um']:>8.3f}"
+              f"{r['noise_um']:>7.3f}{r['rms_ratio']:>7.3f}  {'yes' if r['ok'] else 'NO'}")
+    ok = all(r["ok"] for r in rows) and bool(rows)
+    if args.series:
+        s = compare_series(args.series, args.truth)
+        print(f"pooled curve (degree {s['degree']}, {s['n_used']} plates): max error {s['pooled_curve_err_um']:.3f} um"
+              f", within its 2-sigma band: {s['within_2_sigma_band']}  {'yes' if s['ok'] else 'NO'}")
+        ok &= s["ok"]
+    print(f"truth checks: {'all passed' if ok else 'FAILED'} (bounds: {SIGMA_BOUND} sigma, curve "
+          f"{CURVE_BOUND_UM} um, rms within {RMS_BOUND:.0%} of the noise)")
+    return 0 if ok else 1
+
+
+def add_truth_parser(subparsers):
+    p = subparsers.add_parser("truth", help="compare reductions of simulated plates with their truth")
+    p.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
+    p.add_argument("--truth", required=True, help="the simulator's truth folder")
+    p.add_argument("--series", help="series folder to check the pooled curve too")
+    p.set_defaults(func=cmd_truth)
+
+
+if __name__ == "__main__":
+    sys.exit(0)
