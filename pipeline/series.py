@@ -7,13 +7,17 @@ Pooling (docs/series.md):
   all plates estimate the same quantities;
 * per coefficient: weighted mean, standard deviation over the plates, standard
   error, and a chi-square test of homogeneity (is the spread explained by the
-  formal errors?); where it is not (p < 0.05), the extra plate-to-plate
-  variance tau^2 is estimated (DerSimonian-Laird) and added to every plate's
-  variance before pooling;
+  formal errors?); the same test for the whole vector (sum of the plates'
+  Mahalanobis distances, m (n - 1) degrees of freedom);
+* where the vector test rejects (p < 0.05), a plate-to-plate covariance
+  ``T = diag(tau^2)`` is estimated by restricted maximum likelihood and added
+  to every plate's covariance: the pooled uncertainty then carries the
+  plate-to-plate changes, and precise plates are not mistaken for outliers;
 * pooled vector: the full-covariance weighted mean ``(sum W_i)^-1 sum W_i A_i``,
-  ``W_i = (C_i + diag tau^2)^-1``, with covariance ``(sum W_i)^-1``;
-* a plate whose Mahalanobis distance from the pooled vector exceeds the 99.9%
-  point of chi-square (D-1)/2 is flagged and left out, and the rest pooled again.
+  ``W_i = (C_i + T)^-1``, with covariance ``(sum W_i)^-1``;
+* a plate whose Mahalanobis distance from the pooled vector (metric
+  ``C_i + T``) exceeds the 99.9% point of chi-square with m degrees of freedom
+  is flagged and left out, and the rest pooled again.
 """
 from __future__ import annotations
 
@@ -66,29 +70,50 @@ def _trial(sol, degree):
     return next((t for t in sol["distortion"]["trials"] if t["degree"] == degree), None)
 
 
-def dersimonian_laird(values, variances) -> float:
-    """Between-plate variance tau^2 of one coefficient (DerSimonian-Laird moment estimate, >= 0)."""
-    w = 1.0 / np.asarray(variances)
-    x = np.asarray(values)
-    mean = np.sum(w * x) / np.sum(w)
-    q = np.sum(w * (x - mean) ** 2)
-    denom = np.sum(w) - np.sum(w**2) / np.sum(w)
-    return float(max(0.0, (q - (len(x) - 1)) / denom)) if denom > 0 else 0.0
-
-
-def pool(A_list, cov_list, tau2=None):
-    """Full-covariance weighted mean of coefficient vectors: (mean, covariance)."""
+def pool(A_list, cov_list, T=None):
+    """Full-covariance weighted mean of coefficient vectors with extra covariance T: (mean, covariance)."""
     m = len(A_list[0])
-    extra = np.diag(tau2) if tau2 is not None else np.zeros((m, m))
-    W = [np.linalg.inv(np.asarray(C) + extra) for C in cov_list]
-    Wsum = np.sum(W, axis=0)
-    cov = np.linalg.inv(Wsum)
+    T = np.zeros((m, m)) if T is None else np.asarray(T)
+    W = [np.linalg.inv(np.asarray(C) + T) for C in cov_list]
+    cov = np.linalg.inv(np.sum(W, axis=0))
     mean = cov @ np.sum([Wi @ np.asarray(a) for Wi, a in zip(W, A_list)], axis=0)
     return mean, cov
 
 
+def _reml_m2logl(A, C, T):
+    """-2 log of the restricted likelihood of plate vectors A (n, m) with covariances C (n, m, m) + T."""
+    mean, cov = pool(list(A), list(C), T)
+    total = np.linalg.slogdet(np.linalg.inv(cov))[1]
+    for a, c in zip(A, C):
+        S = c + T
+        r = a - mean
+        total += np.linalg.slogdet(S)[1] + r @ np.linalg.solve(S, r)
+    return float(total)
+
+
+def plate_to_plate_variance(A, C):
+    """REML estimate of diag(tau^2) (m,) and the likelihood-ratio p-value of tau = 0."""
+    from scipy.optimize import minimize
+
+    A, C = np.asarray(A), np.asarray(C)
+    n, m = A.shape
+    scale = np.maximum(np.std(A, axis=0, ddof=1), np.sqrt(np.median(C[:, range(m), range(m)], axis=0)))
+
+    def f(s):
+        return _reml_m2logl(A, C, np.diag((scale * np.exp(s)) ** 2))
+
+    best = min((minimize(f, np.full(m, s0), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6,
+                                                                          "maxiter": 400 * m})
+                for s0 in (-3.0, -1.0)), key=lambda r: r.fun)
+    s_hat = np.clip(best.x, -30, 10)
+    tau2 = (scale * np.exp(s_hat)) ** 2
+    tau2[s_hat < -12] = 0.0  # numerically zero
+    lr = max(0.0, _reml_m2logl(A, C, np.zeros((m, m))) - best.fun)
+    return tau2, float(stats.chi2.sf(lr, m))
+
+
 def coefficient_statistics(A, var):
-    """Per-coefficient mean (weighted), std, sem, chi2, dof, p of homogeneity and tau^2; A (n, m), var (n, m)."""
+    """Per-coefficient weighted mean, std, sem, chi2, dof and p of homogeneity; A (n, m), var (n, m)."""
     out = []
     n, m = A.shape
     for j in range(m):
@@ -98,10 +123,9 @@ def coefficient_statistics(A, var):
         dof = n - 1
         p = float(stats.chi2.sf(chi2, dof)) if dof > 0 else None
         std = float(np.std(A[:, j], ddof=1)) if n > 1 else None
-        tau2 = dersimonian_laird(A[:, j], var[:, j]) if (p is not None and p < P_HOMOGENEITY) else 0.0
         out.append({"name": f"A{2 * j + 1}", "mean": mean, "std": std,
                     "sem": std / np.sqrt(n) if std is not None else None, "weighted_sem": float(np.sqrt(1 / w.sum())),
-                    "chi2": chi2, "dof": dof, "p_homogeneous": p, "tau2": tau2,
+                    "chi2": chi2, "dof": dof, "p_homogeneous": p,
                     "homogeneous": p is None or p >= P_HOMOGENEITY})
     return out
 
@@ -141,18 +165,26 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
     A, C = np.asarray(A), np.asarray(C)
     active = np.ones(len(A), bool)
     m = A.shape[1]
+    bound = stats.chi2.ppf(OUTLIER_QUANTILE, m)
     for _ in range(len(A)):
         var = np.array([np.diag(c) for c in C[active]])
         coeffs = coefficient_statistics(A[active], var)
-        tau2 = np.array([c["tau2"] for c in coeffs])
-        mean, cov = pool(list(A[active]), list(C[active]), tau2)
-        # plate-to-plate consistency: Mahalanobis distance of each plate from the pooled vector
-        d2 = np.array([(a - mean) @ np.linalg.solve(c + np.diag(tau2), a - mean) for a, c in zip(A, C)])
-        bound = stats.chi2.ppf(OUTLIER_QUANTILE, m)
+        mean0, _ = pool(list(A[active]), list(C[active]))
+        q = float(sum((a - mean0) @ np.linalg.solve(c, a - mean0) for a, c in zip(A[active], C[active])))
+        q_dof = m * (int(active.sum()) - 1)
+        p_vec = float(stats.chi2.sf(q, q_dof))
+        tau2, p_tau = (plate_to_plate_variance(A[active], C[active]) if p_vec < P_HOMOGENEITY
+                       else (np.zeros(m), None))
+        T = np.diag(tau2)
+        mean, cov = pool(list(A[active]), list(C[active]), T)
+        # each plate against the pooled vector, in the metric of its own covariance plus T
+        d2 = np.array([(a - mean) @ np.linalg.solve(c + T, a - mean) for a, c in zip(A, C)])
         worst = np.argmax(np.where(active, d2, -1))
         if d2[worst] <= bound or active.sum() <= 2:
             break
         active[worst] = False
+    for c, t2 in zip(coeffs, tau2):
+        c["tau2"] = float(t2)
     for rec in plates:
         if rec.get("idx") is not None:
             i = rec.pop("idx")
@@ -177,9 +209,11 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
                       "band_um": distortion_band_um(rho, R, cov).tolist()},
         },
         "coefficients": coeffs,
+        "homogeneity": {"chi2": q, "dof": q_dof, "p_homogeneous": p_vec, "homogeneous": p_vec >= P_HOMOGENEITY,
+                        "tau2": tau2.tolist(), "p_tau_zero": p_tau},
         "plates": plates,
         "method": {"pooling": "full-covariance weighted mean", "homogeneity": "chi-square, p < 0.05 rejects",
-                   "extra_variance": "DerSimonian-Laird tau^2 per coefficient",
+                   "extra_variance": "diag(tau^2) by REML where the vector test rejects",
                    "outlier_bound": f"Mahalanobis^2 > chi2.ppf({OUTLIER_QUANTILE}, {m})"},
     }
 
