@@ -28,7 +28,7 @@ $(CATALOG): $(STAMP) catalogs/*.py
 catalog: $(CATALOG)
 
 test: $(STAMP) $(CATALOG)
-	$(PY) -m pytest -n 2 tests
+	$(PY) -m pytest -n 2 --dist loadfile tests
 
 # ---------------------------------------------------------------------------------------------
 # Batch reduction: one target per plate, only stale ones rebuilt, parallel under -j.

@@ -15,9 +15,10 @@ Pooling (docs/series.md):
   plate-to-plate changes, and precise plates are not mistaken for outliers;
 * pooled vector: the full-covariance weighted mean ``(sum W_i)^-1 sum W_i A_i``,
   ``W_i = (C_i + T)^-1``, with covariance ``(sum W_i)^-1``;
-* a plate whose Mahalanobis distance from the pooled vector (metric
-  ``C_i + T``) exceeds the 99.9% point of chi-square with m degrees of freedom
-  is flagged and left out, and the rest pooled again.
+* the plate farthest from the pooled vector is judged against the others
+  alone (their pooled vector, covariance and T, so that it cannot widen T to
+  excuse itself): beyond the 99.9% point of chi-square with m degrees of
+  freedom it is flagged and left out, and the next one is judged.
 """
 from __future__ import annotations
 
@@ -72,44 +73,67 @@ def _trial(sol, degree):
 
 def pool(A_list, cov_list, T=None):
     """Full-covariance weighted mean of coefficient vectors with extra covariance T: (mean, covariance)."""
-    m = len(A_list[0])
-    T = np.zeros((m, m)) if T is None else np.asarray(T)
-    W = [np.linalg.inv(np.asarray(C) + T) for C in cov_list]
-    cov = np.linalg.inv(np.sum(W, axis=0))
-    mean = cov @ np.sum([Wi @ np.asarray(a) for Wi, a in zip(W, A_list)], axis=0)
+    A, C = np.asarray(A_list, float), np.asarray(cov_list, float)
+    if T is not None:
+        C = C + np.asarray(T)
+    W = np.linalg.inv(C)
+    cov = np.linalg.inv(W.sum(axis=0))
+    mean = cov @ np.einsum("nij,nj->i", W, A)
     return mean, cov
 
 
 def _reml_m2logl(A, C, T):
     """-2 log of the restricted likelihood of plate vectors A (n, m) with covariances C (n, m, m) + T."""
-    mean, cov = pool(list(A), list(C), T)
-    total = np.linalg.slogdet(np.linalg.inv(cov))[1]
-    for a, c in zip(A, C):
-        S = c + T
-        r = a - mean
-        total += np.linalg.slogdet(S)[1] + r @ np.linalg.solve(S, r)
-    return float(total)
+    S = C + T
+    W = np.linalg.inv(S)
+    Wsum = W.sum(axis=0)
+    mean = np.linalg.solve(Wsum, np.einsum("nij,nj->i", W, A))
+    r = A - mean
+    return float(np.linalg.slogdet(Wsum)[1] + np.linalg.slogdet(S)[1].sum() + np.einsum("ni,nij,nj->", r, W, r))
 
 
 def plate_to_plate_variance(A, C):
     """REML estimate of diag(tau^2) (m,) and the likelihood-ratio p-value of tau = 0."""
     from scipy.optimize import minimize
 
-    A, C = np.asarray(A), np.asarray(C)
+    A, C = np.asarray(A, float), np.asarray(C, float)
     n, m = A.shape
+    # tau_j = scale_j exp(s_j): the search runs over log-amplitudes of a natural size
     scale = np.maximum(np.std(A, axis=0, ddof=1), np.sqrt(np.median(C[:, range(m), range(m)], axis=0)))
 
     def f(s):
         return _reml_m2logl(A, C, np.diag((scale * np.exp(s)) ** 2))
 
-    best = min((minimize(f, np.full(m, s0), method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6,
-                                                                          "maxiter": 400 * m})
-                for s0 in (-3.0, -1.0)), key=lambda r: r.fun)
-    s_hat = np.clip(best.x, -30, 10)
-    tau2 = (scale * np.exp(s_hat)) ** 2
-    tau2[s_hat < -12] = 0.0  # numerically zero
+    best = min((minimize(f, np.full(m, s0), method="L-BFGS-B", bounds=[(-15.0, 5.0)] * m)
+                for s0 in (-4.0, 0.0)), key=lambda r: r.fun)
+    tau2 = (scale * np.exp(best.x)) ** 2
+    tau2[best.x < -12] = 0.0  # at the lower bound: numerically zero
     lr = max(0.0, _reml_m2logl(A, C, np.zeros((m, m))) - best.fun)
     return tau2, float(stats.chi2.sf(lr, m))
+
+
+def _vector_test(A, C):
+    """Chi-square homogeneity test of plate vectors without extra variance: (q, dof, p)."""
+    mean, _ = pool(A, C)
+    r = A - mean
+    q = float(np.einsum("ni,nij,nj->", r, np.linalg.inv(C), r))
+    dof = A.shape[1] * (len(A) - 1)
+    return q, dof, float(stats.chi2.sf(q, dof))
+
+
+def _extra_variance(A, C):
+    """diag(tau^2) where the vector test rejects homogeneity, else zeros; with the test's figures."""
+    q, dof, p = _vector_test(A, C)
+    if p < P_HOMOGENEITY:
+        tau2, p_tau = plate_to_plate_variance(A, C)
+    else:
+        tau2, p_tau = np.zeros(A.shape[1]), None
+    return tau2, {"chi2": q, "dof": dof, "p_homogeneous": p, "homogeneous": p >= P_HOMOGENEITY,
+                  "tau2": tau2.tolist(), "p_tau_zero": p_tau}
+
+
+def _distance2(a, c, mean, T):
+    return float((a - mean) @ np.linalg.solve(c + T, a - mean))
 
 
 def coefficient_statistics(A, var):
@@ -166,23 +190,25 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
     active = np.ones(len(A), bool)
     m = A.shape[1]
     bound = stats.chi2.ppf(OUTLIER_QUANTILE, m)
-    for _ in range(len(A)):
-        var = np.array([np.diag(c) for c in C[active]])
-        coeffs = coefficient_statistics(A[active], var)
-        mean0, _ = pool(list(A[active]), list(C[active]))
-        q = float(sum((a - mean0) @ np.linalg.solve(c, a - mean0) for a, c in zip(A[active], C[active])))
-        q_dof = m * (int(active.sum()) - 1)
-        p_vec = float(stats.chi2.sf(q, q_dof))
-        tau2, p_tau = (plate_to_plate_variance(A[active], C[active]) if p_vec < P_HOMOGENEITY
-                       else (np.zeros(m), None))
+    while True:
+        tau2, homog = _extra_variance(A[active], C[active])
         T = np.diag(tau2)
-        mean, cov = pool(list(A[active]), list(C[active]), T)
-        # each plate against the pooled vector, in the metric of its own covariance plus T
-        d2 = np.array([(a - mean) @ np.linalg.solve(c + T, a - mean) for a, c in zip(A, C)])
-        worst = np.argmax(np.where(active, d2, -1))
-        if d2[worst] <= bound or active.sum() <= 2:
+        mean, cov = pool(A[active], C[active], T)
+        d2 = np.array([_distance2(a, c, mean, T) for a, c in zip(A, C)])
+        if active.sum() <= 2:
+            break
+        # the worst plate is judged against the others alone, so that it cannot widen T to excuse itself
+        worst = int(np.argmax(np.where(active, d2, -1)))
+        others = active.copy()
+        others[worst] = False
+        tau2_o, _ = _extra_variance(A[others], C[others])
+        mean_o, cov_o = pool(A[others], C[others], np.diag(tau2_o))
+        d2_loo = _distance2(A[worst], C[worst] + cov_o, mean_o, np.diag(tau2_o))
+        if d2_loo <= bound:
             break
         active[worst] = False
+        d2[worst] = d2_loo
+    coeffs = coefficient_statistics(A[active], np.array([np.diag(c) for c in C[active]]))
     for c, t2 in zip(coeffs, tau2):
         c["tau2"] = float(t2)
     for rec in plates:
@@ -209,8 +235,7 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
                       "band_um": distortion_band_um(rho, R, cov).tolist()},
         },
         "coefficients": coeffs,
-        "homogeneity": {"chi2": q, "dof": q_dof, "p_homogeneous": p_vec, "homogeneous": p_vec >= P_HOMOGENEITY,
-                        "tau2": tau2.tolist(), "p_tau_zero": p_tau},
+        "homogeneity": homog,
         "plates": plates,
         "method": {"pooling": "full-covariance weighted mean", "homogeneity": "chi-square, p < 0.05 rejects",
                    "extra_variance": "diag(tau^2) by REML where the vector test rejects",
