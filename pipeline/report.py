@@ -78,7 +78,7 @@ def _residual_plot(stars):
     x, y = np.asarray(stars["x_mm"]), np.asarray(stars["y_mm"])
     vx, vy = np.asarray(stars["vx_um"]), np.asarray(stars["vy_um"])
     fig, ax = plt.subplots(1, 2, figsize=(12, 5.5))
-    scale = 1.0  # mm of plot per um of residual
+    scale = 5.0  # mm of plot per um of residual
     ax[0].quiver(x[used], y[used], vx[used], vy[used], angles="xy", scale_units="xy", scale=1 / scale,
                  width=0.002, color="k")
     ax[0].plot(x[rej], y[rej], "rx", ms=5, label=f"rejected ({rej.sum()})")
@@ -86,7 +86,7 @@ def _residual_plot(stars):
     ax[0].set_aspect("equal")
     ax[0].set_xlabel("x [mm]")
     ax[0].set_ylabel("y [mm]")
-    ax[0].set_title("residuals (1 mm of arrow = 1 um)")
+    ax[0].set_title(f"residuals ({scale:g} mm of arrow = 1 um)")
     ax[0].legend(loc="upper right", fontsize=8)
     r = np.hypot(x, y)
     vr = (vx * x + vy * y) / np.where(r > 0, r, 1)
