@@ -1,0 +1,18 @@
+"""Detection stage: star images on a scanned plate -> star table (a valid star list).
+
+``detect_stars(image, *, pixsize_um, ...)`` is the array-in, table-out core;
+``detect_plate(path)`` reads a scan first; ``add_detect_parser`` and
+``cmd_detect`` are the command line. Submodules: ``background`` (sky and noise
+mesh), ``segment`` (matched filter, components, peaks), ``centroid`` (batched
+Gaussian fits, windowed centroids), ``artefacts`` (shape flags and bits).
+"""
+from pipeline.detect.artefacts import (
+    ARTEFACT, BLENDED, EDGE, FLAG_BITS, LINEAR, NOFIT, SATURATED, SHARP)
+from pipeline.detect.command import add_detect_parser, cmd_detect, detect_plate, read_scan
+from pipeline.detect.core import decide_polarity, detect_stars
+
+__all__ = [
+    "detect_stars", "detect_plate", "read_scan", "add_detect_parser", "cmd_detect",
+    "decide_polarity", "FLAG_BITS", "SATURATED", "BLENDED", "EDGE", "ARTEFACT", "NOFIT",
+    "SHARP", "LINEAR",
+]

@@ -1,0 +1,327 @@
+"""Background and noise maps of a scan: a mesh of boxes, clipped statistics, smooth interpolation.
+
+The method is the one of SExtractor/sep: the image is cut into boxes of
+``box_px`` pixels, each box gets a sigma-clipped mode estimate of the sky and a
+robust standard deviation, the mesh is cleaned of boxes swamped by bright
+stars or halos (those are replaced by their neighbours and a median filter
+over the mesh), and the full-resolution map is a separable cubic
+interpolation of the mesh. The map is evaluated strip by strip
+(:meth:`BackgroundMesh.evaluate`) so that later tiled processing can ask for
+any window without ever holding a full float64 copy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+# Ratio of the 15.87..84.13 % half-width of a unit Gaussian truncated at
+# +-3 sigma to sigma: clipping at 3 sigma narrows the quantile width slightly.
+_CLIP_K = 3.0
+_TRUNC_QWIDTH = 0.99600
+# Std of a unit Gaussian truncated at +-3 sigma.
+_TRUNC_STD = 0.98654
+
+
+@dataclass
+class BackgroundMesh:
+    """Sky level and noise on a coarse mesh, with interpolation to pixels.
+
+    Attributes
+    ----------
+    row_centres, col_centres : ndarray
+        Pixel coordinates of the box centres (float, zero-based).
+    level, rms : ndarray, shape (n_rows, n_cols)
+        Sky level and per-pixel noise std of each box, in image units.
+    shape : tuple of int
+        Shape of the image the mesh describes.
+    n_bad : int
+        Boxes rejected (swamped by sources) and filled from their neighbours.
+    """
+
+    row_centres: np.ndarray
+    col_centres: np.ndarray
+    level: np.ndarray
+    rms: np.ndarray
+    shape: tuple
+    n_bad: int = 0
+
+    def evaluate(self, rows=None, cols=None, which="level"):
+        """The interpolated map on a window of the image, float32.
+
+        Parameters
+        ----------
+        rows, cols : slice, optional
+            Window of the image (default: all of it). Steps must be 1.
+        which : {"level", "rms"}
+            Which map.
+
+        Returns
+        -------
+        ndarray, float32, shape (len(rows), len(cols))
+        """
+        rows = slice(None) if rows is None else rows
+        cols = slice(None) if cols is None else cols
+        r = np.arange(self.shape[0])[rows]
+        c = np.arange(self.shape[1])[cols]
+        mesh = self._padded(which)
+        wr, ir = _cubic_weights(self.row_centres, r)
+        wc, ic = _cubic_weights(self.col_centres, c)
+        if r.size == 0 or c.size == 0:
+            return np.zeros((r.size, c.size), dtype=np.float32)
+        # Only the mesh rows this window touches: columns first on them, then
+        # rows segment by segment (rows between the same two knots share
+        # their 4 source rows), with no gather and no BLAS threads.
+        k0, k1 = int(ir.min()), int(ir.max()) + 1
+        tmp = np.einsum("ck,rck->rc", wc, mesh[k0:k1][:, ic]).astype(np.float32)   # (k1-k0, len(c))
+        wr = wr.astype(np.float32)
+        out = np.empty((r.size, c.size), dtype=np.float32)
+        base = ir[:, 0]
+        cuts = np.flatnonzero(np.diff(base)) + 1
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, r.size]):
+            blk = out[a:b]
+            j = int(base[a]) - k0
+            np.multiply(wr[a:b, 0:1], tmp[j], out=blk)
+            for k in range(1, 4):
+                blk += wr[a:b, k:k + 1] * tmp[j + k]
+        return out
+
+    def value_at(self, row, col, which="level"):
+        """Interpolated map at scattered (fractional) pixel positions, float64."""
+        row = np.asarray(row, dtype=float)
+        col = np.asarray(col, dtype=float)
+        mesh = self._padded(which)
+        wr, ir = _cubic_weights(self.row_centres, row.ravel())
+        wc, ic = _cubic_weights(self.col_centres, col.ravel())
+        vals = mesh[ir[:, :, None], ic[:, None, :]]                 # (n, 4, 4)
+        out = np.einsum("nk,nl,nkl->n", wr, wc, vals)
+        return out.reshape(row.shape)
+
+    def _padded(self, which):
+        m = self.level if which == "level" else self.rms
+        p = _pad_linear(m)
+        if which == "rms":
+            # Noise extrapolates to no less than half its edge value.
+            p = np.maximum(p, 0.5 * np.min(m))
+        return p
+
+    @property
+    def global_rms(self):
+        """Median of the noise mesh, image units."""
+        return float(np.median(self.rms))
+
+
+def _cubic_weights(knots, x):
+    """Catmull-Rom (Keys, a = -1/2) weights of 4 neighbouring knots at points x.
+
+    Knots are the (increasing, roughly evenly spaced) box centres. Indices
+    run from -1 to n: the caller's mesh is padded with one linearly
+    extrapolated ghost knot at each end (:func:`_pad_linear`), so a fog
+    gradient continues to the scan border instead of flattening over the last
+    half box. Returns weights (n_x, 4) and indices into the padded mesh (n_x, 4).
+    """
+    knots = np.asarray(knots, dtype=float)
+    n = knots.size
+    x = np.asarray(x, dtype=float)
+    if n == 1:
+        # One knot: a constant (the padded mesh holds it 4 times).
+        w = np.zeros((x.size, 4))
+        w[:, 1] = 1.0
+        return w, np.broadcast_to(np.arange(4), (x.size, 4)).copy()
+    # Fractional knot index, extended linearly by the end spacings.
+    t = np.interp(x, knots, np.arange(n, dtype=float))
+    lo, hi = x < knots[0], x > knots[-1]
+    t[lo] = (x[lo] - knots[0]) / (knots[1] - knots[0])
+    t[hi] = n - 1 + (x[hi] - knots[-1]) / (knots[-1] - knots[-2])
+    t = np.clip(t, -1.0, float(n))
+    # Beyond the end knots the end segment's cubic is continued (u < 0 or
+    # u > 1); it reproduces a linear trend exactly.
+    i1 = np.clip(np.floor(t).astype(np.intp), 0, n - 2)
+    u = t - i1
+    u2, u3 = u * u, u * u * u
+    w = np.stack([
+        -0.5 * u3 + u2 - 0.5 * u,
+        1.5 * u3 - 2.5 * u2 + 1.0,
+        -1.5 * u3 + 2.0 * u2 + 0.5 * u,
+        0.5 * u3 - 0.5 * u2,
+    ], axis=1)
+    # Indices into the padded mesh (ghost knot at 0 and n + 1).
+    idx = i1[:, None] + np.arange(0, 4)[None, :]
+    return w, idx
+
+
+def _pad_linear(mesh):
+    """Pad a 2-D mesh by one linearly extrapolated knot on every side (a single knot: 4 copies)."""
+    m = np.asarray(mesh, dtype=np.float64)
+    if m.shape[0] > 1:
+        m = np.concatenate([2 * m[:1] - m[1:2], m, 2 * m[-1:] - m[-2:-1]], axis=0)
+    else:
+        m = np.concatenate([m, m, m, m], axis=0)
+    if m.shape[1] > 1:
+        m = np.concatenate([2 * m[:, :1] - m[:, 1:2], m, 2 * m[:, -1:] - m[:, -2:-1]], axis=1)
+    else:
+        m = np.concatenate([m, m, m, m], axis=1)
+    return m
+
+
+def _median_filter_mesh(mesh, size):
+    """Median filter of a mesh whose border is continued linearly.
+
+    Padding by repetition would bias a gradient at the border by a box;
+    the odd (linear) continuation keeps a plane exactly.
+    """
+    pad = size // 2
+    m = np.asarray(mesh, dtype=np.float64)
+    for _ in range(pad):
+        m = _pad_linear(m)
+    return ndimage.median_filter(m, size=size, mode="nearest")[pad:m.shape[0] - pad, pad:m.shape[1] - pad]
+
+
+def _box_starts(length, box):
+    """Start indices of boxes of size ``box`` covering ``length`` evenly (slight overlaps)."""
+    if length <= box:
+        return np.array([0]), length
+    n = int(np.ceil(length / box))
+    return np.round(np.linspace(0, length - box, n)).astype(np.intp), box
+
+
+def clipped_stats(samples, n_iter=5):
+    """Sigma-clipped sky mode and noise of each row of ``samples``.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (n_boxes, n)
+        Pixel values of each box (any order).
+    n_iter : int
+        Clipping iterations (+-3 sigma about the median).
+
+    Returns
+    -------
+    mode, sigma, kept_fraction, skew : ndarray, shape (n_boxes,)
+        SExtractor's mode estimate ``2.5 median - 1.5 mean`` (the median where
+        the distribution is too skewed for it), the std of the clipped values
+        (clipping iterates on the 15.87/84.13 % quantile width), the
+        fraction of pixels kept by the clipping, and ``(mean - median) / sigma``
+        of the clipped values (sources make it large; fog does not).
+    """
+    s = np.sort(np.asarray(samples, dtype=np.float32), axis=1)
+    nb, n = s.shape
+    rows = np.arange(nb)
+    # One global searchsorted serves every box: each sorted row is lifted by
+    # its own offset so that the flattened array stays sorted.
+    gmin, gmax = float(s[:, 0].min()), float(s[:, -1].max())
+    span = 2.0 * (gmax - gmin) + 1.0
+    lift = rows * span
+    flat = (s.astype(np.float64) + lift[:, None]).ravel()
+
+    def rank(thr, side):
+        thr = np.clip(thr, gmin - 0.25 * span, gmax + 0.25 * span)
+        return np.searchsorted(flat, thr + lift, side=side) - rows * n
+
+    def quantiles(lo, m):
+        med = 0.5 * (s[rows, lo + (m - 1) // 2] + s[rows, lo + m // 2])
+        qa = s[rows, lo + np.minimum((0.1587 * m).astype(np.intp), m - 1)]
+        qb = s[rows, lo + np.minimum((0.8413 * m).astype(np.intp), m - 1)]
+        return med.astype(np.float64), np.maximum(0.5 * (qb - qa).astype(np.float64), 1e-12) / _TRUNC_QWIDTH
+
+    lo = np.zeros(nb, dtype=np.intp)
+    hi = np.full(nb, n, dtype=np.intp)
+    for _ in range(n_iter):
+        med, sig = quantiles(lo, hi - lo)
+        new_lo = rank(med - _CLIP_K * sig, "left")
+        new_hi = np.maximum(rank(med + _CLIP_K * sig, "right"), new_lo + 1)
+        if np.array_equal(new_lo, lo) and np.array_equal(new_hi, hi):
+            break
+        lo, hi = new_lo, new_hi
+    m = hi - lo
+    med, _ = quantiles(lo, m)
+    idx = np.arange(n)[None, :]
+    keep = (idx >= lo[:, None]) & (idx < hi[:, None])
+    d = s - med.astype(np.float32)[:, None]
+    mean_d = d.sum(axis=1, where=keep, dtype=np.float64) / m
+    mean = med + mean_d
+    # The final noise is the std of the clipped values (smooth even for
+    # integer data, where quantiles step by half a count), unbiased for the
+    # truncation at +-3 sigma.
+    np.square(d, out=d)
+    msq = d.sum(axis=1, where=keep, dtype=np.float64) / m - mean_d ** 2
+    sig = np.sqrt(np.maximum(msq, 1e-24)) / _TRUNC_STD
+    skew = (mean - med) / sig
+    mode = np.where(np.abs(skew) > 0.3, med, 2.5 * med - 1.5 * mean)
+    return mode, sig, m / n, skew
+
+
+def estimate_background(image, box_px=64, filter_boxes=3, max_samples=1024):
+    """Background and noise mesh of a 2-D image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (n_rows, n_cols)
+        The scan (any real dtype); only a sample of pixels is read.
+    box_px : int
+        Box size in pixels; larger than a star image, smaller than the scale
+        of fog and vignetting.
+    filter_boxes : int
+        Size of the median filter over the mesh (boxes) that replaces boxes
+        standing out from their neighbours; 1 for none.
+    max_samples : int
+        Pixels sampled per box (on a regular sub-lattice); the statistics of
+        ~1000 sky pixels are ample and keep the cost independent of box size.
+
+    Returns
+    -------
+    BackgroundMesh
+    """
+    img = np.asarray(image)
+    n_rows, n_cols = img.shape
+    rs, bh = _box_starts(n_rows, box_px)
+    cs, bw = _box_starts(n_cols, box_px)
+    step = max(1, int(np.ceil(np.sqrt(bh * bw / max_samples))))
+    dr = np.arange(0, bh, step)
+    dc = np.arange(0, bw, step)
+    ri = (rs[:, None] + dr[None, :])                                # (nby, nr)
+    ci = (cs[:, None] + dc[None, :])                                # (nbx, nc)
+    # Gather the sub-lattice of every box at once: (nby, nr, nbx, nc).
+    sub = img[ri[:, :, None, None], ci[None, None, :, :]].astype(np.float32)
+    sub = sub.transpose(0, 2, 1, 3).reshape(rs.size * cs.size, dr.size * dc.size)
+    mode, sig, kept, skew = (v.reshape(rs.size, cs.size) for v in clipped_stats(sub))
+    # A box is swamped when the clipping threw out much of it or its noise is
+    # far above the typical one (a halo, a saturated core, the plate edge).
+    med_sig = np.median(sig)
+    bad = (kept < 0.5) | (sig > 3.0 * med_sig) | ~np.isfinite(mode)
+    n_bad = int(bad.sum())
+    if bad.any() and not bad.all():
+        _, (ii, jj) = ndimage.distance_transform_edt(bad, return_indices=True)
+        mode = mode[ii, jj]
+        sig = sig[ii, jj]
+    if filter_boxes > 1 and min(mode.shape) > 1:
+        # The median filter replaces boxes that sources contaminate (many
+        # pixels clipped, or a skewed remainder), but as a smoother it would
+        # also flatten a curved fog, so clean boxes keep their own values.
+        med_mode = _median_filter_mesh(mode, filter_boxes)
+        med_sig = _median_filter_mesh(sig, filter_boxes)
+        dirty = (kept < 0.9) | (np.abs(skew) > 0.3)
+        mode = np.where(dirty, med_mode, mode)
+        sig = np.where(dirty, med_sig, sig)
+        n_bad += int((dirty & ~bad).sum())
+    return BackgroundMesh(
+        row_centres=rs + (bh - 1) / 2.0,
+        col_centres=cs + (bw - 1) / 2.0,
+        level=mode.astype(np.float64),
+        rms=sig.astype(np.float64),
+        shape=(n_rows, n_cols),
+        n_bad=n_bad,
+    )
+
+
+def subtract_background(image, mesh, out=None, strip_rows=512):
+    """``image - level`` as float32, strip by strip (``out`` may be ``image`` itself)."""
+    n_rows = image.shape[0]
+    if out is None:
+        out = np.empty(image.shape, dtype=np.float32)
+    for r0 in range(0, n_rows, strip_rows):
+        sl = slice(r0, min(r0 + strip_rows, n_rows))
+        np.subtract(image[sl], mesh.evaluate(rows=sl), out=out[sl], dtype=np.float32,
+                    casting="unsafe")
+    return out

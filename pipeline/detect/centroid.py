@@ -1,0 +1,319 @@
+"""Sub-pixel positions: batched Gaussian fits on stacked stamps, windowed centroids as fallback.
+
+All stars of one stamp size are fitted at once: the Levenberg-Marquardt
+normal equations of every star are stacked into arrays of shape
+``(n_stars, 7, 7)`` and solved together, so the cost is a few numpy calls per
+iteration whatever the number of stars.
+
+The model on a stamp (pixel offsets ``dx`` along columns, ``dy`` along rows
+from the stamp centre) is
+
+    m = B + A exp(-Q / 2),   Q = a (dx - x0)^2 + 2 b (dx - x0)(dy - y0) + c (dy - y0)^2
+
+with parameters ``p = (x0, y0, A, B, a, b, c)``; ``[[a, b], [b, c]]`` is the
+inverse covariance of the Gaussian, so ``flux = 2 pi A / sqrt(a c - b^2)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+N_PAR = 7
+FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
+
+
+def extract_stamps(image, row, col, half):
+    """Square stamps of side ``2 half + 1`` centred on integer pixels.
+
+    Parameters
+    ----------
+    image : ndarray, shape (n_rows, n_cols)
+    row, col : ndarray of int
+        Stamp centres.
+    half : int
+
+    Returns
+    -------
+    stamps : ndarray, float64, shape (n, 2 half + 1, 2 half + 1)
+        Pixels outside the image read as 0.
+    inside : ndarray of bool, same shape
+        Which stamp pixels lie on the image.
+    """
+    off = np.arange(-half, half + 1)
+    rr = np.asarray(row)[:, None] + off[None, :]
+    cc = np.asarray(col)[:, None] + off[None, :]
+    in_r = (rr >= 0) & (rr < image.shape[0])
+    in_c = (cc >= 0) & (cc < image.shape[1])
+    rr = np.clip(rr, 0, image.shape[0] - 1)
+    cc = np.clip(cc, 0, image.shape[1] - 1)
+    stamps = image[rr[:, :, None], cc[:, None, :]].astype(np.float64)
+    inside = in_r[:, :, None] & in_c[:, None, :]
+    stamps[~inside] = 0.0
+    return stamps, inside
+
+
+def border_stats(stamps, weight):
+    """Median and robust std (from the 15.87/84.13 % quantiles) of the usable border pixels of each stamp."""
+    n, s, _ = stamps.shape
+    border = np.zeros((s, s), dtype=bool)
+    border[[0, -1], :] = True
+    border[:, [0, -1]] = True
+    vals = np.where((weight > 0) & border[None], stamps, np.inf)[:, border]
+    vals.sort(axis=1)
+    m = np.isfinite(vals).sum(axis=1)
+    rows = np.arange(n)
+    mm = np.maximum(m, 1)
+
+    def q(f):
+        return vals[rows, np.minimum((f * (mm - 1)).astype(int), mm - 1)]
+
+    med = np.where(m > 0, 0.5 * (q(0.5) + vals[rows, np.minimum(mm // 2, mm - 1)]), np.nan)
+    sig = np.where(m > 4, 0.5 * (q(0.8413) - q(0.1587)), np.nan)
+    return med, sig
+
+
+def windowed_centroid(stamps, weight, sigma_px, x0=None, y0=None, n_iter=10, noise=None):
+    """SExtractor-style windowed centroids (XWIN/YWIN) on stamps.
+
+    Iterates ``x <- x + 2 sum(w I dx) / sum(w I)`` with a circular Gaussian
+    window ``w`` of std ``sigma_px`` centred on the current estimate.
+
+    Parameters
+    ----------
+    stamps : ndarray, shape (n, s, s)
+        Background-subtracted pixel values, stars positive.
+    weight : ndarray, shape (n, s, s)
+        0/1 usable pixels.
+    sigma_px : float or ndarray (n,)
+        Window std, pixels (the stellar sigma is the usual choice).
+    x0, y0 : ndarray (n,), optional
+        Starting offsets (default: the stamp centres).
+    n_iter : int
+    noise : float or ndarray (n,), optional
+        Pixel noise std for the errors (default: from the stamp borders).
+
+    Returns
+    -------
+    x, y : ndarray (n,)
+        Offsets from the stamp centre (x along columns, y along rows), pixels.
+    sx, sy : ndarray (n,)
+        Their standard errors from the pixel noise, pixels.
+    ok : ndarray of bool
+    """
+    n, s, _ = stamps.shape
+    h = (s - 1) // 2
+    d = np.arange(-h, h + 1, dtype=float)
+    sig = np.broadcast_to(np.asarray(sigma_px, dtype=float), (n,))[:, None, None]
+    x = np.zeros(n) if x0 is None else np.array(x0, dtype=float)
+    y = np.zeros(n) if y0 is None else np.array(y0, dtype=float)
+    dx = dy = w = None
+    for _ in range(n_iter):
+        dx = d[None, None, :] - x[:, None, None]
+        dy = d[None, :, None] - y[:, None, None]
+        r2 = dx * dx + dy * dy
+        w = np.exp(-0.5 * r2 / sig ** 2) * weight * (r2 < 16.0 * sig ** 2)
+        wi = w * stamps
+        norm = wi.sum(axis=(1, 2))
+        good = norm > 0
+        safe = np.where(good, norm, 1.0)
+        step_x = 2.0 * (wi * dx).sum(axis=(1, 2)) / safe
+        step_y = 2.0 * (wi * dy).sum(axis=(1, 2)) / safe
+        x = np.where(good, np.clip(x + step_x, -h, h), x)
+        y = np.where(good, np.clip(y + step_y, -h, h), y)
+    if noise is None:
+        noise = border_stats(stamps, weight)[1]
+    noise = np.broadcast_to(np.asarray(noise, dtype=float), (n,))
+    norm = (w * stamps).sum(axis=(1, 2))
+    with np.errstate(all="ignore"):
+        sx = 2.0 * noise * np.sqrt((w * w * dx * dx).sum(axis=(1, 2))) / np.abs(norm)
+        sy = 2.0 * noise * np.sqrt((w * w * dy * dy).sum(axis=(1, 2))) / np.abs(norm)
+    ok = (norm > 0) & (np.abs(x) < h) & (np.abs(y) < h) & np.isfinite(sx) & np.isfinite(sy)
+    return x, y, sx, sy, ok
+
+
+def _model_and_jacobian(p, dx1, dy1):
+    """Model (n, s, s) and Jacobian (n, s*s, 7) of the Gaussian + constant at parameters p (n, 7)."""
+    x0, y0, A, B, a, b, c = (p[:, i, None, None] for i in range(N_PAR))
+    ux = dx1[None, None, :] - x0
+    uy = dy1[None, :, None] - y0
+    q = a * ux * ux + 2.0 * b * ux * uy + c * uy * uy
+    e = np.exp(-0.5 * np.minimum(q, 700.0))
+    ae = A * e
+    n = p.shape[0]
+    J = np.empty((n,) + e.shape[1:] + (N_PAR,))
+    J[..., 0] = ae * (a * ux + b * uy)
+    J[..., 1] = ae * (b * ux + c * uy)
+    J[..., 2] = e
+    J[..., 3] = 1.0
+    J[..., 4] = -0.5 * ae * ux * ux
+    J[..., 5] = -ae * ux * uy
+    J[..., 6] = -0.5 * ae * uy * uy
+    return B + ae, J.reshape(n, -1, N_PAR)
+
+
+def _chi2(p, data, w, dx1, dy1):
+    x0, y0, A, B, a, b, c = (p[:, i, None, None] for i in range(N_PAR))
+    ux = dx1[None, None, :] - x0
+    uy = dy1[None, :, None] - y0
+    q = a * ux * ux + 2.0 * b * ux * uy + c * uy * uy
+    r = data - B - A * np.exp(-0.5 * np.minimum(q, 700.0))
+    return (w * r * r).sum(axis=(1, 2))
+
+
+def _valid(p, half, min_sigma_px):
+    det = p[:, 4] * p[:, 6] - p[:, 5] ** 2
+    amax = 1.0 / min_sigma_px ** 2
+    return ((p[:, 2] > 0) & (p[:, 4] > 0) & (p[:, 6] > 0) & (det > 0)
+            & (p[:, 4] < amax) & (p[:, 6] < amax)
+            & (np.abs(p[:, 0]) < half) & (np.abs(p[:, 1]) < half))
+
+
+def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol=1e-7):
+    """Batched Levenberg-Marquardt fit of an elliptical Gaussian plus constant.
+
+    Parameters
+    ----------
+    stamps : ndarray, shape (n, s, s)
+        Pixel values (stars positive).
+    weight : ndarray, shape (n, s, s)
+        0/1 mask of the pixels that enter the fit (off the image, saturated
+        or belonging to a neighbour: 0). Noise is taken as uniform over a
+        stamp, so the fit is the maximum-likelihood one for background-limited
+        stars.
+    p0 : ndarray, shape (n, 7)
+        Starting parameters ``(x0, y0, A, B, a, b, c)``.
+    n_iter : int
+        Maximum iterations.
+    min_sigma_px : float
+        Narrowest Gaussian allowed (keeps a single hot pixel from driving the
+        width to zero).
+
+    Returns
+    -------
+    p : ndarray (n, 7)
+        Fitted parameters.
+    cov : ndarray (n, 7, 7)
+        Their covariance, scaled by the residual variance of each stamp.
+    rchi2 : ndarray (n,)
+        Residual variance per pixel (image units squared).
+    ok : ndarray of bool (n,)
+        Converged to valid parameters with enough pixels.
+    """
+    n, s, _ = stamps.shape
+    half = (s - 1) // 2
+    d1 = np.arange(-half, half + 1, dtype=float)
+    w = weight.astype(np.float64)
+    p = np.array(p0, dtype=float)
+    lam = np.full(n, 1e-3)
+    chi = _chi2(p, stamps, w, d1, d1)
+    active = np.ones(n, dtype=bool)
+    eye = np.eye(N_PAR)
+    for _ in range(n_iter):
+        ia = np.flatnonzero(active)
+        if ia.size == 0:
+            break
+        m, J = _model_and_jacobian(p[ia], d1, d1)
+        wf = w[ia].reshape(ia.size, -1)
+        r = (stamps[ia] - m).reshape(ia.size, -1)
+        Jw = J * wf[:, :, None]
+        N = np.matmul(Jw.transpose(0, 2, 1), J)
+        g = np.einsum("npk,np->nk", Jw, r)
+        diag = np.einsum("nkk->nk", N)
+        Nd = N + lam[ia, None, None] * diag[:, :, None] * eye[None] + 1e-12 * eye[None]
+        try:
+            step = np.linalg.solve(Nd, g[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            step = np.zeros_like(g)
+            for k in range(ia.size):
+                try:
+                    step[k] = np.linalg.solve(Nd[k], g[k])
+                except np.linalg.LinAlgError:
+                    step[k] = 0.0
+        trial = p[ia] + step
+        ok_t = _valid(trial, half, min_sigma_px) & np.all(np.isfinite(trial), axis=1)
+        chi_t = np.where(ok_t, _chi2(np.where(ok_t[:, None], trial, p[ia]), stamps[ia], w[ia], d1, d1),
+                         np.inf)
+        better = chi_t < chi[ia]
+        p[ia[better]] = trial[better]
+        rel = np.where(better, (chi[ia] - chi_t) / np.maximum(chi[ia], 1e-300), 0.0)
+        chi[ia[better]] = chi_t[better]
+        lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), lam[ia] * 8.0)
+        done = (better & (rel < tol) & (np.abs(step[:, 0]) < 1e-4) & (np.abs(step[:, 1]) < 1e-4)) \
+            | (lam[ia] > 1e8)
+        active[ia[done]] = False
+    m, J = _model_and_jacobian(p, d1, d1)
+    wf = w.reshape(n, -1)
+    npix = wf.sum(axis=1)
+    dof = np.maximum(npix - N_PAR, 1.0)
+    rvar = chi / dof
+    N = np.matmul((J * wf[:, :, None]).transpose(0, 2, 1), J)
+    cov = np.full((n, N_PAR, N_PAR), np.nan)
+    good = _valid(p, half, min_sigma_px) & (npix > 2 * N_PAR) & np.isfinite(chi)
+    if good.any():
+        cond_ok = np.linalg.cond(N[good]) < 1e14
+        gi = np.flatnonzero(good)[cond_ok]
+        cov[gi] = np.linalg.inv(N[gi]) * rvar[gi, None, None]
+        good[:] = False
+        good[gi] = True
+    good &= np.isfinite(cov[:, 0, 0]) & (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0)
+    return p, cov, rvar, good
+
+
+def gaussian_shape(p, cov=None):
+    """Flux, FWHM, ellipticity and orientation from fitted parameters.
+
+    Returns
+    -------
+    flux : ndarray
+        ``2 pi A / sqrt(a c - b^2)``, image units x pixels.
+    flux_err : ndarray
+        Its standard error (NaN without ``cov``).
+    fwhm_px : ndarray
+        FWHM of the circle of equal area, ``2.3548 det(Sigma)^(1/4)``.
+    ellipticity : ndarray
+        ``1 - minor / major`` axis.
+    theta_deg : ndarray
+        Major axis from +col towards +row, degrees in (-90, 90].
+    """
+    A, a, b, c = p[:, 2], p[:, 4], p[:, 5], p[:, 6]
+    det = a * c - b * b
+    with np.errstate(all="ignore"):
+        flux = 2.0 * np.pi * A / np.sqrt(det)
+        # Eigenvalues of the inverse covariance: small one is the major axis.
+        tr2 = 0.5 * (a + c)
+        disc = np.sqrt(0.25 * (a - c) ** 2 + b * b)
+        l_small, l_big = tr2 - disc, tr2 + disc
+        ell = 1.0 - np.sqrt(l_small / l_big)
+        fwhm = FWHM_PER_SIGMA * det ** -0.25
+        theta = 0.5 * np.degrees(np.arctan2(-2.0 * b, c - a))
+        flux_err = np.full(p.shape[0], np.nan)
+        if cov is not None:
+            g = np.zeros((p.shape[0], N_PAR))
+            g[:, 2] = flux / A
+            g[:, 4] = -0.5 * flux * c / det
+            g[:, 5] = flux * b / det
+            g[:, 6] = -0.5 * flux * a / det
+            flux_err = np.sqrt(np.einsum("ni,nij,nj->n", g, cov, g))
+    theta = np.where(theta <= -90.0, theta + 180.0, theta)
+    return flux, flux_err, fwhm, ell, theta
+
+
+def shape_errors(p, cov, rel_step=1e-6):
+    """Standard errors of ``fwhm_px`` and ``ellipticity`` (see :func:`gaussian_shape`) from the fit covariance.
+
+    Numerical gradients in ``(a, b, c)``; NaN where the covariance is missing.
+    """
+    _, _, fwhm, ell, _ = gaussian_shape(p)
+    g_f = np.zeros((p.shape[0], N_PAR))
+    g_e = np.zeros((p.shape[0], N_PAR))
+    scale = np.sqrt(np.abs(p[:, 4] * p[:, 6])) + 1e-30
+    for k in (4, 5, 6):
+        h = rel_step * scale
+        q = p.copy()
+        q[:, k] += h
+        _, _, f2, e2, _ = gaussian_shape(q)
+        g_f[:, k] = (f2 - fwhm) / h
+        g_e[:, k] = (e2 - ell) / h
+    with np.errstate(invalid="ignore"):
+        s_f = np.sqrt(np.einsum("ni,nij,nj->n", g_f, cov, g_f))
+        s_e = np.sqrt(np.einsum("ni,nij,nj->n", g_e, cov, g_e))
+    return s_f, s_e

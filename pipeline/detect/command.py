@@ -1,0 +1,176 @@
+"""Plate in, star table out: ``python -m pipeline detect PLATE --out STARS.ecsv``.
+
+I/O is kept thin: the plate is read by :func:`pipeline.io.read_plate` when that
+module exists, else by a minimal FITS/TIFF reader here; everything else is
+:func:`pipeline.detect.detect_stars` on the array.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import PipelineError, PlateError
+
+
+def _pixsize_from_keys(keys, source):
+    """PIXSIZE1/2 in um, or SCANRES1/2 in dpi converted, from a case-insensitive mapping."""
+    k = {str(a).upper(): b for a, b in keys.items()}
+    if "PIXSIZE1" in k:
+        p1 = float(k["PIXSIZE1"])
+        return p1, float(k.get("PIXSIZE2", p1))
+    if "SCANRES1" in k:
+        d1 = float(k["SCANRES1"])
+        d2 = float(k.get("SCANRES2", d1))
+        return 25400.0 / d1, 25400.0 / d2
+    raise PlateError(source, "no pixel size: neither PIXSIZE1/2 (um) nor SCANRES1/2 (dpi) is given")
+
+
+def _read_fits_image(path):
+    from astropy.io import fits
+
+    try:
+        hdul = fits.open(path, memmap=True)
+    except (OSError, ValueError) as err:
+        raise PlateError(path, f"cannot read FITS: {err}") from None
+    with hdul:
+        for hdu in hdul:
+            if hdu.is_image and hdu.data is not None and hdu.data.ndim == 2:
+                # .data applies BZERO/BSCALE (uint16 stays uint16 for BZERO = 32768).
+                return np.array(hdu.data), dict(hdu.header)
+    raise PlateError(path, "no 2-D image in the primary HDU or any image extension")
+
+
+def _read_tiff_image(path):
+    import tifffile
+    import yaml
+
+    side = path.with_suffix(".yaml")
+    if not side.exists():
+        raise PlateError(path, f"TIFF scan without its keyword sidecar {side.name}")
+    try:
+        img = tifffile.imread(path)
+        keys = yaml.safe_load(side.read_text()) or {}
+    except Exception as err:  # noqa: BLE001 - any reader failure is the user's file
+        raise PlateError(path, f"cannot read scan: {err}") from None
+    if img.ndim != 2:
+        raise PlateError(path, f"expected a single-channel 2-D scan, got shape {img.shape}")
+    return img, keys
+
+
+def read_scan(path):
+    """The image and pixel size of a scanned plate.
+
+    Uses ``pipeline.io.read_plate`` when available; otherwise reads FITS
+    (primary or first image HDU) or TIFF with a YAML sidecar itself.
+
+    Returns
+    -------
+    image : ndarray, shape (NAXIS2, NAXIS1)
+    pixsize_um : (float, float)
+    meta : dict
+        Plate keywords as found (may be empty).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise PlateError(path, "no such file")
+    try:
+        from pipeline.io import read_plate  # the I/O stage, when present
+    except ImportError:
+        read_plate = None
+    if read_plate is not None:
+        plate = read_plate(path)
+        image = getattr(plate, "image", None)
+        if image is None:
+            raise PlateError(path, "not a scanned image (a star list needs no detection)")
+        meta = getattr(plate, "meta", None)
+        keys = dict(meta) if isinstance(meta, dict) else (dict(vars(meta)) if meta is not None else {})
+        px = keys.get("pixsize_um")
+        if px is None:
+            px = _pixsize_from_keys(keys, path)
+        px = tuple(float(v) for v in np.broadcast_to(np.asarray(px, dtype=float), (2,)))
+        if "plate" in keys:
+            keys["PLATENUM"] = keys["plate"]
+        return image, px, keys
+    suffix = path.suffix.lower()
+    if suffix in (".fits", ".fit", ".fts"):
+        image, keys = _read_fits_image(path)
+    elif suffix in (".tif", ".tiff"):
+        image, keys = _read_tiff_image(path)
+    else:
+        raise PlateError(path, f"unknown scan format '{suffix}' (FITS or TIFF expected)")
+    return image, _pixsize_from_keys(keys, path), keys
+
+
+def detect_plate(plate_image_path, **kwargs):
+    """Detect the stars of a scanned plate file (see :func:`detect_stars` for ``kwargs``).
+
+    ``pixsize_um`` defaults to the plate's own keywords.
+    """
+    from pipeline.detect.core import detect_stars
+
+    image, px, keys = read_scan(plate_image_path)
+    kwargs.setdefault("pixsize_um", px)
+    tab = detect_stars(image, **kwargs)
+    tab.meta["plate"] = str(keys.get("PLATENUM", keys.get("platenum", Path(plate_image_path).stem)))
+    if keys.get("TELESCOP") or keys.get("telescop"):
+        tab.meta["telescop"] = str(keys.get("TELESCOP") or keys.get("telescop"))
+    tab.meta["source"] = str(plate_image_path)
+    return tab
+
+
+def write_table_atomic(table, out_path):
+    """Write an ECSV table so that a reader never sees a partial file."""
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".ecsv", dir=out_path.parent)
+    os.close(fd)
+    try:
+        table.write(tmp, format="ascii.ecsv", overwrite=True)
+        os.replace(tmp, out_path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def add_detect_parser(subparsers):
+    """Register ``detect PLATE --out STARS.ecsv`` on an argparse subparsers object."""
+    p = subparsers.add_parser("detect", help="detect and measure star images on a scanned plate")
+    p.add_argument("plate", help="scanned plate (FITS, or TIFF with a YAML sidecar)")
+    p.add_argument("--out", required=True, help="output star table (ECSV)")
+    p.add_argument("--polarity", choices=("auto", "negative", "positive"), default=None,
+                   help="stars dark on bright (negative) or bright on dark (positive); "
+                        "default: the camera's setting, else auto")
+    p.add_argument("--camera", default=None, help="camera config (name or path), for its polarity")
+    p.add_argument("--threshold", type=float, default=5.0, help="detection threshold, filtered-noise sigma")
+    p.add_argument("--fwhm", type=float, default=None, help="stellar FWHM in pixels (default: measured)")
+    p.add_argument("--saturation", type=float, default=None, help="clip level, image units (default: from data)")
+    p.add_argument("--pixsize", type=float, nargs="+", default=None, metavar="UM",
+                   help="pixel size in um (one or two values), overriding the plate keywords")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_detect)
+    return p
+
+
+def cmd_detect(args):
+    """Run ``detect`` from parsed arguments; returns the exit code."""
+    try:
+        polarity = args.polarity
+        if polarity is None and getattr(args, "camera", None):
+            from pipeline.config import load_camera
+            polarity = load_camera(args.camera).polarity
+        kwargs = dict(polarity=polarity or "auto", threshold_sigma=args.threshold,
+                      fwhm_px=args.fwhm, saturation=args.saturation, verbose=not args.quiet)
+        if args.pixsize:
+            kwargs["pixsize_um"] = tuple(args.pixsize) if len(args.pixsize) == 2 else args.pixsize[0]
+        tab = detect_plate(args.plate, **kwargs)
+        write_table_atomic(tab, args.out)
+    except PipelineError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"detect: {len(tab)} sources -> {args.out}", file=sys.stderr)
+    return 0
