@@ -70,6 +70,7 @@ class Fit:
     converged: bool
     linearisation_um: float = 0.0  # max |model at solution - linearised prediction|, um
     snooping_rounds: int = 0
+    terms: tuple = ()              # switched-on plate terms (model.TERM_ORDER)
     notes: list = field(default_factory=list)
 
     @property
@@ -96,12 +97,12 @@ class Fit:
 
     @property
     def A(self):
-        return self.params[6:] if self.A_fixed is None else np.asarray(self.A_fixed)
+        return self.params[self.layout.a_slice] if self.A_fixed is None else np.asarray(self.A_fixed)
 
     @property
     def A_cov(self):
-        n = self.layout.n_distortion
-        return self.cov[6:6 + n, 6:6 + n]
+        a = self.layout.a_slice
+        return self.cov[a, a]
 
     def value(self, name):
         """Value of a named unknown in reporting units (angles in degrees)."""
@@ -128,32 +129,44 @@ class Fit:
         n = self.layout.n_distortion
         if n == 0 or self.A_fixed is not None:
             return None, None
-        t = self.params[5 + n] / np.sqrt(self.cov[5 + n, 5 + n])
+        top = self.layout.a_slice.stop - 1
+        t = self.params[top] / np.sqrt(self.cov[top, top])
         return float(t), float(2 * stats.norm.sf(abs(t)))
 
 
-def _normal_solve(J, p, v):
-    """Solve the weighted normal equations with column scaling; returns (dx, N^-1) in parameter units."""
+def _normal_solve(J, p, v, allow_idle=False):
+    """Solve the weighted normal equations with column scaling; returns (dx, N^-1) in parameter units.
+
+    With ``allow_idle`` an unknown whose column is exactly zero at this point
+    (the symmetry point while the distortion is still zero) is held for the
+    step instead of making the system singular.
+    """
     scale = np.sqrt((J**2 * p[:, None]).sum(axis=0))
-    scale[scale == 0] = 1.0
-    Js = J / scale
+    idle = scale == 0
+    if idle.any() and not allow_idle:
+        raise np.linalg.LinAlgError("an unknown has no influence on the observations")
+    act = ~idle
+    Js = J[:, act] / scale[act]
     N = Js.T @ (Js * p[:, None])
     cond = np.linalg.cond(N)
     if not np.isfinite(cond) or cond > 1e14:
         raise np.linalg.LinAlgError(f"normal equations singular (condition {cond:.1e})")
     cf = linalg.cho_factor(N)
-    dx = linalg.cho_solve(cf, Js.T @ (p * v)) / scale
-    Ninv = linalg.cho_solve(cf, np.eye(len(scale))) / np.outer(scale, scale)
+    dx = np.zeros(J.shape[1])
+    dx[act] = linalg.cho_solve(cf, Js.T @ (p * v)) / scale[act]
+    Ninv = np.zeros((J.shape[1], J.shape[1]))
+    Ninv[np.ix_(act, act)] = linalg.cho_solve(cf, np.eye(act.sum())) / np.outer(scale[act], scale[act])
     return dx, Ninv
 
 
-def _stack(obs, params, parity, R_cm, A_fixed):
-    x, y = model.project(params, obs.e, parity, R_cm, A_fixed)
-    Jx, Jy = model.jacobian(params, obs.e, parity, R_cm, A_fixed)
+def _stack(obs, params, parity, R_cm, A_fixed, terms=()):
+    x, y = model.project(params, obs.e, parity, R_cm, A_fixed, terms)
+    Jx, Jy = model.jacobian(params, obs.e, parity, R_cm, A_fixed, terms)
     return x, y, Jx, Jy
 
 
-def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, max_iter=30, tol=1e-10):
+def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, max_iter=30, tol=1e-10,
+                 terms=()):
     """Weighted Gauss-Newton (Levenberg damping on a cost increase) on the used stars.
 
     Returns (params, Ninv, n_iter, converged); Ninv in internal units, not yet scaled by the variance factor.
@@ -164,17 +177,17 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
     params = np.array(params0, float)
 
     def cost(par):
-        x, y = model.project(par, sub.e, parity, R_cm, A_fixed)
+        x, y = model.project(par, sub.e, parity, R_cm, A_fixed, terms)
         v = np.r_[sub.x_mm - x, sub.y_mm - y]
         return float(v @ (p * v))
 
     current = cost(params)
     lam = 0.0
     for it in range(1, max_iter + 1):
-        x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed)
+        x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed, terms)
         J = np.vstack([Jx, Jy])
         v = np.r_[sub.x_mm - x, sub.y_mm - y]
-        dx, Ninv = _normal_solve(J, p, v)
+        dx, Ninv = _normal_solve(J, p, v, allow_idle=True)
         trial = params + dx
         new = cost(trial)
         while new > current * (1 + 1e-12) and lam < 1e6:
@@ -182,21 +195,21 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
             lam = max(lam * 10, 1e-3)
             Jw = J * np.sqrt(p)[:, None]
             N = Jw.T @ Jw
-            dx = np.linalg.solve(N + lam * np.diag(np.diag(N)), J.T @ (p * v))
+            dx = np.linalg.lstsq(N + lam * np.diag(np.diag(N)), J.T @ (p * v), rcond=None)[0]
             trial = params + dx
             new = cost(trial)
         params, previous, current = trial, current, new
         lam = lam / 10 if lam > 1e-3 else 0.0
         if abs(previous - current) <= tol * max(current, 1.0) or np.all(np.abs(dx) < 1e-13):
-            x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed)
+            x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed, terms)
             _, Ninv = _normal_solve(np.vstack([Jx, Jy]), p, np.zeros(len(p)))
             return params, Ninv, it, True
     return params, Ninv, max_iter, False
 
 
-def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed):
+def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=()):
     """Residuals (um), redundancy numbers, variance factor and standardised residuals."""
-    x, y, Jx, Jy = _stack(obs, params, parity, R_cm, A_fixed)
+    x, y, Jx, Jy = _stack(obs, params, parity, R_cm, A_fixed, terms)
     sx, sy = obs.sigma_x_um / 1000.0, obs.sigma_y_um / 1000.0
     vx, vy = (obs.x_mm - x) * 1000.0, (obs.y_mm - y) * 1000.0
     hx = np.einsum("ij,jk,ik->i", Jx, Ninv, Jx) / sx**2
@@ -214,15 +227,17 @@ def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed):
     return vx, vy, rx, ry, wx, wy, vf, dof
 
 
-def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=None,
+def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=None, terms=(),
               used=None, robust=True, k_crit=K_CRIT, max_rounds=60) -> Fit:
     """Adjust one plate at the degree implied by ``len(params0)``; data snooping if ``robust``.
 
-    ``params0`` is the start vector of ``Layout`` (internal units); its length
-    fixes the distortion degree (6 + (degree - 1) / 2).
+    ``params0`` is the start vector of ``Layout`` (internal units) for the
+    switched-on plate ``terms``; its length fixes the distortion degree
+    (6 + (degree - 1) / 2 + 2 per term).
     """
     n_par = len(params0)
-    layout = model.Layout(degree=2 * (n_par - 6) + 1)
+    terms = model.normalise_terms(terms)
+    layout = model.Layout.for_vector(n_par, terms)
     used = np.ones(len(obs), bool) if used is None else np.array(used, bool)
     if 2 * used.sum() <= n_par + 2:
         raise ValueError(f"too few stars ({int(used.sum())}) for {n_par} unknowns")
@@ -230,9 +245,9 @@ def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=N
     total_iter, rounds, converged = 0, 0, False
     sigma_ref = float(np.median(np.r_[obs.sigma_x_um[used], obs.sigma_y_um[used]]))
     while True:
-        params, Ninv, it, converged = gauss_newton(obs, used, params, parity, R_cm, A_fixed)
+        params, Ninv, it, converged = gauss_newton(obs, used, params, parity, R_cm, A_fixed, terms=terms)
         total_iter += it
-        vx, vy, rx, ry, wx, wy, vf, dof = _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed)
+        vx, vy, rx, ry, wx, wy, vf, dof = _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms)
         if not robust or rounds >= max_rounds:
             break
         wmax = np.maximum(np.abs(wx), np.abs(wy))
@@ -248,7 +263,7 @@ def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=N
               A_fixed=None if A_fixed is None else np.asarray(A_fixed, float), used=used,
               vx_um=vx, vy_um=vy, wx=wx, wy=wy, rx=np.where(used, rx, np.nan), ry=np.where(used, ry, np.nan),
               variance_factor=float(vf), sigma_ref_um=sigma_ref, dof=int(dof), n_iter=total_iter,
-              converged=converged, snooping_rounds=rounds)
+              converged=converged, snooping_rounds=rounds, terms=terms)
     fit.linearisation_um = linearisation_check(obs, fit)
     return fit
 
@@ -262,9 +277,9 @@ def linearisation_check(obs: Observations, fit: Fit) -> float:
     u = fit.used
     e = obs.e[u]
     step = fit.std
-    x0, y0 = model.project(fit.params, e, fit.parity, fit.R_cm, fit.A_fixed)
-    Jx, Jy = model.jacobian(fit.params, e, fit.parity, fit.R_cm, fit.A_fixed)
-    x1, y1 = model.project(fit.params + step, e, fit.parity, fit.R_cm, fit.A_fixed)
+    x0, y0 = model.project(fit.params, e, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
+    Jx, Jy = model.jacobian(fit.params, e, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
+    x1, y1 = model.project(fit.params + step, e, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
     dx = x1 - (x0 + Jx @ step)
     dy = y1 - (y0 + Jy @ step)
     return float(1000.0 * max(np.abs(dx).max(), np.abs(dy).max()))
@@ -273,6 +288,8 @@ def linearisation_check(obs: Observations, fit: Fit) -> float:
 def star_radii_cm(obs: Observations, fit: Fit) -> np.ndarray:
     """Radii rho (cm) of the used stars' ideal images: the radii that carry stars."""
     xi, eta = model.ideal_coordinates(obs.e[fit.used], *fit.params[:4])
+    if "xs" in fit.names:  # radial distortion about the symmetry point
+        xi, eta = xi - fit.value("xs"), eta - fit.value("ys")
     return np.hypot(xi, eta) / 10.0
 
 
@@ -297,8 +314,16 @@ def trial_record(obs: Observations, fit: Fit) -> dict:
     }
 
 
+def with_degree(params, layout: "model.Layout", degree: int) -> np.ndarray:
+    """The vector of ``layout`` re-laid for another degree: A kept (zero-padded or cut), terms kept."""
+    n_new = (degree - 1) // 2
+    A = np.asarray(params[layout.a_slice], float)
+    A = np.r_[A[:n_new], np.zeros(max(0, n_new - len(A)))]
+    return np.r_[params[:6], A, params[layout.a_slice.stop:]]
+
+
 def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_degree: int = 9,
-                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True):
+                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True, terms=()):
     """Palman's degree selection (plate-model.md).
 
     Fit degree 3, 5, 7, ...; the first degree 2n+1 whose top coefficient's
@@ -307,15 +332,19 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
     up to ``max_degree`` stops it, ``max_degree`` is taken; if degree 3 already
     stops it, the optimal degree is 1 (no distortion).
 
+    ``base0``: the six base unknowns (a longer vector's A and terms are ignored).
     Returns (chosen Fit, list of trial records, dict of every Fit by degree).
     """
+    terms = model.normalise_terms(terms)
     fits, trials = {}, []
-    params = np.array(base0[:6], float)
+    layout = model.Layout(1, terms)
+    params = np.r_[np.asarray(base0[:6], float), np.zeros(2 * len(terms))]
     used = None
     chosen = None
     for degree in range(3, max_degree + 1, 2):
-        params = np.r_[params[:6], params[6:], 0.0]
-        fit = fit_plate(obs, params, parity, R_cm, used=used, robust=robust)
+        params = with_degree(params, layout, degree)
+        layout = model.Layout(degree, terms)
+        fit = fit_plate(obs, params, parity, R_cm, used=used, robust=robust, terms=terms)
         fits[degree] = fit
         rec = trial_record(obs, fit)
         trials.append(rec)
@@ -326,6 +355,11 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
     if chosen is None:
         chosen = max_degree
     if chosen == 1:
-        fits[1] = fit_plate(obs, fits[3].params[:6], parity, R_cm, used=fits[3].used, robust=robust)
+        terms1 = tuple(t for t in terms if t != "symmetry_point")  # no radial distortion: no centre for it
+        p1 = with_degree(fits[3].params, fits[3].layout, 1)
+        if len(terms1) != len(terms):
+            keep = [i for i, n in enumerate(model.Layout(1, terms).names) if n not in ("xs", "ys")]
+            p1 = p1[keep]
+        fits[1] = fit_plate(obs, p1, parity, R_cm, used=fits[3].used, robust=robust, terms=terms1)
         trials.insert(0, trial_record(obs, fits[1]))
     return fits[chosen], trials, fits

@@ -12,7 +12,14 @@ swing       swing k in the image plane    rad
 c           camera constant               mm
 x0, y0      principal point               mm
 A1, A3, ..  decorrelated distortion       um/cm^3, um/cm^5, ...
+P1, P2      decentering (term)            um/cm^2
+b1, b2      affinity: x scale, shear      um/cm (1 um/cm = 1e-4)
+xs, ys      symmetry point of the radial  mm (ideal plane)
+            distortion (term)
 ==========  ============================  =========================
+
+The plate terms are off unless the camera config switches them on; with all
+off the model is exactly plate-model.md's.
 
 Model (plate-model.md)::
 
@@ -22,6 +29,13 @@ Model (plate-model.md)::
 
 Writing the scale factor ``s`` through ``rho^2`` keeps it smooth at the axis
 (no division by r) and makes every derivative a polynomial.
+
+With the plate terms (docs/adjustment.md)::
+
+    dxi, deta = xi - xs, eta - ys;  X, Y = dxi/10, deta/10 [cm];  rho^2 = X^2 + Y^2
+    xp = xs + dxi s + [P1 (3X^2 + Y^2) + 2 P2 X Y] / 1000
+    yp = ys + deta s + [2 P1 X Y + P2 (X^2 + 3Y^2)] / 1000
+    x  = x0 + xp (1 + b1/1e4) + b2 p yp / 1e4,   y = y0 + p yp
 """
 from __future__ import annotations
 
@@ -40,33 +54,64 @@ def distortion_names(degree: int) -> tuple[str, ...]:
     return tuple(f"A{2 * j + 1}" for j in range((degree - 1) // 2))
 
 
-def parameter_unit(name: str) -> str:
-    """Reporting unit of a named unknown (angles in degrees; internal radians)."""
-    if name in ANGLE_NAMES:
-        return "deg"
-    if name in ("c", "x0", "y0"):
-        return "mm"
-    if name.startswith("A"):
-        return f"um/cm^{int(name[1:]) + 2}"
-    raise KeyError(name)
+TERM_NAMES = {"decentering": ("P1", "P2"), "affinity": ("b1", "b2"), "symmetry_point": ("xs", "ys")}
+TERM_ORDER = ("decentering", "affinity", "symmetry_point")
+
+
+def normalise_terms(terms) -> tuple[str, ...]:
+    """The switched-on plate terms in their canonical order (from a list or a {name: bool} mapping)."""
+    if isinstance(terms, dict):
+        terms = [k for k, v in terms.items() if v]
+    unknown = set(terms) - set(TERM_ORDER)
+    if unknown:
+        raise ValueError(f"unknown plate term(s): {', '.join(sorted(unknown))}")
+    return tuple(t for t in TERM_ORDER if t in terms)
 
 
 @dataclass(frozen=True)
 class Layout:
-    """Names of the parameter vector, in order: the six base unknowns then A1, A3, ..."""
+    """Names of the parameter vector, in order: the six base unknowns, A1, A3, ..., then the plate terms."""
 
     degree: int
+    terms: tuple = ()
 
     @property
     def names(self) -> tuple[str, ...]:
-        return BASE_NAMES + distortion_names(self.degree)
+        return BASE_NAMES + distortion_names(self.degree) + sum((TERM_NAMES[t] for t in self.terms), ())
 
     @property
     def n_distortion(self) -> int:
         return (self.degree - 1) // 2
 
+    @property
+    def a_slice(self) -> slice:
+        return slice(6, 6 + self.n_distortion)
+
     def index(self, name: str) -> int:
         return self.names.index(name)
+
+    @classmethod
+    def for_vector(cls, n_params: int, terms=()) -> "Layout":
+        terms = normalise_terms(terms)
+        n_a = n_params - 6 - 2 * len(terms)
+        if n_a < 0:
+            raise ValueError(f"a vector of {n_params} cannot hold the base unknowns and terms {terms}")
+        return cls(degree=2 * n_a + 1, terms=terms)
+
+
+def parameter_unit(name: str) -> str:
+    """Reporting unit of a named unknown (angles in degrees; internal radians)."""
+    if name in ANGLE_NAMES:
+        return "deg"
+    if name in ("c", "x0", "y0", "xs", "ys"):
+        return "mm"
+    if name in ("P1", "P2"):
+        return "um/cm^2"
+    if name in ("b1", "b2"):
+        return "um/cm"
+    if name.startswith("A"):
+        return f"um/cm^{int(name[1:]) + 2}"
+    raise KeyError(name)
 
 
 def pack(az_rad, alt_rad, swing_rad, c_mm, x0_mm, y0_mm, A=()) -> np.ndarray:
@@ -168,57 +213,117 @@ def distortion_scale(rho2_cm2, R_cm: float, A):
 # Measured plate coordinates and their partial derivatives
 # --------------------------------------------------------------------------------------------
 
-def project(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixed=None):
+def _unpack(params, terms, A_fixed):
+    """Split a parameter vector into its named parts; absent terms are zeros."""
+    layout = Layout.for_vector(len(params), terms)
+    if A_fixed is not None and layout.n_distortion:
+        raise ValueError("a vector with free A and a fixed distortion at once")
+    A = params[layout.a_slice] if A_fixed is None else np.asarray(A_fixed, float)
+    part = {"P1": 0.0, "P2": 0.0, "b1": 0.0, "b2": 0.0, "xs": 0.0, "ys": 0.0}
+    k = layout.a_slice.stop
+    for t in layout.terms:
+        for name in TERM_NAMES[t]:
+            part[name] = params[k]
+            k += 1
+    return layout, A, part
+
+
+def _plate_plane(xi, eta, R_cm, A, part, parity, derivatives):
+    """Ideal (xi, eta) -> measured (x - x0, y - y0) mm; with ``derivatives`` also the partials."""
+    xs, ys, P1, P2 = part["xs"], part["ys"], part["P1"], part["P2"]
+    dxi, deta = xi - xs, eta - ys
+    rho2 = (dxi**2 + deta**2) / 100.0
+    s, ds = distortion_scale(rho2, R_cm, A)
+    X, Y = dxi / 10.0, deta / 10.0
+    xp = xs + dxi * s + (P1 * (3 * X**2 + Y**2) + 2 * P2 * X * Y) / 1000.0
+    yp = ys + deta * s + (2 * P1 * X * Y + P2 * (X**2 + 3 * Y**2)) / 1000.0
+    fx = 1.0 + part["b1"] / 1e4
+    fy = parity * part["b2"] / 1e4
+    xm, ym = xp * fx + yp * fy, parity * yp
+    if not derivatives:
+        return xm, ym, None
+    # d(xp, yp)/d(xi, eta): radial scale, then decentering (d/dX = 10 d/dxi)
+    g = ds / 50.0
+    xp_xi = s + dxi * g * dxi + (6 * P1 * X + 2 * P2 * Y) / 1e4
+    xp_eta = dxi * g * deta + (2 * P1 * Y + 2 * P2 * X) / 1e4
+    yp_xi = deta * g * dxi + (2 * P1 * Y + 2 * P2 * X) / 1e4
+    yp_eta = s + deta * g * deta + (2 * P1 * X + 6 * P2 * Y) / 1e4
+    q = rho2 - R_cm**2
+    d = {
+        "xp_xi": xp_xi, "xp_eta": xp_eta, "yp_xi": yp_xi, "yp_eta": yp_eta,
+        # A_j, P1, P2, xs, ys act on (xp, yp); the affinity on the measured x only
+        "A": [(dxi * q * rho2**j / 1e4, deta * q * rho2**j / 1e4) for j in range(len(A))],
+        "P1": ((3 * X**2 + Y**2) / 1000.0, 2 * X * Y / 1000.0),
+        "P2": (2 * X * Y / 1000.0, (X**2 + 3 * Y**2) / 1000.0),
+        "xs": (1.0 - xp_xi, -yp_xi),
+        "ys": (-xp_eta, 1.0 - yp_eta),
+        "fx": fx, "fy": fy, "b1": xp / 1e4, "b2": parity * yp / 1e4,
+    }
+    return xm, ym, d
+
+
+def project(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixed=None, terms=()):
     """Measured plate coordinates (x, y) in mm of directions ``e`` (N,3).
 
-    ``params`` is the vector of ``Layout`` (internal units). ``A_fixed``, if
-    given, is a distortion applied instead of the vector's A (a pooled series
-    distortion held fixed).
+    ``params`` is the vector of ``Layout`` (internal units) for the switched-on
+    ``terms``. ``A_fixed``, if given, is a distortion applied instead of free A
+    (a pooled series distortion held fixed; the vector then has no A).
     """
+    _, A, part = _unpack(params, terms, A_fixed)
     az, alt, k, c, x0, y0 = params[:6]
-    A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
     xi, eta = ideal_coordinates(e, az, alt, k, c)
-    s, _ = distortion_scale((xi**2 + eta**2) / 100.0, R_cm, A)
-    return x0 + xi * s, y0 + parity * eta * s
+    xm, ym, _ = _plate_plane(xi, eta, R_cm, A, part, parity, False)
+    return x0 + xm, y0 + ym
 
 
-def jacobian(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixed=None):
+def jacobian(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixed=None, terms=()):
     """Partial derivatives of (x, y) by the parameter vector: two arrays (N, P), mm per internal unit."""
-    az, alt, k, c, x0, y0 = params[:6]
-    A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
+    layout, A, part = _unpack(params, terms, A_fixed)
+    az, alt, k, c = params[:4]
     n, P = len(e), len(params)
     up, vp, w = camera_frame(az, alt, k)
-    a, b, d = e @ up, e @ vp, e @ w
-    xi, eta = c * a / d, c * b / d
-    rho2 = (xi**2 + eta**2) / 100.0
-    s, ds = distortion_scale(rho2, R_cm, A)
-    # chain through (xi, eta): d(x, y)/d(xi, eta)
-    gx, gy = 2.0 * xi / 100.0, 2.0 * eta / 100.0
-    x_xi, x_eta = s + xi * ds * gx, xi * ds * gy
-    y_xi, y_eta = parity * eta * ds * gx, parity * (s + eta * ds * gy)
+    a, b, dd = e @ up, e @ vp, e @ w
+    xi, eta = c * a / dd, c * b / dd
+    _, _, d = _plate_plane(xi, eta, R_cm, A, part, parity, True)
+    fx, fy = d["fx"], d["fy"]
+    # measured (x, y) by the plate-plane (xp, yp): x = x0 + fx xp + fy yp, y = y0 + p yp
+    def to_xy(dxp, dyp):
+        return fx * dxp + fy * dyp, parity * dyp
+
+    x_xi, y_xi = to_xy(d["xp_xi"], d["yp_xi"])
+    x_eta, y_eta = to_xy(d["xp_eta"], d["yp_eta"])
     Jx, Jy = np.zeros((n, P)), np.zeros((n, P))
     dframe = _frame_derivatives(az, alt, k)
     for j in range(3):
-        da, db, dd = e @ dframe[j, 0], e @ dframe[j, 1], e @ dframe[j, 2]
-        dxi = c * (da * d - a * dd) / d**2
-        deta = c * (db * d - b * dd) / d**2
+        da, db, ddd = e @ dframe[j, 0], e @ dframe[j, 1], e @ dframe[j, 2]
+        dxi = c * (da * dd - a * ddd) / dd**2
+        deta = c * (db * dd - b * ddd) / dd**2
         Jx[:, j] = x_xi * dxi + x_eta * deta
         Jy[:, j] = y_xi * dxi + y_eta * deta
-    Jx[:, 3] = x_xi * xi / c + x_eta * eta / c
-    Jy[:, 3] = y_xi * xi / c + y_eta * eta / c
+    Jx[:, 3] = (x_xi * xi + x_eta * eta) / c
+    Jy[:, 3] = (y_xi * xi + y_eta * eta) / c
     Jx[:, 4] = 1.0
     Jy[:, 5] = 1.0
+    col = 6
     if A_fixed is None:
-        q = rho2 - R_cm**2
-        for j in range(P - 6):
-            dsj = q * rho2**j / 1e4
-            Jx[:, 6 + j] = xi * dsj
-            Jy[:, 6 + j] = parity * eta * dsj
+        for dxp, dyp in d["A"]:
+            Jx[:, col], Jy[:, col] = to_xy(dxp, dyp)
+            col += 1
+    for t in layout.terms:
+        for name in TERM_NAMES[t]:
+            if name in ("b1", "b2"):
+                Jx[:, col] = d[name]
+            else:
+                Jx[:, col], Jy[:, col] = to_xy(*d[name])
+            col += 1
     return Jx, Jy
 
 
 def invert_to_ideal(x_mm, y_mm, params: np.ndarray, parity: int, R_cm: float, A_fixed=None, n_iter: int = 4):
-    """Ideal coordinates (xi, eta) mm of measured (x, y): undo principal point, parity and distortion."""
+    """Ideal coordinates (xi, eta) mm of measured (x, y): undo principal point, parity and distortion.
+
+    For the model without plate terms.
+    """
     x0, y0 = params[4], params[5]
     A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
     xd, yd = np.asarray(x_mm) - x0, parity * (np.asarray(y_mm) - y0)

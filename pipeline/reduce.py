@@ -117,9 +117,6 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     plate = read_plate(path)
     meta = plate.meta
     cam = resolve_camera(meta, camera)
-    on = [k for k, v in cam.terms.items() if v]
-    if on:  # never silently reduce with a model other than the one the config asks for
-        raise ConfigError(cam.source, f"plate term(s) {', '.join(on)} are not implemented yet; switch them off")
     if degree is not None and (degree < 1 or degree % 2 == 0):
         raise PipelineError(f"--degree must be odd and >= 1, got {degree}")
     fixed = load_distortion(distortion, cam) if distortion else None
@@ -161,16 +158,19 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
                               np.asarray(stars["sigma_x_um"], float)[det],
                               np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
-    start = ident.params[:6]
+    terms = model.normalise_terms(cam.terms)
+    start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
     try:
         if fixed is not None:
-            fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"])
+            fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms)
             trials = []
         elif degree is not None:
-            fit = adjust.fit_plate(obs, np.r_[start, np.zeros((degree - 1) // 2)], ident.parity, cam.R_cm)
+            p0 = adjust.with_degree(start, model.Layout(1, terms), degree)
+            fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
             trials = [adjust.trial_record(obs, fit)]
         else:
-            fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree)
+            fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
+                                                  terms=terms)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
@@ -196,7 +196,7 @@ def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:
     t["az_deg"] = full(obs_places.az_deg[j])
     t["alt_deg"] = full(obs_places.alt_deg[j])
     t["tau_deg"] = full(model.axis_angle_deg(obs.e, *fit.params[:2]))
-    xc, yc = model.project(fit.params, obs.e, fit.parity, fit.R_cm, fit.A_fixed)
+    xc, yc = model.project(fit.params, obs.e, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
     t["x_calc_mm"], t["y_calc_mm"] = full(xc), full(yc)
     t["vx_um"], t["vy_um"] = full(fit.vx_um), full(fit.vy_um)
     t["wx"], t["wy"] = full(fit.wx), full(fit.wy)
@@ -261,6 +261,7 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
             "trials": trials,
         },
         "parameters": _param_block(fit),
+        "plate_terms": list(fit.terms),
         "correlation": {"names": list(fit.names), "matrix": np.nan_to_num(corr).tolist()},
         "identification": ident.to_dict(),
         "adjustment": {"iterations": fit.n_iter, "converged": fit.converged, "k_crit": adjust.K_CRIT,

@@ -120,3 +120,22 @@ def test_fixed_distortion_is_applied_not_estimated():
     assert fit.layout.n_distortion == 0
     assert abs(fit.value("c") - truth[3]) < 4 * fit.stddev("c")
     assert fit.rms_um == pytest.approx(1.0, rel=0.1)
+
+
+def test_plate_terms_are_recovered_by_name():
+    """Decentering, affinity and a symmetry point, all switched on: each recovered within 4 sigma."""
+    rng = np.random.default_rng(21)
+    terms = ("decentering", "affinity", "symmetry_point")
+    layout = model.Layout(5, terms)
+    truth = np.r_[_truth([1.0e-2, -2.0e-5]), 0.4, -0.3, 2.0, -1.0, 0.15, -0.1]
+    e = _directions(3000, truth[0], truth[1], rng)
+    x, y = model.project(truth, e, 1, R_CM, terms=terms)
+    s = np.full(len(e), 1.0)
+    obs = adjust.Observations(x + rng.normal(0, 1e-3, len(e)), y + rng.normal(0, 1e-3, len(e)), s, s, e)
+    start = np.r_[_start(truth, 5), np.zeros(6)]
+    fit = adjust.fit_plate(obs, start, 1, R_CM, terms=terms)
+    assert fit.names == layout.names
+    for name in ("P1", "P2", "b1", "b2", "xs", "ys", "c", "A1", "A3"):
+        i = layout.index(name)
+        assert abs(fit.params[i] - truth[i]) < 4 * fit.std[i], name
+    assert fit.rms_um == pytest.approx(1.0, rel=0.05)

@@ -90,3 +90,51 @@ def test_top_term_influence():
     # degree 5: A3 rho^2 * rho (rho^2 - R^2)
     expect = np.max(np.abs(3e-5 * rho**2 * rho * (rho**2 - R**2)))
     assert model.top_term_influence_um(rho, R, [0.01, 3e-5]) == pytest.approx(expect)
+
+
+@pytest.mark.parametrize("terms", [("decentering",), ("affinity",), ("symmetry_point",),
+                                   ("decentering", "affinity", "symmetry_point")])
+def test_jacobian_with_plate_terms_matches_finite_differences(terms):
+    rng = np.random.default_rng(17)
+    az, alt = np.radians(300.0), np.radians(55.0)
+    e = _directions(250, az, alt, 18, rng)
+    layout = model.Layout(7, model.normalise_terms(terms))
+    extra = {"P1": 0.3, "P2": -0.2, "b1": 1.5, "b2": -0.8, "xs": 0.05, "ys": -0.03}
+    p = model.pack(az + 0.01, alt, np.radians(40.0), 304.4, 0.03, -0.02, [1e-2, -2e-5, 2e-8])
+    p = np.r_[p, [extra[n] for n in layout.names[9:]]]
+    Jx, Jy = model.jacobian(p, e, -1, 7.0, terms=terms)
+    for j, name in enumerate(layout.names):
+        h = {"azimuth": 1e-6, "altitude": 1e-6, "swing": 1e-6, "c": 1e-5, "A1": 1e-4, "A3": 1e-6,
+             "A5": 1e-8}.get(name, 1e-4)
+        dp = np.zeros_like(p)
+        dp[j] = h
+        xp, yp = model.project(p + dp, e, -1, 7.0, terms=terms)
+        xm, ym = model.project(p - dp, e, -1, 7.0, terms=terms)
+        nx, ny = (xp - xm) / (2 * h), (yp - ym) / (2 * h)
+        scale = max(np.abs(nx).max(), np.abs(ny).max(), 1e-9)
+        assert np.abs(Jx[:, j] - nx).max() < 1e-6 * scale, name
+        assert np.abs(Jy[:, j] - ny).max() < 1e-6 * scale, name
+
+
+def test_plate_terms_at_zero_leave_the_model_unchanged():
+    rng = np.random.default_rng(18)
+    az, alt = np.radians(30.0), np.radians(70.0)
+    e = _directions(50, az, alt, 15, rng)
+    p = model.pack(az, alt, 0.2, 304.5, 0.01, 0.02, [1e-2, -2e-5])
+    x0, y0 = model.project(p, e, 1, 7.0)
+    x1, y1 = model.project(np.r_[p, np.zeros(6)], e, 1, 7.0, terms={"decentering": True, "affinity": True,
+                                                                     "symmetry_point": True})
+    assert np.array_equal(x0, x1) and np.array_equal(y0, y1)
+
+
+def test_decentering_closed_form():
+    """A star on the plate x axis at X cm: decentering moves it by 3 P1 X^2 um in x and P2 X^2 um in y."""
+    p = model.pack(0.0, np.radians(45.0), 0.0, 300.0, 0.0, 0.0, [])
+    up, vp, w = model.camera_frame(0.0, np.radians(45.0), 0.0)
+    e = (w * 300.0 + 60.0 * up)[None, :]
+    e /= np.linalg.norm(e)
+    x0, y0 = model.project(p, e, 1, 7.0)
+    x1, y1 = model.project(np.r_[p, 0.5, 0.25], e, 1, 7.0, terms=("decentering",))
+    X = 6.0  # cm
+    assert (x1 - x0)[0] * 1000 == pytest.approx(0.5 * 3 * X**2)
+    assert (y1 - y0)[0] * 1000 == pytest.approx(0.25 * X**2)
