@@ -237,8 +237,10 @@ def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol=1e-7):
         rel = np.where(better, (chi[ia] - chi_t) / np.maximum(chi[ia], 1e-300), 0.0)
         chi[ia[better]] = chi_t[better]
         lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), lam[ia] * 8.0)
-        done = (better & (rel < tol) & (np.abs(step[:, 0]) < 1e-4) & (np.abs(step[:, 1]) < 1e-4)) \
-            | (lam[ia] > 1e8)
+        # Converged when the proposed position step is negligible (accepted or
+        # not: at the minimum, round-off makes tiny steps fail).
+        small = (np.abs(step[:, 0]) < 1e-4) & (np.abs(step[:, 1]) < 1e-4)
+        done = (small & (~better | (rel < tol))) | (lam[ia] > 1e8)
         active[ia[done]] = False
     m, J = _model_and_jacobian(p, d1, d1)
     wf = w.reshape(n, -1)

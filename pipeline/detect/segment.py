@@ -24,25 +24,29 @@ def gaussian_kernel_1d(fwhm_px, truncate=3.0):
     return (k / k.sum()).astype(np.float32)
 
 
-def _correlate_rows_symmetric(a, k, out):
-    """Correlate along axis 0 with a symmetric kernel, edges continued ('nearest').
+def _rows(a, idx):
+    """``a[idx]`` for a run of row indices, as a slice (a view) when they are consecutive."""
+    if idx[-1] - idx[0] == idx.size - 1:
+        return a[idx[0]:idx[-1] + 1]
+    return a[idx]
 
-    Shifted whole-row slices keep every operation a contiguous stream;
-    scipy's axis-0 pass walks the memory across rows and is ~3x slower.
+
+def _correlate_rows_symmetric(a, k, out, t0=0, t1=None):
+    """Rows ``t0:t1`` of ``a`` correlated along axis 0 with a symmetric kernel, into ``out``.
+
+    Rows beyond the ends of ``a`` repeat its first/last row ('nearest').
+    Whole-row slices keep every operation a contiguous stream; scipy's
+    axis-0 pass walks the memory across rows and is ~3x slower.
     """
     n = a.shape[0]
+    t1 = n if t1 is None else t1
     r = k.size // 2
-    np.multiply(a, k[r], out=out)
-    tmp = np.empty((max(n - 2, 0),) + a.shape[1:], dtype=out.dtype)
+    t = np.arange(t0, t1)
+    np.multiply(a[t0:t1], k[r], out=out)
     for i in range(1, r + 1):
-        if n > 2 * i:
-            t = tmp[:n - 2 * i]
-            np.add(a[:n - 2 * i], a[2 * i:], out=t)
-            t *= k[r + i]
-            out[i:n - i] += t
-        # Rows within i of either end take the edge row for the missing neighbour.
-        e = np.unique(np.r_[0:min(i, n), max(n - i, 0):n])
-        out[e] += k[r + i] * (a[np.maximum(e - i, 0)] + a[np.minimum(e + i, n - 1)])
+        pair = _rows(a, np.clip(t - i, 0, n - 1)) + _rows(a, np.clip(t + i, 0, n - 1))
+        pair *= k[r + i]
+        out += pair
     return out
 
 
@@ -71,10 +75,8 @@ def matched_filter(image, fwhm_px, out=None, block_rows=64):
         r1 = min(r0 + block_rows, n)
         lo, hi = max(r0 - r, 0), min(r1 + r, n)
         rows = ndimage.correlate1d(image[lo:hi], k, axis=1, output=np.float32, mode="nearest")
-        blk = _correlate_rows_symmetric(rows, k, np.empty_like(rows))
-        # Halo rows that are not the true image border were continued
-        # wrongly, but only rows >= r inside the halo are kept.
-        out[r0:r1] = blk[r0 - lo:r0 - lo + (r1 - r0)]
+        # The halo rows stand in for the neighbours; only a true image border is clamped.
+        _correlate_rows_symmetric(rows, k, out[r0:r1], r0 - lo, r1 - lo)
     return out
 
 
@@ -113,15 +115,22 @@ def filtered_noise_gain(image, filtered, mesh, step=8):
     return float(sf / si) if si > 0 else float("nan")
 
 
-def threshold_mask(filtered, mesh, level, strip_rows=512):
-    """Boolean map ``filtered > level * rms_map`` evaluated strip by strip."""
-    n_rows = filtered.shape[0]
+def threshold_mask(filtered, mesh, level, strip_rows=512, block=8):
+    """Boolean map ``filtered > level * rms_map``, strip by strip.
+
+    The noise map varies over tens of boxes, so it is evaluated once per
+    ``block`` x ``block`` pixels and repeated (an error far below 0.1 %).
+    """
+    n_rows, n_cols = filtered.shape
     mask = np.empty(filtered.shape, dtype=bool)
+    cols = np.minimum(np.arange(block // 2, n_cols + block - 1, block), n_cols - 1)[: -(-n_cols // block)]
     for r0 in range(0, n_rows, strip_rows):
-        sl = slice(r0, min(r0 + strip_rows, n_rows))
-        thr = mesh.evaluate(rows=sl, which="rms")
+        r1 = min(r0 + strip_rows, n_rows)
+        rows = np.minimum(np.arange(r0 + block // 2, r1 + block - 1, block), n_rows - 1)[: -(-(r1 - r0) // block)]
+        thr = mesh.evaluate(rows=rows, cols=cols, which="rms")
         thr *= np.float32(level)
-        np.greater(filtered[sl], thr, out=mask[sl])
+        thr = np.repeat(np.repeat(thr, block, axis=0), block, axis=1)[: r1 - r0, :n_cols]
+        np.greater(filtered[r0:r1], thr, out=mask[r0:r1])
     return mask
 
 
