@@ -124,6 +124,25 @@ class Fit:
         p = 2 * min(stats.chi2.cdf(chi2, self.dof), stats.chi2.sf(chi2, self.dof))
         return float(chi2), self.dof, float(p)
 
+    def weakest(self, top: int = 3) -> dict:
+        """Unknowns least determined by the data (as GNU Gama lists them), in two ways.
+
+        ``vif``: variance inflation factors ``Q_jj N_jj``, how much the
+        correlations inflate each unknown's variance over what it would have
+        alone, largest first. ``weakest_direction``: the eigenvector of the
+        smallest eigenvalue of the unit-diagonal normal matrix, its largest
+        components by name (the combination the plate determines worst).
+        """
+        N = np.linalg.inv(self.cov / self.variance_factor)
+        Ns = N / np.sqrt(np.outer(np.diag(N), np.diag(N)))
+        vif = np.diag(np.linalg.inv(Ns))
+        w, V = np.linalg.eigh(Ns)
+        order = np.argsort(-np.abs(V[:, 0]))[:top]
+        ranked = sorted(zip(self.names, vif), key=lambda t: -t[1])
+        return {"vif": {n: float(x) for n, x in ranked},
+                "weakest_direction": {"eigenvalue": float(w[0]),
+                                      "components": {self.names[i]: float(V[i, 0]) for i in order}}}
+
     def top_significance(self):
         """(t, p) of the highest distortion coefficient against zero, normal approximation."""
         n = self.layout.n_distortion

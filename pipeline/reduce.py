@@ -13,7 +13,7 @@ import numpy as np
 import yaml
 from astropy.table import Table
 
-from pipeline import adjust, identify, model, places
+from pipeline import adjust, classical, identify, model, places
 from pipeline.catalog import open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera
 from pipeline.errors import ConfigError, PipelineError, PlateError
@@ -263,6 +263,8 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
         "parameters": _param_block(fit),
         "plate_terms": list(fit.terms),
         "correlation": {"names": list(fit.names), "matrix": np.nan_to_num(corr).tolist()},
+        "weakest": fit.weakest(),
+        "classical_comparison": classical.compare_forms(obs, fit),
         "identification": ident.to_dict(),
         "adjustment": {"iterations": fit.n_iter, "converged": fit.converged, "k_crit": adjust.K_CRIT,
                        "snooping_rounds": fit.snooping_rounds, "linearisation_um": fit.linearisation_um,

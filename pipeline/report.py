@@ -153,12 +153,38 @@ def plate_report(red) -> str:
     curves = [("dr", rho, model.radial_distortion_um(rho, d["R_cm"], d["A"]),
                distortion_band_um(rho, d["R_cm"], red.fit.A_cov) if not d["fixed"] else None, "-")]
     body.append(curve_plot(curves, f"radial distortion, degree {d['degree']} (1-sigma band)"))
+    cmp = s.get("classical_comparison", {})
+    if cmp.get("available"):
+        dec, cl = cmp["decorrelated"], cmp["classical"]
+        rows = []
+        for i in range(max(len(dec["names"]), len(cl["names"])) - 6):
+            dn = dec["names"][6 + i] if 6 + i < len(dec["names"]) else None
+            cn = cl["names"][6 + i] if 6 + i < len(cl["names"]) else None
+            rows.append((dn or "", dec["correlation_c"].get(dn) if dn else None,
+                         dec["column_cosine_c"].get(dn) if dn else None, cn or "",
+                         (cl["correlation_c"] or {}).get(cn) if cn else None,
+                         cl["column_cosine_c"].get(cn) if cn else None))
+        body.append("<h2>Camera constant and distortion: decorrelated against classical form</h2>"
+                    f"<p>Decorrelated: rank {dec['rank']} of {dec['n_unknowns']}, condition {dec['condition']:.3g}. "
+                    f"Classical free polynomial with c: rank {cl['rank']} of {cl['n_unknowns']}, condition "
+                    f"{cl['condition']:.3g}: <b>{html.escape(cmp['verdict'])}</b>.</p>"
+                    + table(rows, ["decorrelated", "corr(c, .)", "column cosine with c", "classical",
+                                   "corr(c, .)", "column cosine with c"], left_cols=1))
+    weak = s.get("weakest")
+    if weak:
+        body.append("<h2>Weakest unknowns</h2><p>Variance inflation by correlation (largest first); the weakest "
+                    f"direction (eigenvalue {weak['weakest_direction']['eigenvalue']:.3g} of the unit-diagonal "
+                    "normal matrix): " + ", ".join(f"{n} {v:+.2f}" for n, v in
+                                                   weak['weakest_direction']['components'].items()) + "</p>"
+                    + table(list(weak["vif"].items())[:6], ["unknown", "variance inflation"]))
     body.append("<h2>Residuals</h2>" + _residual_plot(red.stars))
     return page(f"Plate {s['plate']}", "\n".join(body))
 
 
 def series_report(result, solutions) -> str:
-    """The series report.html: every plate's curve, the pooled curve with its band, coefficients over time."""
+    """The series report.html: every plate's curve, the pooled curve with its band, coefficients over time,
+    trends against temperature and date, and (where computed) the joint adjustment and the fixed-distortion gain.
+    """
     p = result["pooled"]
     R = p["R_cm"]
     rho = np.asarray(p["curve"]["r_cm"])
@@ -206,4 +232,123 @@ def series_report(result, solutions) -> str:
             a.set_xlabel("year")
         fig.tight_layout()
         body.append("<h2>Over time</h2>" + _png(fig))
+    # the sections below are nested so that the series stage owns all of its report
+    def _series_trends_html(result, solutions):
+        """Trend table and the camera constant against temperature and date (part of series_report)."""
+        trends = result.get("trends") or []
+        if not trends:
+            return []
+        rows = [(t["quantity"], t["against"], t["n"], t["slope"], t["slope_std"], t["slope_unit"], t["t"], t["p"],
+                 t["extra_std"], "yes" if t["significant"] else ("-" if t["significant"] is None else "no"))
+                for t in trends]
+        out = ["<h2>Trends</h2><p>Weighted linear regression of each plate's value (at the common degree) on "
+               "temperature and date; where the formal errors do not explain the scatter an extra variance is "
+               "added (Paule-Mandel), p from Student's t with n - 2 degrees of freedom. The camera constant is "
+               "regressed in um about the plates' mean.</p>"
+               + table(rows, ["quantity", "against", "n", "slope", "std", "unit", "t", "p", "extra std (y unit)",
+                              "significant (5%)"])]
+        by_plate = {s["plate"]: s for s in solutions}
+        D = result["pooled"]["degree"]
+        pts = []
+        for rec in result["plates"]:
+            s = by_plate.get(rec["plate"])
+            if not rec["used"] or s is None:
+                continue
+            tr = next((t for t in s["distortion"]["trials"] if t["degree"] == D), {})
+            temp = s.get("metadata", {}).get("weather", {}).get("temperature_c")
+            pts.append((rec["epoch_utc"], temp, tr.get("camera_constant_mm", s["camera_constant_mm"]["value"]),
+                        tr.get("camera_constant_std_mm", s["camera_constant_mm"]["std"])))
+        ct = [t for t in trends if t["quantity"] == "c" and t["slope"] is not None]
+        if pts and ct:
+            from astropy.time import Time
+            year = Time([p[0] for p in pts]).decimalyear
+            temp = np.array([np.nan if p[1] is None else p[1] for p in pts], float)
+            off = ct[0]["offset_mm"]
+            c_um = (np.array([p[2] for p in pts]) - off) * 1000
+            c_std = np.array([p[3] for p in pts]) * 1000
+            fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
+            for a, x, t in zip(ax, (temp, year), (("temperature", "T [deg C]"), ("date", "year"))):
+                a.errorbar(x, c_um, yerr=c_std, fmt="o", ms=3)
+                tr = next((q for q in ct if q["against"] == t[0]), None)
+                if tr is not None:
+                    xs = np.linspace(np.nanmin(x), np.nanmax(x), 2)
+                    a.plot(xs, tr["value_at_ref"] + tr["slope"] * (xs - tr["x_ref"]), "k-", lw=1,
+                           label=f"{tr['slope']:+.3g} +- {tr['slope_std']:.2g} {tr['slope_unit']} (p {tr['p']:.2g})")
+                    a.legend(fontsize=8)
+                a.set_xlabel(t[1])
+                a.set_ylabel(f"c - {off:.4f} mm [um]")
+            fig.tight_layout()
+            out.append(_png(fig))
+        return out
+
+
+    def _series_joint_html(result):
+        """The joint adjustment against the pooled mean (part of series_report)."""
+        if "joint" not in result:
+            return []
+        j, cmp_ = result["joint"], result["comparison"]
+        out = ["<h2>Joint adjustment of the series</h2><p>One adjustment of all pooled plates: a common "
+               "distortion, each plate its own orientation, camera constant and principal point (reduced through "
+               "the block structure). <b>Plate-to-plate variation of the distortion is not modelled</b> in it: its "
+               "covariance is the formal one of the star residuals, while the pooled covariance carries the "
+               "plate-to-plate variance tau^2 where the homogeneity test rejects.</p>",
+               table([("plates / stars", f"{j['n_plates']} / {j['n_stars']}"), ("sigma0 [um]", j["sigma0_um"]),
+                      ("variance factor", j["variance_factor"]), ("degrees of freedom", j["dof"]),
+                      ("iterations / converged", f"{j['iterations']} / {j['converged']}"),
+                      ("seconds", j["seconds"])]),
+               table([(c["name"], c["joint"], c["joint_std"], c["pooled"], c["pooled_std"], c["difference"],
+                       c["difference_in_pooled_std"]) for c in cmp_["coefficients"]],
+                     ["coefficient", "joint", "std", "pooled", "std", "joint - pooled", "in pooled std"])]
+        cv = cmp_["curve"]
+        rho = np.asarray(cv["r_cm"])
+        dj, dp = np.asarray(cv["joint_um"]), np.asarray(cv["pooled_um"])
+        fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+        ax[0].plot(rho, dp, "-", lw=2, label="pooled")
+        ax[0].fill_between(rho, dp - cv["pooled_band_um"], dp + np.asarray(cv["pooled_band_um"]), alpha=0.25)
+        ax[0].plot(rho, dj, "--", lw=1.5, label="joint")
+        ax[0].fill_between(rho, dj - cv["joint_band_um"], dj + np.asarray(cv["joint_band_um"]), alpha=0.25)
+        ax[0].set_ylabel("dr [um]")
+        ax[0].legend(fontsize=8)
+        ax[1].plot(rho, dj - dp, "k-", label="joint - pooled")
+        ax[1].fill_between(rho, -np.asarray(cv["pooled_band_um"]), cv["pooled_band_um"], alpha=0.2,
+                           label="pooled 1-sigma")
+        ax[1].axhline(0, color="0.5", lw=0.8)
+        ax[1].set_ylabel("difference [um]")
+        ax[1].legend(fontsize=8)
+        for a in ax:
+            a.set_xlabel("rho [cm]")
+        fig.tight_layout()
+        out.append(_png(fig) + f"<p>Largest |joint - pooled| over the radii carrying stars: "
+                               f"{cmp_['max_abs_difference_um']:.3g} um "
+                               f"({cmp_['max_difference_in_pooled_band']:.2g} of the pooled band).</p>")
+        return out
+
+
+    def _series_gain_html(result):
+        """Standard errors before and after applying the pooled distortion (part of series_report)."""
+        if "gain" not in result:
+            return []
+        g = result["gain"]
+        src = ", ".join(g["distortion"]["sources"])
+        same = g["distortion"]["is_this_series_pooled"]
+        out = [f"<h2>Gain of the fixed distortion</h2><p>{g['n_plates']} plates reduced again with the distortion "
+               f"held fixed (from {html.escape(src)}; this series' pooled distortion: "
+               f"{'yes' if same else 'no' if same is not None else '-'}). 'after' treats the distortion as exact; "
+               f"'after, total' adds the pooled distortion's own covariance.</p>",
+               table([(s["quantity"], s["unit"], s["median_std_before"], s["median_std_after"],
+                       s["median_std_after_total"], s["median_ratio"]) for s in g["summary"]],
+                     ["unknown", "unit", "median std before", "median std after", "after, total",
+                      "median ratio after/before"])]
+        out.append(table([(p["plate"], p["degree_before"], p["c"]["std_before"] * 1000, p["c"]["std_after"] * 1000,
+                           None if p["c"]["std_after_total"] is None else p["c"]["std_after_total"] * 1000,
+                           p["swing"]["std_before"] * 3600, p["swing"]["std_after"] * 3600,
+                           (p["c_after_mm"] - p["c_before_mm"]) * 1000) for p in g["plates"]],
+                         ["plate", "degree before", "std c before [um]", "after [um]", "after, total [um]",
+                          "std swing before [arcsec]", "after [arcsec]", "c after - before [um]"]))
+        return out
+
+    body.extend(_series_trends_html(result, solutions))
+    body.extend(_series_joint_html(result))
+    body.extend(_series_gain_html(result))
     return page(f"Series of camera {result['camera']}", "\n".join(body))
+

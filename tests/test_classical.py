@@ -1,0 +1,43 @@
+"""The classical free polynomial with c is found rank deficient; the decorrelated form is not."""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import adjust, classical
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_adjust import R_CM, _directions, _observe, _start, _truth  # noqa: E402
+
+
+def _fit(degree=7):
+    rng = np.random.default_rng(8)
+    truth = _truth([1.0e-2, -2.0e-5, 2.0e-8])
+    e = _directions(800, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 1.0, rng)
+    return obs, adjust.fit_plate(obs, _start(truth, degree), 1, R_CM)
+
+
+def test_classical_form_is_rank_deficient_and_said_so():
+    obs, fit = _fit()
+    cmp = classical.compare_forms(obs, fit)
+    dec, cl = cmp["decorrelated"], cmp["classical"]
+    assert dec["rank"] == dec["n_unknowns"] == 9
+    assert cl["n_unknowns"] == 10 and cl["rank"] == 9          # c and a1 are one unknown
+    assert cmp["classical_deficient"] and "not solved" in cmp["verdict"]
+    assert abs(cl["column_cosine_c"]["a1"]) > 0.99999           # the c column is the a1 column
+    assert abs(dec["correlation_c"]["A1"]) < 0.9                # decorrelated: c stands on its own
+    assert cl["correlation_c"] is None
+
+
+def test_weakest_unknowns_are_ranked():
+    _, fit = _fit()
+    w = fit.weakest()
+    vif = list(w["vif"].values())
+    assert vif == sorted(vif, reverse=True) and min(vif) >= 1.0 - 1e-9
+    # the decorrelated camera constant hardly shares its information; a shift of the principal point
+    # and a turn of the axis nearly are the same thing: they are the weakest
+    assert w["vif"]["c"] < 10
+    assert list(w["vif"])[0] in {"azimuth", "altitude", "x0", "y0"} and max(vif) > 100
+    comps = set(w["weakest_direction"]["components"])
+    assert comps & {"x0", "y0"} and comps & {"azimuth", "altitude"}
