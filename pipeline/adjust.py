@@ -184,28 +184,49 @@ def _stack(obs, params, parity, R_cm, A_fixed, terms=()):
     return x, y, Jx, Jy
 
 
+def _prior_rows(prior, n_par):
+    """Pseudo-observations of a prior ``(indices, values, weight matrix)``: (rows J, values, sqrt-weight)."""
+    idx, values, W = prior
+    L = np.linalg.cholesky(np.asarray(W, float))  # W = L L'; rows L' (A - A_prior) have unit weight
+    J = np.zeros((len(idx), n_par))
+    J[:, idx] = L.T
+    return J, L.T @ np.asarray(values, float), idx
+
+
 def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, max_iter=30, tol=1e-10,
-                 terms=()):
+                 terms=(), prior=None):
     """Weighted Gauss-Newton (Levenberg damping on a cost increase) on the used stars.
 
+    ``prior``: ``(indices, values, weight matrix)`` of a weighted prior on some
+    unknowns (a lens certificate), added as pseudo-observations.
     Returns (params, Ninv, n_iter, converged); Ninv in internal units, not yet scaled by the variance factor.
     """
     sx_mm, sy_mm = obs.sigma_x_um[used] / 1000.0, obs.sigma_y_um[used] / 1000.0
     p = np.r_[1 / sx_mm**2, 1 / sy_mm**2]
     sub = Observations(obs.x_mm[used], obs.y_mm[used], obs.sigma_x_um[used], obs.sigma_y_um[used], obs.e[used])
     params = np.array(params0, float)
+    if prior is not None:
+        Jp, yp, pidx = _prior_rows(prior, len(params))
+        p = np.r_[p, np.ones(len(yp))]
 
-    def cost(par):
+    def residuals(par):
         x, y = model.project(par, sub.e, parity, R_cm, A_fixed, terms)
         v = np.r_[sub.x_mm - x, sub.y_mm - y]
+        return v if prior is None else np.r_[v, yp - Jp @ par]
+
+    def design(par):
+        _, _, Jx, Jy = _stack(sub, par, parity, R_cm, A_fixed, terms)
+        return np.vstack([Jx, Jy] if prior is None else [Jx, Jy, Jp])
+
+    def cost(par):
+        v = residuals(par)
         return float(v @ (p * v))
 
     current = cost(params)
     lam = 0.0
     for it in range(1, max_iter + 1):
-        x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed, terms)
-        J = np.vstack([Jx, Jy])
-        v = np.r_[sub.x_mm - x, sub.y_mm - y]
+        J = design(params)
+        v = residuals(params)
         dx, Ninv = _normal_solve(J, p, v, allow_idle=True)
         trial = params + dx
         new = cost(trial)
@@ -220,14 +241,16 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
         params, previous, current = trial, current, new
         lam = lam / 10 if lam > 1e-3 else 0.0
         if abs(previous - current) <= tol * max(current, 1.0) or np.all(np.abs(dx) < 1e-13):
-            x, y, Jx, Jy = _stack(sub, params, parity, R_cm, A_fixed, terms)
-            _, Ninv = _normal_solve(np.vstack([Jx, Jy]), p, np.zeros(len(p)))
+            _, Ninv = _normal_solve(design(params), p, np.zeros(len(p)))
             return params, Ninv, it, True
     return params, Ninv, max_iter, False
 
 
-def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=()):
-    """Residuals (um), redundancy numbers, variance factor and standardised residuals."""
+def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=(), prior=None):
+    """Residuals (um), redundancy numbers, variance factor and standardised residuals.
+
+    A prior's pseudo-observations count in v'Pv and in the degrees of freedom.
+    """
     x, y, Jx, Jy = _stack(obs, params, parity, R_cm, A_fixed, terms)
     sx, sy = obs.sigma_x_um / 1000.0, obs.sigma_y_um / 1000.0
     vx, vy = (obs.x_mm - x) * 1000.0, (obs.y_mm - y) * 1000.0
@@ -236,6 +259,11 @@ def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=()):
     n_par = len(params)
     dof = 2 * int(used.sum()) - n_par
     vtpv = np.sum((vx[used] / obs.sigma_x_um[used]) ** 2 + (vy[used] / obs.sigma_y_um[used]) ** 2)
+    if prior is not None:
+        Jp, yp, _ = _prior_rows(prior, n_par)
+        r = yp - Jp @ params  # already whitened: dimensionless, like v/sigma of the stars
+        vtpv += float(r @ r)
+        dof += len(yp)
     vf = vtpv / dof
     s = np.sqrt(vf)
     # used stars: r = 1 - h; rejected ones are predicted, their residual variance grows: 1 + h
@@ -247,7 +275,7 @@ def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=()):
 
 
 def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=None, terms=(),
-              used=None, robust=True, k_crit=K_CRIT, max_rounds=60) -> Fit:
+              used=None, robust=True, k_crit=K_CRIT, max_rounds=60, prior=None) -> Fit:
     """Adjust one plate at the degree implied by ``len(params0)``; data snooping if ``robust``.
 
     ``params0`` is the start vector of ``Layout`` (internal units) for the
@@ -264,9 +292,11 @@ def fit_plate(obs: Observations, params0, parity: int, R_cm: float, *, A_fixed=N
     total_iter, rounds, converged = 0, 0, False
     sigma_ref = float(np.median(np.r_[obs.sigma_x_um[used], obs.sigma_y_um[used]]))
     while True:
-        params, Ninv, it, converged = gauss_newton(obs, used, params, parity, R_cm, A_fixed, terms=terms)
+        params, Ninv, it, converged = gauss_newton(obs, used, params, parity, R_cm, A_fixed, terms=terms,
+                                                   prior=prior)
         total_iter += it
-        vx, vy, rx, ry, wx, wy, vf, dof = _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms)
+        vx, vy, rx, ry, wx, wy, vf, dof = _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms,
+                                                       prior)
         if not robust or rounds >= max_rounds:
             break
         wmax = np.maximum(np.abs(wx), np.abs(wy))
@@ -342,7 +372,7 @@ def with_degree(params, layout: "model.Layout", degree: int) -> np.ndarray:
 
 
 def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_degree: int = 9,
-                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True, terms=()):
+                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True, terms=(), A0=None):
     """Palman's degree selection (plate-model.md).
 
     Fit degree 3, 5, 7, ...; the first degree 2n+1 whose top coefficient's
@@ -351,13 +381,15 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
     up to ``max_degree`` stops it, ``max_degree`` is taken; if degree 3 already
     stops it, the optimal degree is 1 (no distortion).
 
-    ``base0``: the six base unknowns (a longer vector's A and terms are ignored).
+    ``base0``: the six base unknowns (a longer vector's A and terms are ignored);
+    ``A0``: starting values of A1, A3, ... (a certificate), used where a degree has them.
     Returns (chosen Fit, list of trial records, dict of every Fit by degree).
     """
     terms = model.normalise_terms(terms)
     fits, trials = {}, []
-    layout = model.Layout(1, terms)
-    params = np.r_[np.asarray(base0[:6], float), np.zeros(2 * len(terms))]
+    A0 = np.zeros(0) if A0 is None else np.asarray(A0, float)
+    layout = model.Layout(2 * len(A0) + 1, terms)
+    params = np.r_[np.asarray(base0[:6], float), A0, np.zeros(2 * len(terms))]
     used = None
     chosen = None
     for degree in range(3, max_degree + 1, 2):

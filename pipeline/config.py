@@ -28,6 +28,7 @@ CAMERA_KEYS = {
     "position_sigma_um": (float, 2.0, "a-priori std of a measured coordinate when the star list gives none, um"),
     "axis_uncertainty_deg": (float, 3.0, "how far the approximate axis may be off, degrees"),
     "terms": (dict, None, "extra plate terms, off unless switched on"),
+    "certificate": (dict, None, "laboratory certificate: r_mm, dr_um lists, use start|prior|fixed, sigma_um, degree"),
 }
 TERM_KEYS = {
     "decentering": False,
@@ -49,6 +50,7 @@ class Camera:
     position_sigma_um: float = 2.0
     axis_uncertainty_deg: float = 3.0
     terms: dict = field(default_factory=lambda: dict(TERM_KEYS))
+    certificate: dict | None = None
     source: str = ""
 
     def to_dict(self) -> dict:
@@ -100,6 +102,9 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
         if not isinstance(v, bool):
             raise ConfigError(source, f"plate term '{k}' must be true or false")
         terms[k] = v
+    if values.get("certificate") is not None:
+        from pipeline.certificate import validate_certificate
+        values["certificate"] = validate_certificate(values["certificate"], str(source), values.get("max_degree", 9))
     return Camera(terms=terms, source=str(source), **values)
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import yaml
 from astropy.table import Table
 
-from pipeline import adjust, classical, identify, model, places
+from pipeline import adjust, certificate, classical, identify, model, places
 from pipeline.catalog import open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera
 from pipeline.errors import ConfigError, PipelineError, PlateError
@@ -77,6 +77,16 @@ def load_distortion(path, camera: Camera) -> dict:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
     return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
             "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+
+
+def _certificate(cam: Camera) -> dict | None:
+    """The camera's laboratory certificate in the decorrelated form of its R, or None."""
+    c = cam.certificate
+    if not c:
+        return None
+    conv = certificate.to_constrained(c["r_mm"], c["dr_um"], R_cm=cam.R_cm, degree=c["degree"],
+                                      sigma_um=c["sigma_um"], c_mm=cam.c_mm)
+    return {"use": c["use"], **conv}
 
 
 def weather_for(meta, camera: Camera) -> places.Weather:
@@ -160,22 +170,43 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
                               np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
     terms = model.normalise_terms(cam.terms)
     start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
+    cert = _certificate(cam)
+    if fixed is None and cert is not None and cert["use"] == "fixed":
+        fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
+                 "degree": cert["degree"], "camera": cam.name}
     try:
         if fixed is not None:
             fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms)
             trials = []
+        elif cert is not None and cert["use"] == "prior":
+            # the prior speaks of the coefficients of its own degree: that degree is fitted
+            if degree is not None and degree != cert["degree"]:
+                raise PipelineError(f"--degree {degree} differs from the certificate's degree {cert['degree']} "
+                                    f"used as a prior")
+            layout = model.Layout(cert["degree"], terms)
+            p0 = adjust.with_degree(start, model.Layout(1, terms), cert["degree"])
+            p0[layout.a_slice] = cert["A"]
+            idx = np.arange(layout.a_slice.start, layout.a_slice.stop)
+            prior = (idx, cert["A"], np.linalg.inv(np.asarray(cert["A_cov"])))
+            fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
+            trials = [adjust.trial_record(obs, fit)]
         elif degree is not None:
+            layout = model.Layout(degree, terms)
             p0 = adjust.with_degree(start, model.Layout(1, terms), degree)
+            if cert is not None:
+                p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
+                                                        degree)[6:]
             fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
             trials = [adjust.trial_record(obs, fit)]
         else:
             fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
-                                                  terms=terms)
+                                                  terms=terms, A0=cert["A"] if cert else None)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
+    solution["certificate"] = cert
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
 
