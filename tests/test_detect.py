@@ -123,7 +123,8 @@ def tab_pos(scene):
 
 @pytest.fixture(scope="module")
 def tab_neg(scene):
-    return detect_stars(scene["neg"], pixsize_um=(25.0, 20.0))
+    # This negative is a linear inversion of the counts, so it is measured linearly.
+    return detect_stars(scene["neg"], pixsize_um=(25.0, 20.0), scale="linear")
 
 
 def match(tab, x, y, tol=1.0):
@@ -164,7 +165,7 @@ def test_polarity_decided_from_data(tab_pos, tab_neg):
 
 
 def test_forced_polarity_and_same_positions(scene, tab_pos, tab_neg):
-    forced = detect_stars(scene["neg"], pixsize_um=(25.0, 20.0), polarity="negative")
+    forced = detect_stars(scene["neg"], pixsize_um=(25.0, 20.0), polarity="negative", scale="linear")
     assert forced.meta["polarity"] == "negative"
     assert len(forced) == len(tab_neg)
     # The negative is the same noise realisation scaled: the same positions.
@@ -244,6 +245,45 @@ def test_saturated_stars_flagged_and_placed(scene, tab_pos, tab_neg):
     assert not np.any(np.asarray(tab_pos["saturated"])[j[found]])
     assert tab_pos.meta["saturation"] == SAT
     assert tab_neg.meta["saturation"] == pytest.approx(40000.0 - 5.0 * SAT)
+
+
+def test_transmission_negative_measured_in_density():
+    """A negative scanned in transmission: counts = C 10^-(fog + stars), grain in density, cores clipped."""
+    size = (700, 700)
+    x, y, snr, rng = isolated_field(n_side=15, size=size, seed=21)
+    sigma_d = 0.01                                      # grain, density
+    flux_d = snr * sigma_d * np.sqrt(4 * np.pi) * S_PX  # density x px^2
+    sat_idx = np.arange(3, x.size, 12)
+    flux_d[sat_idx] = 60.0                              # peak ~5.6 D before the clip at 2.2 + fog
+    rr, cc = np.mgrid[0:size[0], 0:size[1]]
+    fog = 0.4 + 4e-4 * cc + 2e-4 * rr                   # a strong fog gradient (0.4 .. 0.8 D)
+    dens = fog + rng.normal(0, sigma_d, size)
+    render(size, x, y, flux_d, S_PX, out=dens)
+    dens = np.minimum(dens, 2.2)
+    img = np.rint(50000.0 * 10.0 ** (-dens)).astype(np.uint16)
+    tab = detect_stars(img, pixsize_um=25.0)
+    assert tab.meta["polarity"] == "negative" and tab.meta["scale"] == "density"
+    found, j = match(tab, x, y)
+    assert found[snr > 10].all()
+    err = np.hypot(np.asarray(tab["col"])[j] - x, np.asarray(tab["row"])[j] - y)
+    assert np.all(np.asarray(tab["saturated"])[j[sat_idx]])
+    assert err[sat_idx].max() < 0.05
+    # Unsaturated stars at the bound, in density units.
+    ok = found & (snr > 10)
+    ok[sat_idx] = False
+    crb = np.array([crb_pixel(f, sigma=sigma_d) for f in flux_d[ok]])
+    ex = np.asarray(tab["col"])[j[ok]] - x[ok]
+    ey = np.asarray(tab["row"])[j[ok]] - y[ok]
+    assert np.sqrt(np.mean(np.r_[ex / crb, ey / crb] ** 2)) < 1.3
+    # The background column is the sky in counts.
+    near = ok & (snr < 30)
+    sky = 50000.0 * 10.0 ** (-(0.4 + 4e-4 * x[near] + 2e-4 * y[near]))
+    assert np.allclose(np.asarray(tab["background"])[j[near]], sky, rtol=0.03)
+    # On the linear scale the fog's multiplicative gradient skews the clipped images.
+    lin = detect_stars(img, pixsize_um=25.0, scale="linear")
+    fl, jl = match(lin, x[sat_idx], y[sat_idx])
+    err_lin = np.hypot(np.asarray(lin["col"])[jl] - x[sat_idx], np.asarray(lin["row"])[jl] - y[sat_idx])
+    assert np.sqrt(np.mean(err_lin ** 2)) > 2 * np.sqrt(np.mean(err[sat_idx] ** 2))
 
 
 def test_dust_and_hair_flagged(scene, tab_pos, tab_neg):
@@ -380,3 +420,7 @@ def test_user_errors():
         detect_stars(np.zeros((50, 50)), pixsize_um=25.0, polarity="dark")
     with pytest.raises(PlateError, match="pixel size"):
         detect_stars(np.zeros((50, 50)), pixsize_um=-1.0)
+    with pytest.raises(PlateError, match="scale"):
+        detect_stars(np.zeros((50, 50)), pixsize_um=25.0, scale="log")
+    with pytest.raises(PlateError, match="density"):
+        detect_stars(np.zeros((50, 50)), pixsize_um=25.0, polarity="positive", scale="density")

@@ -145,6 +145,8 @@ def add_detect_parser(subparsers):
                    help="stars dark on bright (negative) or bright on dark (positive); "
                         "default: the camera's setting, else auto")
     p.add_argument("--camera", default=None, help="camera config (name or path), for its polarity")
+    p.add_argument("--scale", choices=("auto", "linear", "density"), default="auto",
+                   help="measure on the counts or on density -log10(counts) (default: density for negatives)")
     p.add_argument("--threshold", type=float, default=5.0, help="detection threshold, filtered-noise sigma")
     p.add_argument("--fwhm", type=float, default=None, help="stellar FWHM in pixels (default: measured)")
     p.add_argument("--saturation", type=float, default=None, help="clip level, image units (default: from data)")
@@ -162,7 +164,7 @@ def cmd_detect(args):
         if polarity is None and getattr(args, "camera", None):
             from pipeline.config import load_camera
             polarity = load_camera(args.camera).polarity
-        kwargs = dict(polarity=polarity or "auto", threshold_sigma=args.threshold,
+        kwargs = dict(polarity=polarity or "auto", scale=args.scale, threshold_sigma=args.threshold,
                       fwhm_px=args.fwhm, saturation=args.saturation, verbose=not args.quiet)
         if args.pixsize:
             kwargs["pixsize_um"] = tuple(args.pixsize) if len(args.pixsize) == 2 else args.pixsize[0]

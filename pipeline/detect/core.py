@@ -4,7 +4,8 @@ Stages (each a function that a later tiled driver can call per tile):
 
 1. background and noise mesh on the raw scan (:mod:`.background`);
 2. polarity from the tails of the background-subtracted pixels, then the
-   image is turned bright-on-dark;
+   image is turned bright-on-dark: a negative (scanned in transmission) by
+   default into photographic density ``-log10(counts)``, a positive as it is;
 3. matched filter, threshold in units of the filtered noise, 8-connected
    components, peaks split where the filtered image dips (:mod:`.segment`);
 4. per source a batched Gaussian fit with local background on a stamp,
@@ -36,6 +37,7 @@ from pipeline.detect.segment import (
     split_peaks, threshold_mask)
 
 POLARITIES = ("auto", "negative", "positive")
+SCALES = ("auto", "linear", "density")
 DEFAULT_FWHM_PX = 3.0
 STRIP_ROWS = 512
 
@@ -49,7 +51,7 @@ class _Segmentation:
     fwhm_px: float
 
 
-def decide_polarity(sub, mesh, k_sigma=5.0, step=2):
+def decide_polarity(image, mesh, k_sigma=5.0, step=2):
     """Whether stars are bright (``"positive"``) or dark (``"negative"``) on the sky.
 
     Counts the background-subtracted pixels beyond ``+k_sigma`` and beyond
@@ -57,9 +59,10 @@ def decide_polarity(sub, mesh, k_sigma=5.0, step=2):
 
     Parameters
     ----------
-    sub : ndarray
-        Image minus the background map (raw polarity).
+    image : ndarray
+        The scan (raw polarity).
     mesh : BackgroundMesh
+        Its background mesh.
     k_sigma : float
     step : int
         Sub-lattice step (every ``step``-th row and column are counted).
@@ -71,10 +74,11 @@ def decide_polarity(sub, mesh, k_sigma=5.0, step=2):
         Pixel counts in the two tails.
     """
     n_hi = n_lo = 0
-    for r0 in range(0, sub.shape[0], STRIP_ROWS):
-        sl = slice(r0, min(r0 + STRIP_ROWS, sub.shape[0]), step)
-        thr = mesh.evaluate(rows=sl, cols=slice(None, None, step), which="rms") * np.float32(k_sigma)
-        block = sub[sl, ::step]
+    for r0 in range(0, image.shape[0], STRIP_ROWS):
+        sl = slice(r0, min(r0 + STRIP_ROWS, image.shape[0]), step)
+        cs = slice(None, None, step)
+        thr = mesh.evaluate(rows=sl, cols=cs, which="rms") * np.float32(k_sigma)
+        block = image[sl, cs] - mesh.evaluate(rows=sl, cols=cs)
         n_hi += int(np.count_nonzero(block > thr))
         n_lo += int(np.count_nonzero(block < -thr))
     return ("positive" if n_hi >= n_lo else "negative"), n_hi, n_lo
@@ -147,8 +151,13 @@ def _neighbour_masks(src_r, src_c, reach, half, members, all_r, all_c, all_val, 
     return bad
 
 
-def _measure(seg, work, raw, sign, sat_level, mesh, h_max=40, say=None):
-    """Fit every source of a segmentation; returns a dict of per-source arrays (pixel units)."""
+def _measure(seg, work, raw, sign, sat_level, mesh, bkg_to_raw, h_max=40, say=None):
+    """Fit every source of a segmentation; returns a dict of per-source arrays (pixel units).
+
+    ``sign`` is the raw polarity (+1 bright stars), for the saturation test on
+    ``raw``; ``bkg_to_raw(level, b)`` turns the mesh level plus the fitted
+    local sky (working units) into raw image units.
+    """
     src = seg.sources
     comps = seg.comps
     n = src.row.size
@@ -224,7 +233,7 @@ def _measure(seg, work, raw, sign, sat_level, mesh, h_max=40, say=None):
         out["theta"][m] = np.where(ok, theta, np.nan)
         out["fwhm_err"][m] = np.where(ok, s_fwhm, np.nan)
         out["ell_err"][m] = np.where(ok, s_ell, np.nan)
-        out["bkg"][m] = level_raw[m] + sign * np.where(ok, p[:, 3], b0)
+        out["bkg"][m] = bkg_to_raw(level_raw[m], np.where(ok, p[:, 3], b0))
         out["fit_ok"][m] = ok
         out["edge_stamp"][m] = ~inside.all(axis=(1, 2))
         if say:
@@ -245,7 +254,7 @@ def _estimate_fwhm(meas):
     return float(np.median(meas["fwhm"][good]))
 
 
-def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, threshold_sigma=5.0,
+def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, threshold_sigma=5.0, scale="auto",
                  fwhm_px=None, box_px=64, min_area=2, edge_margin_px=None, dip_sigma=4.0,
                  sharp_ratio=0.75, max_ellipticity=0.5, verbose=False):
     """Detect and measure the star images of a scanned plate.
@@ -266,6 +275,13 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         if the cores are clipped flat.
     threshold_sigma : float
         Detection threshold in units of the matched-filtered noise.
+    scale : {"auto", "linear", "density"}
+        Pixel scale the stars are measured on. ``"density"``: photographic
+        density ``-log10(counts)`` of a negative scanned in transmission, in
+        which fog adds, grain is uniform and star images keep their shape
+        (flux, peak and noise are then in density units); ``"linear"``: the
+        counts as they are (bright-on-dark after the flip); ``"auto"``:
+        density for negatives, linear for positives.
     fwhm_px : float, optional
         Stellar FWHM for the matched filter, pixels. Default: 3 px, then
         the median FWHM of the fitted stars if that differs by over 30 %.
@@ -292,9 +308,10 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     -------
     astropy.table.Table
         One row per source, sorted by flux (descending): ``x_mm, y_mm``
-        (plate frame), ``flux`` (background-subtracted, image units x
-        pixels, bright-on-dark), ``sigma_x_um, sigma_y_um`` (standard errors
-        of the position), ``col, row`` (pixels), ``peak`` (image units),
+        (plate frame), ``flux`` (background-subtracted, bright-on-dark, in
+        working units x pixels: counts, or density when ``meta["scale"]`` is
+        ``"density"``), ``sigma_x_um, sigma_y_um`` (standard errors
+        of the position), ``col, row`` (pixels), ``peak`` (working units),
         ``fwhm_px``, ``ellipticity`` (1 - b/a), ``theta_deg`` (major axis
         from +col towards +row), ``background`` (local sky, raw image units),
         ``snr`` (flux / its error), ``flags`` (bits of
@@ -310,6 +327,8 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     raw = np.asarray(image)
     if raw.ndim != 2 or min(raw.shape) < 16:
         raise PlateError("<image>", f"detection needs a 2-D image of at least 16 x 16 pixels, got shape {raw.shape}")
+    if scale not in SCALES:
+        raise PlateError("<image>", f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
     if polarity not in POLARITIES:
         raise PlateError("<image>", f"polarity must be one of {', '.join(POLARITIES)}, got {polarity!r}")
     px_um = np.broadcast_to(np.asarray(pixsize_um, dtype=float), (2,))
@@ -319,28 +338,50 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         raw = np.ascontiguousarray(raw)
     n_rows, n_cols = raw.shape
 
-    work = raw.astype(np.float32)             # the one full-size working copy
     if raw.dtype.kind == "f":
-        bad = ~np.isfinite(work)
+        bad = ~np.isfinite(raw)
         if bad.any():
-            work[bad] = np.median(work[~bad]) if (~bad).any() else 0.0
-    mesh = estimate_background(work, box_px=box_px)
-    subtract_background(work, mesh, out=work, strip_rows=STRIP_ROWS)
-    if say:
-        say(f"background mesh {mesh.level.shape[0]}x{mesh.level.shape[1]} boxes of {box_px} px, "
-            f"sky {np.median(mesh.level):.1f}, noise {mesh.global_rms:.2f}")
-
+            raw = raw.copy()
+            raw[bad] = np.median(raw[~bad]) if (~bad).any() else 0.0
+    elif raw.dtype.kind not in "ui":
+        raise PlateError("<image>", f"the scan must hold integers or floats, got {raw.dtype}")
+    # The mesh and the polarity need only a sample of the raw pixels.
+    mesh = estimate_background(raw, box_px=box_px)
     if polarity == "auto":
-        pol, n_hi, n_lo = decide_polarity(work, mesh)
+        pol, n_hi, n_lo = decide_polarity(raw, mesh)
     else:
         pol, n_hi, n_lo = polarity, -1, -1
     sign = 1.0 if pol == "positive" else -1.0
-    if sign < 0:
-        np.negative(work, out=work)
     if say:
         say(f"polarity {pol} (tails: {n_hi} bright, {n_lo} dark pixels)")
-
     sat_level = float(saturation) if saturation is not None else find_saturation(raw, sign, mesh)
+    if scale == "density" and sign > 0:
+        raise PlateError("<image>", "the density scale is for negatives (stars dark in transmission)")
+    density = scale == "density" or (scale == "auto" and sign < 0)
+    if density:
+        # Transmission -> photographic density, where fog is additive, grain
+        # has one level and star images keep their shape: D = -log10(counts)
+        # (the scanner's unknown full scale is a constant the sky absorbs).
+        floor = max(1e-4 * float(np.median(mesh.level)), 1e-30)
+        work = _density(raw, floor)           # the one full-size working copy
+        mesh = estimate_background(work, box_px=box_px)
+        subtract_background(work, mesh, out=work, strip_rows=STRIP_ROWS)
+
+        def bkg_to_raw(level, b):
+            return 10.0 ** (-(level + b))
+    else:
+        work = raw.astype(np.float32)         # the one full-size working copy
+        subtract_background(work, mesh, out=work, strip_rows=STRIP_ROWS)
+        if sign < 0:
+            np.negative(work, out=work)
+
+        def bkg_to_raw(level, b):
+            return level + sign * b
+    if say:
+        say(f"background mesh {mesh.level.shape[0]}x{mesh.level.shape[1]} boxes of {box_px} px "
+            f"({'density' if density else 'linear'} scale), sky {np.median(mesh.level):.4g}, "
+            f"noise {mesh.global_rms:.4g}")
+
     def sat_test(raw_window):
         if sat_level is None:
             return None
@@ -357,7 +398,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         if say:
             say(f"kernel FWHM {fwhm_k:.2f} px: {seg.comps.n} components, {seg.sources.row.size} sources "
                 f"(filtered noise gain {seg.gain:.3f})")
-        meas = _measure(seg, work, raw, sign, sat_level, mesh, say=say)
+        meas = _measure(seg, work, raw, sign, sat_level, mesh, bkg_to_raw, say=say)
         est = _estimate_fwhm(meas) if fwhm_px is None else None
         if est is None or abs(est / fwhm_k - 1.0) < 0.3 or attempt == 2:
             break
@@ -366,6 +407,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
                        sharp_ratio, max_ellipticity)
     tab.meta.update({
         "polarity": pol, "polarity_tail_pixels": [n_hi, n_lo],
+        "scale": "density" if density else "linear",
         "pixsize_um": [float(px_um[0]), float(px_um[1])],
         "naxis1": int(n_cols), "naxis2": int(n_rows),
         "fwhm_kernel_px": fwhm_k, "threshold_sigma": float(threshold_sigma),
@@ -380,6 +422,20 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         say(f"{len(tab)} sources, {int(tab['artefact'].sum())} artefacts, "
             f"{int(tab['saturated'].sum())} saturated")
     return tab
+
+
+def _density(raw, floor):
+    """``-log10(max(raw, floor))`` as float32; 8/16-bit scans through a look-up table."""
+    if raw.dtype.kind in "ui" and raw.dtype.itemsize <= 2:
+        lo = int(np.iinfo(raw.dtype).min)
+        values = np.arange(lo, int(np.iinfo(raw.dtype).max) + 1, dtype=np.float64)
+        lut = (-np.log10(np.maximum(values, floor))).astype(np.float32)
+        return lut[raw.astype(np.intp) - lo] if lo else lut[raw]
+    work = raw.astype(np.float32)
+    np.maximum(work, np.float32(floor), out=work)
+    np.log10(work, out=work)
+    np.negative(work, out=work)
+    return work
 
 
 def _window_mesh(mesh, r0, c0, nr, nc):
@@ -437,8 +493,9 @@ def _build_table(seg, meas, px_um, shape, sign, sat_level, edge_margin_px, sharp
     t["flags"] = flags[order]
     for name in ("saturated", "blended", "edge", "artefact"):
         t[name] = (flags[order] & af.FLAG_BITS[name]) != 0
-    t["flux"].description = "background-subtracted flux (stars positive), image units x pixels"
-    t["peak"].description = "fitted peak above the local sky (extrapolated for saturated images), image units"
+    t["flux"].description = ("background-subtracted flux (stars positive), working units x pixels "
+                             "(counts, or density for meta scale = density)")
+    t["peak"].description = "fitted peak above the local sky (extrapolated for saturated images), working units"
     t["background"].description = "local sky at the star, raw image units"
     t["sigma_x_um"].description = "standard error of x from the fit covariance"
     t["sigma_y_um"].description = "standard error of y from the fit covariance"
