@@ -6,7 +6,8 @@
 The scan: pixel-integrated Gaussian stars (FWHM ``--fwhm`` px) at random
 sub-pixel positions, fluxes log-uniform in matched-filter S/N from 5 to
 ``--snr-max``, a fog gradient, background-limited Gaussian noise, 16-bit,
-clipped at ``--saturation``; optionally a negative (dark stars on bright).
+clipped at ``--saturation``; optionally a negative (dark stars on bright,
+a linear inversion of the counts, so measured with ``scale="linear"``).
 sep (``pip install sep==1.4.1``, the ``bench`` extra) runs Background +
 extract (matched Gaussian filter of the true FWHM, the same threshold) +
 winpos; it is given the bright-on-dark float32 image (the flip is not timed
@@ -158,7 +159,9 @@ def main(argv=None):
     isolated = dnn > 4.0 * args.fwhm
 
     t0 = time.perf_counter()
-    tab = detect_stars(img, pixsize_um=25.0, threshold_sigma=args.threshold)
+    # The simulated negative is a linear inversion of the counts (not a
+    # transmission scan), so both codes measure on the linear scale.
+    tab = detect_stars(img, pixsize_um=25.0, threshold_sigma=args.threshold, scale="linear")
     t_ours = time.perf_counter() - t0
     good = ~np.asarray(tab["artefact"])
     ours = score(np.asarray(tab["col"]), np.asarray(tab["row"]), x, y, snr, crb, isolated, good)

@@ -370,8 +370,8 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         def bkg_to_raw(level, b):
             return 10.0 ** (-(level + b))
     else:
-        work = raw.astype(np.float32)         # the one full-size working copy
-        subtract_background(work, mesh, out=work, strip_rows=STRIP_ROWS)
+        # The one full-size working copy, converted and sky-subtracted in one pass.
+        work = subtract_background(raw, mesh, strip_rows=STRIP_ROWS)
         if sign < 0:
             np.negative(work, out=work)
 
