@@ -470,6 +470,10 @@ def _build_table(seg, meas, px_um, shape, sign, sat_level, edge_margin_px, sharp
         elong = np.sqrt(comps.var_major[li] / np.maximum(comps.var_minor[li], 1e-12))
     linear = af.linear_flags(meas["ell"], meas["ell_err"], elong, np.sqrt(comps.var_major[li]),
                              n_src_comp, meas["fit_ok"], seg.fwhm_px, max_ellipticity)
+    # A faint star's component above the threshold can be a sliver; only a
+    # component longer than any star pair is a hair at any S/N.
+    very_long = (elong > 4.0) & (np.sqrt(comps.var_major[li]) > 4.0 * seg.fwhm_px)
+    linear &= (snr >= 10) | very_long
     flags[sharp] |= af.SHARP | af.ARTEFACT
     flags[linear] |= af.LINEAR | af.ARTEFACT
 
