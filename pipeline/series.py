@@ -154,6 +154,139 @@ def coefficient_statistics(A, var):
     return out
 
 
+# --------------------------------------------------------------------------------------------
+# Trends: the camera constant and the coefficients against temperature and date
+# --------------------------------------------------------------------------------------------
+
+def _wls_line(x, y, w):
+    """Weighted straight line y = a + b x: (a, b, covariance of (a, b) from the weights alone, chi2)."""
+    X = np.c_[np.ones_like(x), x]
+    N = X.T @ (X * w[:, None])
+    cov = np.linalg.inv(N)
+    a, b = cov @ (X.T @ (w * y))
+    r = y - a - b * x
+    return a, b, cov, float(np.sum(w * r * r))
+
+
+def weighted_trend(x, y, sigma) -> dict:
+    """Weighted linear regression of ``y`` on ``x`` with its significance.
+
+    The plates' formal errors ``sigma`` seldom explain the whole scatter about
+    a line (the camera constant has a random part of its own), so an extra
+    variance ``s^2`` is added to every ``sigma^2`` where the chi-square exceeds
+    its degrees of freedom, chosen so that it equals them (Paule-Mandel). The
+    slope's standard error then carries the real scatter, and ``t = b / se``
+    is judged against Student's t with ``n - 2`` degrees of freedom.
+
+    Parameters
+    ----------
+    x, y, sigma : array_like
+        Abscissa, ordinate and the ordinate's standard errors (same unit as y).
+
+    Returns
+    -------
+    dict
+        ``n``, ``x_ref`` (mean x; the line is ``value_at_ref + slope (x - x_ref)``),
+        ``value_at_ref``, ``value_at_ref_std``, ``slope``, ``slope_std``, ``t``,
+        ``p`` (two-sided), ``dof``, ``chi2`` (before the extra variance),
+        ``extra_std`` (s), ``significant`` (p < 0.05). With fewer than three
+        points or no spread in x the figures are None.
+    """
+    from scipy.optimize import brentq
+
+    x, y, sigma = (np.asarray(v, float) for v in (x, y, sigma))
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(sigma) & (sigma > 0)
+    x, y, sigma = x[ok], y[ok], sigma[ok]
+    n = len(x)
+    empty = {"n": n, "x_ref": None, "value_at_ref": None, "value_at_ref_std": None, "slope": None,
+             "slope_std": None, "t": None, "p": None, "dof": max(n - 2, 0), "chi2": None, "extra_std": None,
+             "significant": None}
+    if n < 3 or np.ptp(x) == 0:
+        return empty
+    x_ref = float(np.mean(x))
+    dx = x - x_ref
+    dof = n - 2
+    _, _, _, chi2_0 = _wls_line(dx, y, 1 / sigma**2)
+
+    def excess(s2):
+        return _wls_line(dx, y, 1 / (sigma**2 + s2))[3] - dof
+
+    s2 = 0.0
+    if chi2_0 > dof:
+        hi = float(np.var(y)) + float(np.max(sigma)) ** 2
+        while excess(hi) > 0:
+            hi *= 4
+        s2 = brentq(excess, 0.0, hi, xtol=1e-14 * hi, rtol=1e-12)
+    a, b, cov, _ = _wls_line(dx, y, 1 / (sigma**2 + s2))
+    se = float(np.sqrt(cov[1, 1]))
+    t = float(b / se)
+    p = float(2 * stats.t.sf(abs(t), dof))
+    return {"n": n, "x_ref": x_ref, "value_at_ref": float(a), "value_at_ref_std": float(np.sqrt(cov[0, 0])),
+            "slope": float(b), "slope_std": se, "t": t, "p": p, "dof": dof, "chi2": chi2_0,
+            "extra_std": float(np.sqrt(s2)), "significant": p < P_HOMOGENEITY}
+
+
+def _temperature_c(sol):
+    return sol.get("metadata", {}).get("weather", {}).get("temperature_c")
+
+
+def _decimal_year(epochs):
+    from astropy.time import Time
+
+    return Time(list(epochs), scale="utc").decimalyear
+
+
+def series_trends(solutions, degree: int) -> list[dict]:
+    """Trends of the camera constant and of every coefficient against temperature and date.
+
+    Each plate contributes its trial at the common ``degree`` (the camera
+    constant of that trial, since c correlates with the distortion), so the
+    figures are those that were pooled. The camera constant is regressed as
+    ``c - offset_mm`` in um (slope in um per degree C, um per year; the
+    record's ``offset_mm`` is the plates' mean c), the coefficients in their
+    own units.
+
+    Returns
+    -------
+    list of dict
+        One per (quantity, against) pair: ``quantity`` (c, A1, A3, ...),
+        ``against`` (temperature | date), ``x_unit``, ``y_unit``,
+        ``slope_unit`` and the figures of ``weighted_trend``.
+    """
+    rows = []
+    for s in solutions:
+        t = _trial(s, degree)
+        if t is None:
+            continue
+        own = s.get("camera_constant_mm", {"value": np.nan, "std": np.nan})
+        c = t.get("camera_constant_mm", own["value"])
+        c_std = t.get("camera_constant_std_mm", own["std"])
+        temp = _temperature_c(s)
+        rows.append((s["epoch_utc"], np.nan if temp is None else float(temp), c, c_std, t["A"], t["A_std"]))
+    if not rows:
+        return []
+    year = _decimal_year([r[0] for r in rows])
+    temp = np.array([r[1] for r in rows])
+    c = np.array([r[2] for r in rows])
+    c_std = np.array([r[3] for r in rows])
+    A = np.array([r[4] for r in rows])
+    A_std = np.array([r[5] for r in rows])
+    c_ref = float(np.nanmean(c)) if np.isfinite(c).any() else 0.0
+    quantities = [("c", (c - c_ref) * 1000.0, c_std * 1000.0, "um")]
+    quantities += [(f"A{2 * j + 1}", A[:, j], A_std[:, j], model.parameter_unit(f"A{2 * j + 1}"))
+                   for j in range(A.shape[1])]
+    out = []
+    for name, y, sig, unit in quantities:
+        for against, x, x_unit in (("temperature", temp, "degC"), ("date", year, "yr")):
+            rec = {"quantity": name, "against": against, "x_unit": x_unit, "y_unit": unit,
+                   "slope_unit": f"{unit}/{x_unit}"}
+            rec.update(weighted_trend(x, y, sig))
+            if name == "c":
+                rec["offset_mm"] = c_ref  # y is c - offset_mm, in um
+            out.append(rec)
+    return out
+
+
 def pool_series(solutions, camera=None, degree=None) -> dict:
     """Pool the distortion of a series of plate solutions (see the module docstring)."""
     cams = {s["camera"] for s in solutions}
@@ -220,8 +353,10 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
                 rec["reason"] = (f"disagrees with the series: Mahalanobis distance^2 {d2[i]:.1f} > {bound:.1f} "
                                  f"(chi2 {m} dof, {OUTLIER_QUANTILE:.1%})")
     rho_max = max(s["distortion"].get("rho_max_cm", R) for s in solutions if s["camera"] == camera)
+    rho_min = min(s["distortion"].get("rho_min_cm", 0.0) for s in solutions if s["camera"] == camera)
     rho = np.linspace(0.0, rho_max, 121)
     from pipeline.report import distortion_band_um
+    used_sols = [s for s, rec in zip(solutions, plates) if rec["used"]]
     return {
         "camera": camera,
         "n_plates": len(solutions),
@@ -236,6 +371,8 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
         },
         "coefficients": coeffs,
         "homogeneity": homog,
+        "trends": series_trends(used_sols, D),
+        "rho_range_cm": [rho_min, rho_max],
         "plates": plates,
         "method": {"pooling": "full-covariance weighted mean", "homogeneity": "chi-square, p < 0.05 rejects",
                    "extra_variance": "diag(tau^2) by REML where the vector test rejects",
@@ -309,3 +446,187 @@ def write_series(result, solutions, out_dir) -> Path:
         (tmp / "distortion.yaml").write_text(distortion_yaml(result))
         (tmp / "report.html").write_text(series_report(result, solutions))
     return Path(out_dir)
+
+
+# --------------------------------------------------------------------------------------------
+# The gain of applying the pooled distortion, and the joint adjustment
+# --------------------------------------------------------------------------------------------
+
+GAIN_QUANTITIES = (("c", "c", "mm"), ("x0", "x0", "mm"), ("y0", "y0", "mm"),
+                   ("azimuth", "azimuth", "deg"), ("altitude", "altitude", "deg"), ("swing", "swing", "deg"))
+
+
+def _param_cov(sol):
+    """Names and a-posteriori covariance (reporting units) of a solution's unknowns."""
+    p = sol["parameters"]
+    std = np.asarray(p["std"], float)
+    corr = np.asarray(sol["correlation"]["matrix"], float) if "correlation" in sol else np.eye(len(std))
+    return list(p["names"]), corr * np.outer(std, std)
+
+
+def _carried_variance(free_sol, pooled) -> dict | None:
+    """Variance of each own unknown that the pooled distortion's own uncertainty adds when it is held fixed.
+
+    Holding A at the pooled value moves an own unknown x by ``g dA`` with
+    ``g = C_xA C_AA^-1`` of the plate's free solution (the regression of x on
+    A), so the error of the pooled A adds ``g C_pool g'``. Needs the free
+    solution at the pooled degree; None otherwise.
+    """
+    names, C = _param_cov(free_sol)
+    a_idx = [i for i, n in enumerate(names) if n.startswith("A")]
+    if len(a_idx) != len(pooled["A"]):
+        return None
+    Cp = np.asarray(pooled["A_cov"], float)
+    out = {}
+    for name, _, _ in GAIN_QUANTITIES:
+        i = names.index(name)
+        g = np.linalg.solve(C[np.ix_(a_idx, a_idx)], C[i, a_idx])
+        out[name] = float(g @ Cp @ g)
+    return out
+
+
+def reduction_gain(before, after, pooled=None) -> dict:
+    """Standard errors of the camera constant, principal point and orientation without and with the fixed distortion.
+
+    Parameters
+    ----------
+    before : list of dict
+        Solutions reduced with a free distortion (the series' folder).
+    after : list of dict
+        Solutions of the same plates reduced with ``reduce --distortion``.
+    pooled : dict, optional
+        The series' pooled block: with it each "after" std is also given with
+        the pooled distortion's own uncertainty carried (``std_after_total``).
+
+    Returns
+    -------
+    dict
+        ``plates``: per plate and quantity std before, after, ratio after/before;
+        ``summary``: per quantity the median before, after and ratio;
+        ``distortion``: where the fixed distortion came from and whether it is
+        this series' pooled one.
+    """
+    by_plate = {s["plate"]: s for s in before}
+    matched = [(by_plate[s["plate"]], s) for s in after if s["plate"] in by_plate]
+    if not matched:
+        raise PipelineError("--compare: no plate of the fixed-distortion folder is in the series folder")
+    not_fixed = [a["plate"] for _, a in matched if not a["distortion"].get("fixed")]
+    if not_fixed:
+        raise PipelineError(f"--compare: plate(s) {', '.join(not_fixed)} were not reduced with --distortion")
+    plates, ratios = [], {q: [] for q, _, _ in GAIN_QUANTITIES}
+    for b, a in matched:
+        nb, Cb = _param_cov(b)
+        na, Ca = _param_cov(a)
+        carried = _carried_variance(b, pooled) if pooled is not None else None
+        rec = {"plate": b["plate"], "degree_before": b["distortion"]["degree"],
+               "sigma0_before_um": b["sigma0_um"], "sigma0_after_um": a["sigma0_um"],
+               "c_before_mm": b["camera_constant_mm"]["value"], "c_after_mm": a["camera_constant_mm"]["value"]}
+        for q, name, unit in GAIN_QUANTITIES:
+            sb = float(np.sqrt(Cb[nb.index(name), nb.index(name)]))
+            sa = float(np.sqrt(Ca[na.index(name), na.index(name)]))
+            rec[q] = {"unit": unit, "std_before": sb, "std_after": sa, "ratio": sa / sb,
+                      "std_after_total": None if carried is None else float(np.sqrt(sa**2 + carried[name]))}
+            ratios[q].append(rec[q])
+        plates.append(rec)
+    summary = []
+    for q, _, unit in GAIN_QUANTITIES:
+        r = ratios[q]
+        tot = [x["std_after_total"] for x in r if x["std_after_total"] is not None]
+        summary.append({"quantity": q, "unit": unit, "n": len(r),
+                        "median_std_before": float(np.median([x["std_before"] for x in r])),
+                        "median_std_after": float(np.median([x["std_after"] for x in r])),
+                        "median_ratio": float(np.median([x["ratio"] for x in r])),
+                        "median_std_after_total": float(np.median(tot)) if tot else None})
+    src = {a["distortion"].get("fixed_source") for _, a in matched}
+    A_fixed = np.array([a["distortion"]["A"] for _, a in matched], float)
+    same, off = None, None
+    if pooled is not None and A_fixed.shape[1] == len(pooled["A"]):
+        # the same distortion up to the rounding of a re-run: far below its own uncertainty
+        off = float(np.max(np.abs(A_fixed - np.asarray(pooled["A"])) / np.sqrt(np.diag(pooled["A_cov"]))))
+        same = off < 0.01
+    return {"n_plates": len(plates), "plates": plates, "summary": summary,
+            "distortion": {"sources": sorted(str(x) for x in src), "is_this_series_pooled": same,
+                           "max_difference_in_pooled_std": off},
+            "note": ("std_after treats the applied distortion as exact; std_after_total adds the pooled "
+                     "distortion's own covariance, carried through each plate's free solution")}
+
+
+def joint_solution(red_dir, result, solutions) -> dict:
+    """The joint adjustment of the plates the pooling used, compared with the pooled mean.
+
+    Reads each plate's stars.ecsv from ``red_dir`` and adjusts all plates at
+    once at the pooled degree (``pipeline.joint``), starting from each plate's
+    own solution and the pooled coefficients.
+
+    Returns
+    -------
+    dict
+        ``joint`` (``JointFit.to_dict``) and ``comparison`` (``compare_with_pooled``).
+    """
+    from pipeline import joint
+
+    used = {r["plate"] for r in result["plates"] if r["used"]}
+    sols = [s for s in solutions if s["plate"] in used]
+    p = result["pooled"]
+    data = joint.load_plate_data(red_dir, sols)
+    fit = joint.joint_adjustment(data, p["R_cm"], p["degree"], A0=p["A"])
+    jd = fit.to_dict()
+    lo, hi = result.get("rho_range_cm", [0.0, p["curve"]["r_cm"][-1]])
+    return {"joint": jd, "comparison": joint.compare_with_pooled(jd, p, lo, hi)}
+
+
+def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
+    """The series stage: pool, and on request the joint adjustment and the gain of the fixed distortion.
+
+    Parameters
+    ----------
+    red_dir : path-like
+        Folder of reductions with a free distortion.
+    camera, degree
+        As ``pool_series``.
+    joint : bool
+        Also adjust the series jointly (reads every plate's stars.ecsv).
+    compare : path-like, optional
+        A second reduction folder of the same plates made with
+        ``reduce --distortion``: tabulates the gain (``reduction_gain``).
+
+    Returns
+    -------
+    (result, solutions)
+        The dict for series.json and the solutions it was made from.
+    """
+    sols = load_solutions(red_dir)
+    result = pool_series(sols, camera=camera, degree=degree)
+    if joint:
+        result.update(joint_solution(red_dir, result, sols))
+    if compare is not None:
+        result["gain"] = reduction_gain(sols, load_solutions(compare), result["pooled"])
+    return result, sols
+
+
+def cmd_series(args) -> int:
+    """Handler of ``series DIR [--camera] [--degree] [--joint] [--compare DIR_FIXED] --out DIR``."""
+    camera = None
+    if getattr(args, "camera", None) is not None:
+        from pipeline.config import load_camera
+        camera = load_camera(args.camera).name
+    result, sols = run_series(args.dir, camera=camera, degree=args.degree, joint=getattr(args, "joint", False),
+                              compare=getattr(args, "compare", None))
+    out = write_series(result, sols, args.out)
+    p = result["pooled"]
+    print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}; "
+          f"A = {', '.join(f'{a:.4g}' for a in p['A'])}")
+    for t in result["trends"]:
+        if t["quantity"] == "c" and t["slope"] is not None:
+            print(f"  c against {t['against']}: {t['slope']:+.3g} +- {t['slope_std']:.2g} {t['slope_unit']} "
+                  f"(p = {t['p']:.2g})")
+    if "joint" in result:
+        j = result["joint"]
+        print(f"  joint adjustment: {j['n_plates']} plates, {j['n_stars']} stars, sigma0 {j['sigma0_um']:.3f} um, "
+              f"{j['iterations']} iterations, {j['seconds']:.1f} s; "
+              f"max |joint - pooled| {result['comparison']['max_abs_difference_um']:.3f} um")
+    if "gain" in result:
+        c = next(s for s in result["gain"]["summary"] if s["quantity"] == "c")
+        print(f"  fixed distortion: median std of c {c['median_std_before'] * 1000:.2f} -> "
+              f"{c['median_std_after'] * 1000:.2f} um ({result['gain']['n_plates']} plates)")
+    return 0

@@ -69,3 +69,67 @@ def test_mixed_R_is_refused():
     sols[0]["distortion"]["R_cm"] = 6.0
     with pytest.raises(series.PipelineError, match="R_cm"):
         series.pool_series(sols)
+
+
+# --------------------------------------------------------------------------------------------
+# Trends
+# --------------------------------------------------------------------------------------------
+
+def test_trend_with_formal_errors_is_the_weighted_least_squares_line():
+    rng = np.random.default_rng(8)
+    x = rng.uniform(-10, 20, 15)
+    y = 3.0 + 0.5 * x + rng.normal(0, 0.1, 15)          # scatter well below the stated sigma: no extra variance
+    t = series.weighted_trend(x, y, np.full(15, 1.0))
+    b, a = np.polyfit(x - x.mean(), y, 1)
+    assert t["extra_std"] == 0.0
+    assert t["slope"] == pytest.approx(b, rel=1e-12) and t["value_at_ref"] == pytest.approx(a, rel=1e-12)
+    assert t["slope_std"] == pytest.approx(1.0 / np.sqrt(np.sum((x - x.mean()) ** 2)), rel=1e-12)
+    assert t["p"] == pytest.approx(2 * series.stats.t.sf(abs(b / t["slope_std"]), 13))
+
+
+def test_trend_extra_variance_makes_chi2_equal_its_dof():
+    rng = np.random.default_rng(9)
+    x = rng.uniform(0, 10, 20)
+    sig = rng.uniform(0.5, 1.5, 20)
+    y = 1.0 + 0.2 * x + rng.normal(0, np.sqrt(sig**2 + 3.0**2))
+    t = series.weighted_trend(x, y, sig)
+    w = 1 / (sig**2 + t["extra_std"] ** 2)
+    X = np.c_[np.ones(20), x - t["x_ref"]]
+    coef = np.linalg.solve(X.T @ (X * w[:, None]), X.T @ (w * y))
+    assert np.sum(w * (y - X @ coef) ** 2) == pytest.approx(18, rel=1e-6)
+    assert coef[1] == pytest.approx(t["slope"], rel=1e-9)
+    assert 1.5 < t["extra_std"] < 5.0
+
+
+def test_trend_significance_is_calibrated_under_extra_scatter():
+    rng = np.random.default_rng(10)
+    x = np.linspace(-1, 1, 12)
+    rejected, z = [], []
+    for _ in range(400):
+        sig = rng.uniform(0.5, 1.5, 12)
+        y = rng.normal(0, np.sqrt(sig**2 + 2.0**2))     # no slope; the stated errors miss most of the scatter
+        t = series.weighted_trend(x, y, sig)
+        rejected.append(t["p"] < 0.05)
+        z.append(t["slope"] / t["slope_std"])
+    assert abs(np.mean(rejected) - 0.05) < 0.03, np.mean(rejected)   # binomial std 1.1%
+    assert 0.85 < np.std(z) < 1.25
+
+
+def test_pool_series_reports_trends_of_c_and_each_coefficient():
+    rng = np.random.default_rng(12)
+    sols = _series(rng, 12, (0.0, 0.0))
+    for i, s in enumerate(sols):
+        temp = -5.0 + 2.0 * i
+        s["epoch_utc"] = f"{1970 + i}-06-01T00:00:00"
+        s["metadata"] = {"weather": {"temperature_c": temp}}
+        tr = s["distortion"]["trials"][0]
+        tr["camera_constant_mm"] = 304.5 + 0.003 * temp + rng.normal(0, 0.0005)   # 3 um/degC
+        tr["camera_constant_std_mm"] = 0.0005
+    r = series.pool_series(sols)
+    got = {(t["quantity"], t["against"]): t for t in r["trends"]}
+    assert set(got) == {(q, a) for q in ("c", "A1", "A3") for a in ("temperature", "date")}
+    c = got[("c", "temperature")]
+    assert abs(c["slope"] - 3.0) < 3 * c["slope_std"] and c["slope_std"] < 0.1 and c["significant"]
+    assert c["offset_mm"] == pytest.approx(304.5 + 0.003 * np.mean(np.arange(12) * 2 - 5), abs=1e-3)
+    assert got[("c", "date")]["slope_unit"] == "um/yr" and got[("A1", "temperature")]["slope_unit"] == \
+        "um/cm^3/degC"

@@ -1,0 +1,342 @@
+"""One joint adjustment of a whole plate series: a common distortion, each plate its own orientation.
+
+The unknowns are, for every plate ``i``, its six own ones (azimuth, altitude,
+swing, camera constant ``c``, principal point ``x0, y0``) and, shared by all
+plates, the distortion ``A1, A3, ...`` of one degree with the camera's ``R``.
+The normal equations have the arrow (bordered block-diagonal) structure::
+
+    | N_11           N_1c |   | dx_1 |   | b_1 |
+    |      ...        ... | . | ...  | = | ... |
+    |           N_kk N_kc |   | dx_k |   | b_k |
+    | N_c1 ...  N_ck N_cc |   | dA   |   | b_c |
+
+Each plate's own 6 x 6 block is reduced out (Schur complement)::
+
+    S = sum_i (N_cc,i - N_ci N_ii^-1 N_ic),   r = sum_i (b_c,i - N_ci N_ii^-1 b_i)
+    dA = S^-1 r,    dx_i = N_ii^-1 (b_i - N_ic dA)
+
+so the work grows linearly with the number of plates, and nothing larger than
+``m x m`` (m distortion unknowns) is ever inverted beside the 6 x 6 blocks.
+
+Covariances (a-posteriori, variance factor ``v'Pv / dof`` of the whole
+series): ``C_A = vf S^-1``, and for plate ``i`` with ``K_i = N_ii^-1 N_ic``:
+``C_ii = vf (N_ii^-1 + K_i S^-1 K_i')``.
+
+The joint solution models no plate-to-plate change of the distortion: its
+covariance is the formal one of the star residuals. Where the series'
+homogeneity test rejects, the pooled covariance (which carries ``tau^2``) is
+the honest statement of how well the series' systematic distortion is known.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import linalg
+
+from pipeline import adjust, model
+from pipeline.errors import PipelineError
+
+N_OWN = 6
+
+
+@dataclass
+class PlateData:
+    """The stars one plate brings to the joint adjustment.
+
+    ``obs`` holds only the stars the plate's own reduction kept (matched, not
+    rejected); ``params0`` the plate's six own unknowns in internal units
+    (rad, mm), the start of the iteration.
+    """
+
+    plate: str
+    obs: adjust.Observations
+    parity: int
+    params0: np.ndarray
+
+
+@dataclass
+class JointFit:
+    """Result of ``joint_adjustment`` (internal units: rad, mm, A units)."""
+
+    plates: list
+    R_cm: float
+    degree: int
+    own: np.ndarray               # (k, 6)
+    own_cov: np.ndarray           # (k, 6, 6), a-posteriori
+    A: np.ndarray                 # (m,)
+    A_cov: np.ndarray             # (m, m), a-posteriori
+    variance_factor: float
+    sigma_ref_um: float
+    dof: int
+    n_stars: int
+    n_iter: int
+    converged: bool
+    seconds: float
+
+    @property
+    def sigma0_um(self) -> float:
+        return float(np.sqrt(self.variance_factor) * self.sigma_ref_um)
+
+    def to_dict(self) -> dict:
+        """The figures for series.json, in reporting units (angles in degrees, c and x0, y0 in mm)."""
+        std = np.sqrt(np.einsum("kii->ki", self.own_cov))
+        conv = np.array([np.degrees(1.0)] * 3 + [1.0] * 3)
+        names = model.distortion_names(self.degree)
+        plates = []
+        for i, name in enumerate(self.plates):
+            v, s = self.own[i] * conv, std[i] * conv
+            plates.append({"plate": name, "azimuth_deg": float(v[0] % 360.0), "altitude_deg": float(v[1]),
+                           "swing_deg": float(v[2] % 360.0), "c_mm": float(v[3]), "x0_mm": float(v[4]),
+                           "y0_mm": float(v[5]), "std_azimuth_deg": float(s[0]), "std_altitude_deg": float(s[1]),
+                           "std_swing_deg": float(s[2]), "std_c_mm": float(s[3]), "std_x0_mm": float(s[4]),
+                           "std_y0_mm": float(s[5])})
+        return {
+            "R_cm": self.R_cm, "degree": self.degree, "names": list(names),
+            "A": self.A.tolist(), "A_cov": self.A_cov.tolist(), "A_std": np.sqrt(np.diag(self.A_cov)).tolist(),
+            "a": model.expanded_coefficients(self.R_cm, self.A).tolist(),
+            "n_plates": len(self.plates), "n_stars": self.n_stars, "dof": self.dof,
+            "variance_factor": self.variance_factor, "sigma0_um": self.sigma0_um,
+            "iterations": self.n_iter, "converged": self.converged, "seconds": round(self.seconds, 3),
+            "plates": plates,
+            "note": ("common distortion, per-plate orientation, camera constant and principal point; "
+                     "plate-to-plate variation of the distortion is not modelled, so A_cov is the formal "
+                     "covariance of the star residuals"),
+        }
+
+
+# --------------------------------------------------------------------------------------------
+# Block normal equations
+# --------------------------------------------------------------------------------------------
+
+def _plate_system(pd: PlateData, own, A, R_cm):
+    """Normal-equation blocks of one plate: (N_oo 6x6, N_oc 6xm, N_cc mxm, b_o, b_c, v'Pv); mm units."""
+    params = np.r_[own, A]
+    o = pd.obs
+    x, y = model.project(params, o.e, pd.parity, R_cm)
+    Jx, Jy = model.jacobian(params, o.e, pd.parity, R_cm)
+    px, py = 1e6 / o.sigma_x_um**2, 1e6 / o.sigma_y_um**2       # 1/mm^2
+    vx, vy = o.x_mm - x, o.y_mm - y
+    N = Jx.T @ (Jx * px[:, None]) + Jy.T @ (Jy * py[:, None])
+    b = Jx.T @ (px * vx) + Jy.T @ (py * vy)
+    vtpv = float(vx @ (px * vx) + vy @ (py * vy))
+    return N[:N_OWN, :N_OWN], N[:N_OWN, N_OWN:], N[N_OWN:, N_OWN:], b[:N_OWN], b[N_OWN:], vtpv
+
+
+def _cost(pd: PlateData, own, A, R_cm) -> float:
+    x, y = model.project(np.r_[own, A], pd.obs.e, pd.parity, R_cm)
+    o = pd.obs
+    return float(np.sum(((o.x_mm - x) * 1000 / o.sigma_x_um) ** 2 + ((o.y_mm - y) * 1000 / o.sigma_y_um) ** 2))
+
+
+def _scaled_cho(N, what):
+    """Cholesky factor of N after Jacobi scaling (columns differ by many orders: rad against mm)."""
+    s = np.sqrt(np.diag(N))
+    if not np.all(s > 0):
+        raise PipelineError(f"{what}: an unknown is not determined by the stars")
+    Ns = N / np.outer(s, s)
+    try:
+        return linalg.cho_factor(Ns), s
+    except linalg.LinAlgError:
+        raise PipelineError(f"{what}: normal equations singular") from None
+
+
+def _cho_solve(f, b):
+    """Solve N x = b with the scaled factor of ``_scaled_cho`` (b a vector or a matrix of columns)."""
+    cf, s = f
+    d = s if b.ndim == 1 else s[:, None]
+    return linalg.cho_solve(cf, b / d) / d
+
+
+def _solve_step(plates, own, A, R_cm):
+    """One Gauss-Newton step through the Schur complement: (d_own (k,6), dA (m,), S, blocks, v'Pv)."""
+    m = len(A)
+    S = np.zeros((m, m))
+    r = np.zeros(m)
+    blocks = []
+    total = 0.0
+    for i, pd in enumerate(plates):
+        Noo, Noc, Ncc, bo, bc, vtpv = _plate_system(pd, own[i], A, R_cm)
+        f = _scaled_cho(Noo, f"plate {pd.plate}")
+        K = _cho_solve(f, Noc)                   # N_oo^-1 N_oc, (6, m)
+        k = _cho_solve(f, bo)                    # N_oo^-1 b_o
+        S += Ncc - Noc.T @ K
+        r += bc - Noc.T @ k
+        blocks.append((f, K, k))
+        total += vtpv
+    fS = _scaled_cho(S, "the common distortion block") if m else None
+    dA = _cho_solve(fS, r) if m else np.zeros(0)
+    d_own = np.array([k - K @ dA for _, K, k in blocks])
+    return d_own, dA, fS, blocks, total
+
+
+def joint_adjustment(plates: list[PlateData], R_cm: float, degree: int, A0=None, *,
+                     max_iter: int = 20, tol: float = 1e-10) -> JointFit:
+    """Adjust a series jointly: common distortion of ``degree``, six own unknowns per plate.
+
+    Parameters
+    ----------
+    plates : list of PlateData
+        The plates with their kept stars and start values.
+    R_cm : float
+        The camera's distortion zero radius, cm.
+    degree : int
+        Odd degree of the common distortion (>= 3).
+    A0 : array_like, optional
+        Start of the common coefficients (default zeros): the pooled vector is a good one.
+    max_iter, tol
+        Gauss-Newton stops when the weighted sum of squares changes by less
+        than ``tol`` relative, or after ``max_iter`` steps.
+
+    Returns
+    -------
+    JointFit
+    """
+    t0 = time.perf_counter()
+    if len(plates) < 1:
+        raise PipelineError("joint adjustment: no plates")
+    m = len(model.distortion_names(degree))
+    own = np.array([np.asarray(p.params0, float)[:N_OWN] for p in plates])
+    A = np.zeros(m) if A0 is None else np.asarray(A0, float).copy()
+    if len(A) != m:
+        raise PipelineError(f"joint adjustment: {len(A)} start coefficients for degree {degree}")
+    current = sum(_cost(p, own[i], A, R_cm) for i, p in enumerate(plates))
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        d_own, dA, *_ = _solve_step(plates, own, A, R_cm)
+        step = 1.0
+        for _ in range(8):  # step halving on a cost increase: Gauss-Newton is near-linear here
+            new = sum(_cost(p, own[i] + step * d_own[i], A + step * dA, R_cm) for i, p in enumerate(plates))
+            if new <= current * (1 + 1e-12):
+                break
+            step /= 2
+        own, A = own + step * d_own, A + step * dA
+        previous, current = current, new
+        if abs(previous - current) <= tol * max(current, 1.0):
+            converged = True
+            break
+    # covariances at the solution
+    _, _, fS, blocks, vtpv = _solve_step(plates, own, A, R_cm)
+    n_stars = int(sum(len(p.obs) for p in plates))
+    dof = 2 * n_stars - N_OWN * len(plates) - m
+    if dof <= 0:
+        raise PipelineError(f"joint adjustment: {n_stars} stars do not determine {N_OWN * len(plates) + m} unknowns")
+    vf = vtpv / dof
+    Sinv = _cho_solve(fS, np.eye(m)) if m else np.zeros((0, 0))
+    own_cov = np.array([_cho_solve(f, np.eye(N_OWN)) + K @ Sinv @ K.T for f, K, _ in blocks]) * vf
+    sigma_ref = float(np.median(np.concatenate([np.r_[p.obs.sigma_x_um, p.obs.sigma_y_um] for p in plates])))
+    return JointFit(plates=[p.plate for p in plates], R_cm=float(R_cm), degree=int(degree), own=own,
+                    own_cov=own_cov, A=A, A_cov=vf * Sinv, variance_factor=float(vf), sigma_ref_um=sigma_ref,
+                    dof=int(dof), n_stars=n_stars, n_iter=it, converged=converged,
+                    seconds=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------------------------
+# Input from a reduction folder
+# --------------------------------------------------------------------------------------------
+
+def start_parameters(solution: dict) -> np.ndarray:
+    """The six own unknowns of a plate's solution.json in internal units (rad, mm)."""
+    p = solution["parameters"]
+    val = dict(zip(p["names"], p["values"]))
+    try:
+        return model.pack(np.radians(val["azimuth"]), np.radians(val["altitude"]), np.radians(val["swing"]),
+                          val["c"], val["x0"], val["y0"])
+    except KeyError as exc:
+        raise PipelineError(f"solution of plate {solution.get('plate')}: no parameter {exc}") from None
+
+
+def plate_data_from_stars(solution: dict, stars) -> PlateData:
+    """A plate's joint-adjustment input from its solution and star table (the kept stars only).
+
+    The observed direction of each star is rebuilt from its stored ``az_deg``,
+    ``alt_deg``: ECSV keeps float64 to the last digit, so it is the direction
+    the reduction used to within 1e-16 rad (3e-14 mm at c = 300 mm).
+    """
+    from pipeline.places import enu_vectors
+
+    need = ("x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "az_deg", "alt_deg", "used")
+    missing = [c for c in need if c not in stars.colnames]
+    if missing:
+        raise PipelineError(f"stars of plate {solution['plate']}: no column(s) {', '.join(missing)}")
+    used = np.asarray(stars["used"], bool)
+    col = {c: np.asarray(stars[c], float)[used] for c in need[:-1]}
+    if not np.all(np.isfinite(col["az_deg"]) & np.isfinite(col["alt_deg"])):
+        raise PipelineError(f"stars of plate {solution['plate']}: a used star has no observed direction")
+    obs = adjust.Observations(col["x_mm"], col["y_mm"], col["sigma_x_um"], col["sigma_y_um"],
+                              np.asarray(enu_vectors(col["az_deg"], col["alt_deg"]), float))
+    return PlateData(solution["plate"], obs, int(solution["axis"]["parity"]), start_parameters(solution))
+
+
+def plate_folders(red_dir) -> dict:
+    """Plate name (the ``plate`` field of solution.json) -> its folder in a reduction folder."""
+    out = {}
+    for f in sorted(Path(red_dir).glob("*/solution.json")):
+        if f.parent.name.startswith("."):
+            continue
+        try:
+            out[json.loads(f.read_text())["plate"]] = f.parent
+        except (OSError, json.JSONDecodeError, KeyError) as exc:
+            raise PipelineError(f"{f}: unreadable solution ({exc})") from None
+    return out
+
+
+def load_plate_data(red_dir, solutions) -> list[PlateData]:
+    """Read stars.ecsv of each of ``solutions`` from the reduction folder ``red_dir``."""
+    from astropy.table import Table
+
+    folders = plate_folders(red_dir)
+    out = []
+    for s in solutions:
+        folder = folders.get(s["plate"])
+        path = folder / "stars.ecsv" if folder else None
+        if path is None or not path.is_file():
+            raise PipelineError(f"{red_dir}: no stars.ecsv for plate {s['plate']}")
+        try:
+            stars = Table.read(path, format="ascii.ecsv")
+        except Exception as exc:  # astropy raises many kinds on a damaged table
+            raise PipelineError(f"{path}: unreadable star table ({exc})") from None
+        out.append(plate_data_from_stars(s, stars))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Comparison with the pooled mean
+# --------------------------------------------------------------------------------------------
+
+def compare_with_pooled(joint: dict, pooled: dict, rho_min_cm: float, rho_max_cm: float) -> dict:
+    """Joint against pooled coefficients and curves (both of the same degree and R).
+
+    Returns per coefficient both values, stds and the difference in units of
+    the pooled std, and on a grid over the radii that carry stars the curve
+    difference with both 1-sigma bands.
+    """
+    from pipeline.report import distortion_band_um
+
+    if joint["degree"] != pooled["degree"] or joint["R_cm"] != pooled["R_cm"]:
+        raise PipelineError("joint and pooled distortions of different degree or R cannot be compared")
+    R = pooled["R_cm"]
+    Aj, Ap = np.asarray(joint["A"]), np.asarray(pooled["A"])
+    sj, sp = np.asarray(joint["A_std"]), np.sqrt(np.diag(pooled["A_cov"]))
+    coeffs = [{"name": n, "joint": float(a), "joint_std": float(s), "pooled": float(b), "pooled_std": float(t),
+               "difference": float(a - b), "difference_in_pooled_std": float((a - b) / t),
+               "std_ratio_joint_to_pooled": float(s / t)}
+              for n, a, s, b, t in zip(joint["names"], Aj, sj, Ap, sp)]
+    rho = np.linspace(rho_min_cm, rho_max_cm, 61)
+    dj = model.radial_distortion_um(rho, R, Aj)
+    dp = model.radial_distortion_um(rho, R, Ap)
+    bj = distortion_band_um(rho, R, joint["A_cov"])
+    bp = distortion_band_um(rho, R, pooled["A_cov"])
+    return {
+        "coefficients": coeffs,
+        "curve": {"r_cm": rho.tolist(), "joint_um": dj.tolist(), "pooled_um": dp.tolist(),
+                  "joint_band_um": bj.tolist(), "pooled_band_um": bp.tolist()},
+        "max_abs_difference_um": float(np.max(np.abs(dj - dp))),
+        "max_difference_in_pooled_band": float(np.max(np.abs(dj - dp) / np.maximum(bp, 1e-12))),
+        "note": ("the joint solution models no plate-to-plate variation: its band is the formal one; "
+                 "the pooled band includes the plate-to-plate variance tau^2 where homogeneity is rejected"),
+    }
