@@ -424,18 +424,26 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     return tab
 
 
-def _density(raw, floor):
-    """``-log10(max(raw, floor))`` as float32; 8/16-bit scans through a look-up table."""
+def _density(raw, floor, strip_rows=256):
+    """``-log10(max(raw, floor))`` as float32, strip by strip; 8/16-bit scans through a look-up table."""
+    out = np.empty(raw.shape, dtype=np.float32)
+    lut = lo = None
     if raw.dtype.kind in "ui" and raw.dtype.itemsize <= 2:
         lo = int(np.iinfo(raw.dtype).min)
         values = np.arange(lo, int(np.iinfo(raw.dtype).max) + 1, dtype=np.float64)
         lut = (-np.log10(np.maximum(values, floor))).astype(np.float32)
-        return lut[raw.astype(np.intp) - lo] if lo else lut[raw]
-    work = raw.astype(np.float32)
-    np.maximum(work, np.float32(floor), out=work)
-    np.log10(work, out=work)
-    np.negative(work, out=work)
-    return work
+    for r0 in range(0, raw.shape[0], strip_rows):
+        sl = slice(r0, min(r0 + strip_rows, raw.shape[0]))
+        blk = out[sl]
+        if lut is not None:
+            # Strip-wise take keeps the index conversion to intp small.
+            np.take(lut, raw[sl].astype(np.intp) - lo if lo else raw[sl], out=blk)
+        else:
+            blk[...] = raw[sl]
+            np.maximum(blk, np.float32(floor), out=blk)
+            np.log10(blk, out=blk)
+            np.negative(blk, out=blk)
+    return out
 
 
 def _window_mesh(mesh, r0, c0, nr, nc):
