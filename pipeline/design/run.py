@@ -7,6 +7,10 @@ error naming the file), builds each variant's error equations with
 (translations in the configured length unit, rotations in the configured angle
 unit) and their ratios to the reference variant. ``write_design`` writes
 ``design.json``, ``design.csv`` and ``design.md``.
+
+A config with ``kind: plate`` is a plate design instead: validation, running
+and output are those of :mod:`pipeline.design.plate` (which adds
+``design.png``); ``run_design``, ``write_design`` and the CLI dispatch on it.
 """
 from __future__ import annotations
 
@@ -142,9 +146,27 @@ def _point(src, i, pt):
     return out
 
 
+def design_kind(data, source: str = "<dict>") -> str:
+    """'stereo' (the default, no ``kind`` key) or 'plate' (``kind: plate``)."""
+    kind = data.get("kind", "stereo") if isinstance(data, dict) else "stereo"
+    if kind not in ("stereo", "plate"):
+        raise ConfigError(str(source), f"kind must be 'stereo' or 'plate', got {kind!r}")
+    return kind
+
+
 def validate_design(data: dict, source: str = "<dict>") -> dict:
-    """Check a design mapping and fill in the documented defaults; returns a new dict."""
+    """Check a design mapping and fill in the documented defaults; returns a new dict.
+
+    A mapping with ``kind: plate`` is a plate design
+    (:func:`pipeline.design.plate.validate_plate_design`); otherwise (no
+    ``kind`` or ``kind: stereo``) the stereo design below.
+    """
     src = str(source)
+    if design_kind(data, src) == "plate":
+        from pipeline.design import plate
+        return plate.validate_plate_design(data, src)
+    if isinstance(data, dict):
+        data = {k: v for k, v in data.items() if k != "kind"}
     _check_keys(src, "design", data, DESIGN_KEYS)
     cfg = {}
     for key, (types, default, _) in DESIGN_KEYS.items():
@@ -282,6 +304,8 @@ def run_design(config) -> dict:
     Returns
     -------
     dict
+        For a plate design (``kind: plate``) the result of
+        :func:`pipeline.design.plate.run_plate_design`; for a stereo design
         ``design``, ``reference``, ``unknowns``, ``units``, ``m0_mm``, ``options``,
         ``weights`` (per equation of every distance/point), and ``variants``:
         a list of ``{variant, equations, rank, mean_errors, ratio_to_reference,
@@ -289,6 +313,9 @@ def run_design(config) -> dict:
         unknowns are None.
     """
     cfg = validate_design(config) if isinstance(config, dict) else load_design(config)
+    if cfg.get("kind") == "plate":
+        from pipeline.design import plate
+        return plate.run_plate_design(cfg)
     b, c = cfg["b_m"], cfg["c_k_mm"] * 1e-3
     names, cols = cfg["unknowns"], cfg["columns"]
     colidx = [stereo.ALL_UNKNOWNS.index(col) for col in cols]
@@ -409,10 +436,15 @@ def design_markdown(result: dict) -> str:
 def write_design(result: dict, out_dir) -> list:
     """Write design.json, design.csv and design.md into ``out_dir`` (each atomically).
 
+    A plate result also gets design.png (:func:`pipeline.design.plate.write_plate_design`).
+
     Returns
     -------
     list of Path
     """
+    if result.get("kind") == "plate":
+        from pipeline.design import plate
+        return plate.write_plate_design(result, out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {
@@ -431,9 +463,10 @@ def write_design(result: dict, out_dir) -> list:
 
 def add_design_parser(subparsers) -> argparse.ArgumentParser:
     """Add ``design DESIGN.yaml --out DIR`` to an argparse subparsers object."""
-    ap = subparsers.add_parser("design", help="pre-analysis of a design (variants of distances/points)",
+    ap = subparsers.add_parser("design", help="pre-analysis of a design (stereo distances/points, or a plate)",
                                description="Mean errors of the orientation elements for each variant "
-                                           "of a design, from the design alone.")
+                                           "of a design, from the design alone: a stereo pair controlled "
+                                           "by distances, or a plate (kind: plate).")
     ap.add_argument("config", help="design config (configs/design/NAME.yaml)")
     ap.add_argument("--out", required=True, help="output folder for design.json/.csv/.md")
     ap.set_defaults(func=cmd_design)
@@ -448,6 +481,10 @@ def cmd_design(args) -> int:
     except PipelineError as exc:
         print(str(exc), file=sys.stderr)
         return 1
-    print(design_markdown(result))
+    if result.get("kind") == "plate":
+        from pipeline.design import plate
+        print(plate.plate_markdown(result))
+    else:
+        print(design_markdown(result))
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
