@@ -345,8 +345,9 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
             raw[bad] = np.median(raw[~bad]) if (~bad).any() else 0.0
     elif raw.dtype.kind not in "ui":
         raise PlateError("<image>", f"the scan must hold integers or floats, got {raw.dtype}")
-    # The mesh and the polarity need only a sample of the raw pixels.
-    mesh = estimate_background(raw, box_px=box_px)
+    # Polarity and clip level need only a coarse mesh of the raw pixels; the
+    # full one is made on the scale the stars are measured on.
+    mesh = estimate_background(raw, box_px=box_px, max_samples=256)
     if polarity == "auto":
         pol, n_hi, n_lo = decide_polarity(raw, mesh)
     else:
@@ -370,6 +371,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         def bkg_to_raw(level, b):
             return 10.0 ** (-(level + b))
     else:
+        mesh = estimate_background(raw, box_px=box_px)
         # The one full-size working copy, converted and sky-subtracted in one pass.
         work = subtract_background(raw, mesh, strip_rows=STRIP_ROWS)
         if sign < 0:
