@@ -5,7 +5,14 @@ Stages (one module each): ``io`` (plates in), ``catalog`` (local catalogue),
 model and its partial derivatives), ``adjust``, ``series``, ``design``,
 ``report``, ``simulate``, ``cli``.
 """
-from astropy.utils import iers as _iers
+import os as _os
+
+# The linear algebra here is many small dense systems: BLAS threads only wait for each other (and for the
+# other plate that make -j2 reduces beside this one). Set before numpy loads; a caller's choice wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_var, "1")
+
+from astropy.utils import iers as _iers  # noqa: E402
 
 # Nothing is fetched at run time: the tables of astropy-iers-data serve.
 _iers.conf.auto_download = False

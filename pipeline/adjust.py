@@ -363,6 +363,16 @@ def trial_record(obs: Observations, fit: Fit) -> dict:
     }
 
 
+def significant_degree(trials, alpha: float = 0.05) -> int | None:
+    """The highest tried degree whose top coefficient differs from zero at level ``alpha`` (1 if none).
+
+    Reported beside Palman's degree (plate-model.md asks for the significance
+    beside the influence); not used to choose.
+    """
+    degrees = [t["degree"] for t in trials if t.get("top_p") is not None and t["top_p"] < alpha]
+    return max(degrees) if degrees else (1 if trials else None)
+
+
 def with_degree(params, layout: "model.Layout", degree: int) -> np.ndarray:
     """The vector of ``layout`` re-laid for another degree: A kept (zero-padded or cut), terms kept."""
     n_new = (degree - 1) // 2

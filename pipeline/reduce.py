@@ -287,6 +287,7 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
             "a": [float(a) for a in model.expanded_coefficients(cam.R_cm, A)],
             "fixed": fixed is not None, "fixed_source": fixed["source"] if fixed else None,
             "top_t": t_top, "top_p": p_top,
+            "degree_significant": adjust.significant_degree(trials),
             "rho_max_cm": float(adjust.star_radii_cm(obs, fit).max()),
             "rho_min_cm": float(adjust.star_radii_cm(obs, fit).min()),
             "trials": trials,
