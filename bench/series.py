@@ -15,7 +15,8 @@ Prints:
   same plates against the pooled mean;
 * homogeneity: the acceptance rate of the vector homogeneity test (5%) over
   ``--repeat`` series of 10 simulated plates (test-small camera, degree 5,
-  fixed degree) without and with plate-to-plate variation;
+  fixed degree) without plate-to-plate variation, then with a variation of
+  1.5 times the plates' median formal errors;
 * pool: the time to pool ``--pool-plates`` synthetic plate solutions;
 * joint: the time of the joint adjustment of ``--joint-plates`` synthetic
   plates of ``--joint-stars`` stars each (directions drawn uniformly over the
@@ -246,21 +247,24 @@ def measure_accuracy(n_plates, noise_um=1.5, seed=1):
     print(f"  joint camera constants: (c - true) / std has rms {np.sqrt(np.mean(dc**2)):.2f} over {len(dc)} plates")
 
 
-def measure_homogeneity(repeat, n_plates=10, noise_um=1.5, seed=7):
-    for label, pstd in (("no variation", [0.0, 0.0]), ("with variation", [1.5e-2, 3e-4])):
-        cfg = series_config(n_plates, camera="test-small", seed=4242 + seed, A=[0.15, -2.0e-3], plate_std=pstd)
+def measure_homogeneity(repeat, n_plates=10, noise_um=1.5, seed=7, factor=1.5):
+    """Acceptance rate without variation, then with a variation of ``factor`` times the formal errors."""
+    A = [0.15, -2.0e-3]
+    pstd = [0.0, 0.0]
+    for label in ("no variation", "with variation"):
+        cfg = series_config(n_plates, camera="test-small", seed=4242 + seed, A=A, plate_std=pstd)
         t0 = time.perf_counter()
-        fields = plate_fields(cfg)
-        acc = []
+        fields = plate_fields(cfg)   # the same fields each time, only the noise drawn anew: re-measuring
+        acc, formal = [], []
         for k in range(repeat):
             sols, *_ = simulate_direct(cfg, noise_um, degree=5, seed=1000 * seed + k, fields=fields)
             acc.append(series.pool_series(sols)["homogeneity"]["homogeneous"])
+            formal.append([s["distortion"]["A_std"] for s in sols])
         rate = np.mean(acc)
-        print(f"homogeneity, {label}: accepted in {rate:.1%} of {repeat} series of {n_plates} plates "
-              f"(binomial std at 95%: {np.sqrt(0.95 * 0.05 / repeat):.1%}; {time.perf_counter() - t0:.0f} s)")
-        if pstd[0] == 0.0:
-            # the fields stay the same and only the noise is drawn anew, like re-measuring the same plates
-            pass
+        print(f"homogeneity, {label} (plate std {', '.join(f'{v:.2g}' for v in pstd)}): accepted in {rate:.1%} "
+              f"of {repeat} series of {n_plates} plates (binomial std at 95%: {np.sqrt(0.95 * 0.05 / repeat):.1%}; "
+              f"{time.perf_counter() - t0:.0f} s)")
+        pstd = (factor * np.median(np.reshape(formal, (-1, len(A))), axis=0)).tolist()
 
 
 def measure_pool(n):
