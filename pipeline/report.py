@@ -178,6 +178,15 @@ def plate_report(red) -> str:
                                                    weak['weakest_direction']['components'].items()) + "</p>"
                     + table(list(weak["vif"].items())[:6], ["unknown", "variance inflation"]))
     body.append("<h2>Residuals</h2>" + _residual_plot(red.stars))
+    st = red.stars
+    rej = np.flatnonzero(np.asarray(st["rejected"], bool))
+    if len(rej):
+        w = np.maximum(np.abs(np.asarray(st["wx"])[rej]), np.abs(np.asarray(st["wy"])[rej]))
+        rej = rej[np.argsort(-w)][:30]
+        rows = [(int(st["id"][i]), int(st["catalog_id"][i]), st["x_mm"][i], st["y_mm"][i], st["vx_um"][i],
+                 st["vy_um"][i], st["wx"][i], st["wy"][i]) for i in rej]
+        body.append(f"<h2>Rejected by data snooping ({s['n_rejected']}, |w| > {s['adjustment']['k_crit']})</h2>"
+                    + table(rows, ["id", "catalogue id", "x [mm]", "y [mm]", "vx [um]", "vy [um]", "wx", "wy"]))
     return page(f"Plate {s['plate']}", "\n".join(body))
 
 
