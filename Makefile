@@ -56,8 +56,9 @@ $(OUT)/%/solution.json: $$(firstword $$(foreach e,$(PLATE_EXTS),$$(wildcard $(PL
 reduce: $(SOLUTIONS)
 	@echo "reduced $(words $(SOLUTIONS)) plate(s) into $(OUT)"
 
+SERIES_OPTS ?=
 $(SERIES)/series.json: $(SOLUTIONS)
-	$(PY) -m pipeline series $(OUT) $(if $(CAMERA),--camera $(CAMERA)) --out $(SERIES)
+	$(PY) -m pipeline series $(OUT) $(if $(CAMERA),--camera $(CAMERA)) $(SERIES_OPTS) --out $(SERIES)
 
 series: $(SERIES)/series.json
 
@@ -72,13 +73,20 @@ $(DEMO_STAMP): configs/series/demo.yaml configs/cameras/bc4-demo.yaml $(wildcard
 	$(PY) -m pipeline simulate configs/series/demo.yaml --out $(DEMO_DATA)
 	@touch $@
 
+# Reduce, pool (with the joint adjustment), re-reduce with the pooled distortion held fixed, and
+# pool again comparing the two: the gain of the systematic distortion on the same plates.
 demo: $(STAMP) $(CATALOG) $(DEMO_STAMP)
 	@$(MAKE) --no-print-directory -k -j2 reduce PLATES=$(DEMO_DATA)/plates OUT=out/demo/plates
-	@$(MAKE) --no-print-directory series OUT=out/demo/plates SERIES=out/demo/series
+	@$(MAKE) --no-print-directory series OUT=out/demo/plates SERIES=out/demo/series-first SERIES_OPTS=--joint
+	@$(MAKE) --no-print-directory -k -j2 reduce PLATES=$(DEMO_DATA)/plates OUT=out/demo/plates-fixed \
+		DISTORTION=out/demo/series-first/distortion.yaml
+	@$(MAKE) --no-print-directory series OUT=out/demo/plates SERIES=out/demo/series \
+		SERIES_OPTS="--joint --compare out/demo/plates-fixed"
 	@$(PY) -m pipeline truth out/demo/plates --truth $(DEMO_DATA)/truth --series out/demo/series
 	@echo
 	@echo "Plate reports:  out/demo/plates/<plate>/report.html  (solution.json, stars.ecsv beside them)"
-	@echo "Series report:  out/demo/series/report.html  (series.json, series.csv, distortion.yaml)"
+	@echo "Series report:  out/demo/series/report.html  (series.json, series.csv, series.parquet, distortion.yaml)"
+	@echo "With the pooled distortion held fixed: out/demo/plates-fixed/<plate>/report.html"
 
 bench: $(STAMP) $(CATALOG)
 	$(PY) -m pip install -q -c constraints.txt -e '.[bench]'

@@ -34,22 +34,9 @@ def _cmd_reduce(args) -> int:
 
 
 def _cmd_series(args) -> int:
-    from pipeline.series import load_solutions, pool_series, write_series
+    from pipeline.series import cmd_series
 
-    sols = load_solutions(args.dir)
-    result = pool_series(sols, camera=_camera_name(args.camera), degree=args.degree)
-    out = write_series(result, sols, args.out)
-    p = result["pooled"]
-    print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}; "
-          f"A = {', '.join(f'{a:.4g}' for a in p['A'])}")
-    return 0
-
-
-def _camera_name(camera):
-    if camera is None:
-        return None
-    from pipeline.config import load_camera
-    return load_camera(camera).name
+    return cmd_series(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
     s.add_argument("--camera", help="pool only this camera's plates")
     s.add_argument("--degree", type=int, help="common degree (default: the one selected most often)")
+    s.add_argument("--joint", action="store_true",
+                   help="also adjust the series jointly (common distortion; reads each plate's stars.ecsv)")
+    s.add_argument("--compare", metavar="DIR_FIXED",
+                   help="reductions of the same plates made with reduce --distortion: tabulate the gain")
     s.add_argument("--out", required=True, help="output folder of the series")
     s.set_defaults(func=_cmd_series)
 
