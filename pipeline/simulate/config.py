@@ -85,6 +85,8 @@ DEFAULTS = {
     "camera_constant": {"temp_coeff_um_per_c": 2.0, "ref_temperature_c": 10.0, "std_um": 8.0},
     "principal_point": {"std_um": 20.0},
     "distortion": {"A": [1.0e-2, -2.0e-5, 2.0e-8], "plate_std": [3.0e-4, 1.0e-6, 0.0]},
+    # extra plate terms of every plate (0: off): decentering um/cm^2, affinity um/cm, symmetry point mm
+    "plate_terms": {"P1": 0.0, "P2": 0.0, "b1": 0.0, "b2": 0.0, "xs_mm": 0.0, "ys_mm": 0.0},
     "exptime_s": 4.0,
     "starlist": {"noise_um": 1.5, "noise_slope_um_per_mag": 0.0, "noise_ref_mag": 6.0,
                  "missing_fraction": 0.05, "spurious_fraction": 0.03, "outlier_fraction": 0.01,

@@ -146,25 +146,39 @@ def expanded_coefficients(R_cm: float, A) -> np.ndarray:
     return a
 
 
-def plate_coordinates(xi_mm, eta_mm, *, x0_mm, y0_mm, parity, R_cm, A):
+def plate_coordinates(xi_mm, eta_mm, *, x0_mm, y0_mm, parity, R_cm, A, terms=None):
     """Measured plate coordinates from ideal ones (plate-model.md).
 
     ``x = x0 + xi s``, ``y = y0 + p eta s`` with
     ``s = 1 + dr/(1000 r) = 1 + (rho^2 - R^2) P(rho^2) / 1e4`` (``r = 10 rho``
     mm, ``dr`` um), written through ``rho^2`` so that the axis needs no limit.
 
+    ``terms`` (all zero by default, then the model is exactly the spec's): the
+    radial distortion about a symmetry point ``xs_mm, ys_mm`` of the ideal
+    plane, Brown's decentering ``P1, P2`` (um/cm^2) of the same offsets, and a
+    scanner affinity ``b1`` (x scale) and ``b2`` (x shear on the measured y), um/cm.
+
     Returns
     -------
     x_mm, y_mm : ndarray
     """
+    t = {"P1": 0.0, "P2": 0.0, "b1": 0.0, "b2": 0.0, "xs_mm": 0.0, "ys_mm": 0.0, **(terms or {})}
     xi = np.asarray(xi_mm, dtype=float)
     eta = np.asarray(eta_mm, dtype=float)
-    rho2 = (xi * xi + eta * eta) / 100.0
+    du, dv = xi - t["xs_mm"], eta - t["ys_mm"]
+    rho2 = (du * du + dv * dv) / 100.0
     s = 1.0 + (rho2 - R_cm * R_cm) * _inner_polynomial(rho2, A) / 1.0e4
-    return x0_mm + xi * s, y0_mm + parity * eta * s
+    X, Y = du / 10.0, dv / 10.0
+    # decentering in um: P1 (r^2 + 2X^2) + 2 P2 X Y and 2 P1 X Y + P2 (r^2 + 2Y^2), r in cm
+    ddx_um = t["P1"] * (rho2 + 2.0 * X * X) + 2.0 * t["P2"] * X * Y
+    ddy_um = 2.0 * t["P1"] * X * Y + t["P2"] * (rho2 + 2.0 * Y * Y)
+    xp = t["xs_mm"] + du * s + ddx_um / 1000.0
+    yp = parity * (t["ys_mm"] + dv * s + ddy_um / 1000.0)   # the measured frame's y
+    xm = xp + (t["b1"] * xp + t["b2"] * yp) / 1.0e4         # b in um/cm of x or y: 1e-4 per unit
+    return x0_mm + xm, y0_mm + yp
 
 
-def project(e, *, az0_deg, alt0_deg, swing_deg, c_mm, x0_mm, y0_mm, parity, R_cm, A):
+def project(e, *, az0_deg, alt0_deg, swing_deg, c_mm, x0_mm, y0_mm, parity, R_cm, A, terms=None):
     """Observed directions to measured plate coordinates (the whole plate model).
 
     Returns
@@ -172,7 +186,7 @@ def project(e, *, az0_deg, alt0_deg, swing_deg, c_mm, x0_mm, y0_mm, parity, R_cm
     x_mm, y_mm, tau_deg : ndarray
     """
     xi, eta, tau = ideal_coordinates(e, az0_deg, alt0_deg, swing_deg, c_mm)
-    x, y = plate_coordinates(xi, eta, x0_mm=x0_mm, y0_mm=y0_mm, parity=parity, R_cm=R_cm, A=A)
+    x, y = plate_coordinates(xi, eta, x0_mm=x0_mm, y0_mm=y0_mm, parity=parity, R_cm=R_cm, A=A, terms=terms)
     return x, y, tau
 
 

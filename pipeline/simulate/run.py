@@ -119,6 +119,7 @@ def draw_plate_truth(cfg: dict, camera: Camera, index: int) -> dict:
         "axis_az_deg": float(az), "axis_alt_deg": float(alt), "swing_deg": float(swing), "parity": parity,
         "c_mm": float(c_mm), "x0_mm": float(x0), "y0_mm": float(y0),
         "R_cm": camera.R_cm, "degree": 2 * len(A) + 1, "A": A,
+        "plate_terms": dict(cfg["plate_terms"]),
         "a": [float(v) for v in geometry.expanded_coefficients(camera.R_cm, A)],
         "A_systematic": A_sys,
         "approx_axis": {"az_deg": apx_az, "alt_deg": apx_alt, "offset_deg": off},
@@ -152,7 +153,7 @@ def plate_stars(truth: dict, catalog_spec: str, camera: Camera) -> dict:
     x, y, tau = geometry.project(
         e, az0_deg=truth["axis_az_deg"], alt0_deg=truth["axis_alt_deg"], swing_deg=truth["swing_deg"],
         c_mm=truth["c_mm"], x0_mm=truth["x0_mm"], y0_mm=truth["y0_mm"], parity=truth["parity"],
-        R_cm=truth["R_cm"], A=truth["A"])
+        R_cm=truth["R_cm"], A=truth["A"], terms=truth.get("plate_terms"))
     hx, hy = 0.5 * camera.plate_size_mm[0], 0.5 * camera.plate_size_mm[1]
     with np.errstate(invalid="ignore"):
         on = np.isfinite(x) & np.isfinite(y) & (tau < 90.0) & (alt > 0.0) & (np.abs(x) < hx) & (np.abs(y) < hy)
