@@ -9,7 +9,7 @@ CATALOG := catalogs/data/hip2.npz
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: all venv catalog demo test bench clean reduce series simulate
+.PHONY: all venv catalog demo test bench clean reduce series simulate design
 
 all: demo
 
@@ -87,6 +87,11 @@ demo: $(STAMP) $(CATALOG) $(DEMO_STAMP)
 	@echo "Plate reports:  out/demo/plates/<plate>/report.html  (solution.json, stars.ecsv beside them)"
 	@echo "Series report:  out/demo/series/report.html  (series.json, series.csv, series.parquet, distortion.yaml)"
 	@echo "With the pooled distortion held fixed: out/demo/plates-fixed/<plate>/report.html"
+
+# Pre-analysis: Efendic's measured-distance control of a stereo pair, and a plate of the demo camera.
+design: $(STAMP) $(CATALOG)
+	$(PY) -m pipeline design configs/design/efendic-umk1318.yaml --out out/design/efendic-umk1318
+	$(PY) -m pipeline design configs/design/plate-bc4-demo.yaml --out out/design/plate-bc4-demo
 
 bench: $(STAMP) $(CATALOG)
 	$(PY) -m pip install -q -c constraints.txt -e '.[bench]'
