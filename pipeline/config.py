@@ -113,24 +113,18 @@ def load_camera(path_or_name) -> Camera:
     path = Path(path_or_name)
     if not path.suffix and not path.exists():
         path = CAMERA_DIR / f"{path_or_name}.yaml"
-    if not path.is_file():
-        raise ConfigError(path, "camera config not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
-    return camera_from_dict(data, source=str(path))
+    return camera_from_dict(load_yaml(path, what="camera config"), source=str(path))
 
 
-def load_yaml(path) -> dict:
+def load_yaml(path, what: str = "file") -> dict:
     """Read a YAML mapping, with a one-line error naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(path, "file not found")
+        raise ConfigError(path, f"{what} not found")
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
-        raise ConfigError(path, "expected a mapping of keys")
+        raise ConfigError(path, f"a {what} must be a mapping of keys")
     return data

@@ -10,12 +10,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from astropy.table import Table
 
 from pipeline import adjust, certificate, classical, identify, model, places
 from pipeline.catalog import open_catalog
-from pipeline.config import CAMERA_DIR, Camera, load_camera
+from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
 from pipeline.errors import ConfigError, PipelineError, PlateError
 from pipeline.files import atomic_folder, dump_json
 from pipeline.io import Plate, plate_stem, read_plate
@@ -65,13 +64,8 @@ def resolve_camera(meta, camera=None) -> Camera:
 def load_distortion(path, camera: Camera) -> dict:
     """A pooled distortion (``distortion.yaml`` of the series stage) to apply as a fixed correction."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(path, "distortion file not found")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
-    if not isinstance(d, dict) or "A" not in d or "R_cm" not in d:
+    d = load_yaml(path, what="distortion file")
+    if "A" not in d or "R_cm" not in d:
         raise ConfigError(path, "a distortion file needs keys R_cm and A")
     if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
