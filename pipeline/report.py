@@ -132,9 +132,10 @@ def plate_report(red) -> str:
         ("linearisation check [um]", s["adjustment"]["linearisation_um"]),
     ]
     p = s["parameters"]
-    prm = [(n, v, e, u) for n, v, e, u in zip(p["names"], p["values"], p["std"], p["units"])]
+    prm = [(n, v, e, u, e * 3600 if u == "deg" else None)
+           for n, v, e, u in zip(p["names"], p["values"], p["std"], p["units"])]
     body = [table(summary, left_cols=1)]
-    body.append("<h2>Unknowns</h2>" + table(prm, ["unknown", "value", "std", "unit"]))
+    body.append("<h2>Unknowns</h2>" + table(prm, ["unknown", "value", "std", "unit", "std [arcsec]"]))
     corr = np.asarray(s["correlation"]["matrix"])
     names = s["correlation"]["names"]
     body.append("<h2>Correlations</h2>" + table([[n, *[f"{c:+.3f}" for c in row]] for n, row in zip(names, corr)],
