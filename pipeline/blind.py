@@ -292,7 +292,13 @@ def build_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_
 
 
 def index_path(catalog, *, mag_limit, fov_min_deg, fov_max_deg, emulsion: Emulsion = BLUE, **kw) -> Path:
-    """The cache file of an index: named by catalogue, limit and field range, hashed on everything else."""
+    """The cache file of an index: named by catalogue, limit and field range, hashed on everything else
+    (the build parameters, defaults included, so that a changed default never reads a stale cache)."""
+    import inspect
+
+    defaults = {k: p.default for k, p in inspect.signature(build_index).parameters.items()
+                if p.kind is p.KEYWORD_ONLY and k not in ("mag_limit", "fov_min_deg", "fov_max_deg", "emulsion")}
+    kw = {**defaults, **kw}
     ident = json.dumps({"v": INDEX_VERSION, "name": catalog.name, "n": int(len(catalog)),
                         "ids": hashlib.sha1(np.ascontiguousarray(catalog.id).tobytes()).hexdigest()[:12],
                         "em": emulsion.key(), **{k: kw[k] for k in sorted(kw)}}, sort_keys=True)
@@ -550,6 +556,13 @@ class BlindIdentification(Identification):
         return d
 
 
+def camera_fov_range_deg(camera) -> tuple[float, float]:
+    """Field sizes an index for a camera should cover: its plate side's angle / 1.5 to * 1.5, whole degrees
+    (a camera constant or plate size known to 10% stays inside)."""
+    side = 2.0 * math.degrees(math.atan(max(camera.plate_size_mm) / 2.0 / camera.c_mm))
+    return float(max(1, math.floor(side / 1.5))), float(math.ceil(side * 1.5))
+
+
 def _observed_axis(rot, parity, epoch_utc, site, weather):
     """Observed azimuth, altitude and swing (rad) of the camera frame of an ICRS rotation."""
     w = rot[:, 2]
@@ -592,7 +605,7 @@ def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, n_rounds=4):
 
 def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site, weather, camera,
                    index: AsterismIndex | None = None, emulsion: Emulsion = BLUE, mag_limit=None,
-                   alpha: float = 1e-9, fov_range_deg=(5.0, 60.0)) -> BlindIdentification:
+                   alpha: float = 1e-9, fov_range_deg=None) -> BlindIdentification:
     """Identify a plate with no approximate axis.
 
     Parameters
@@ -607,6 +620,8 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
         emulsion magnitude limit).
     index : the asterism index; default :func:`open_index` of ``catalog`` for ``fov_range_deg`` and the
         magnitude limit (built and cached on first use).
+    fov_range_deg : (min, max) field sizes (plate side, degrees) of that index; default
+        :func:`camera_fov_range_deg` of the camera.
     emulsion : colour transformation for the magnitude cut.
     mag_limit : emulsion magnitude limit; default ``camera.mag_limit``.
     alpha : accepted bound on the probability that the solution is wrong.
@@ -630,6 +645,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     half = np.asarray(camera.plate_size_mm, float) / 2.0
     mag_limit = camera.mag_limit if mag_limit is None else mag_limit
     if index is None:
+        fov_range_deg = fov_range_deg or camera_fov_range_deg(camera)
         index = open_index(catalog, mag_limit=mag_limit, fov_min_deg=fov_range_deg[0],
                            fov_max_deg=fov_range_deg[1], emulsion=emulsion)
     sol, stats = solve_icrs(xy, det_flux, index, c_mm=camera.c_mm, half_plate_mm=half, alpha=alpha)
