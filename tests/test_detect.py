@@ -24,7 +24,7 @@ from scipy.special import erf
 import pipeline  # noqa: F401  (IERS settings)
 from pipeline.detect import (
     ARTEFACT, BLENDED, EDGE, LINEAR, SATURATED, SHARP, add_detect_parser, detect_plate,
-    detect_stars)
+    detect_stars, open_fits_memmap, tile_grid)
 from pipeline.detect.background import estimate_background
 from pipeline.errors import PlateError
 
@@ -424,3 +424,53 @@ def test_user_errors():
         detect_stars(np.zeros((50, 50)), pixsize_um=25.0, scale="log")
     with pytest.raises(PlateError, match="density"):
         detect_stars(np.zeros((50, 50)), pixsize_um=25.0, polarity="positive", scale="density")
+
+
+def test_tiles_cover_the_scan_once():
+    tiles = tile_grid((820, 760), 256)
+    cover = np.zeros((820, 760), dtype=int)
+    for (r0, r1, c0, c1), (R0, R1, C0, C1) in tiles:
+        cover[r0:r1, c0:c1] += 1
+        assert R0 <= r0 and R1 >= r1 and C0 <= c0 and C1 >= c1
+        assert r0 % 8 == 0 and c0 % 8 == 0
+    assert np.all(cover == 1) and len(tiles) == 12
+
+
+def test_tiled_run_matches_one_tile(scene, tab_pos):
+    """Small tiles (with halos) and two threads give the same stars and positions as one tile."""
+    tiled = detect_stars(scene["pos"], pixsize_um=(25.0, 20.0), tile_px=256, workers=2)
+    assert tiled.meta["tiles"] == 12 and tab_pos.meta["tiles"] == 1
+    ok = ~scene["near_hair"] & (scene["snr"] > 10)
+    f1, j1 = match(tab_pos, scene["x"][ok], scene["y"][ok])
+    f2, j2 = match(tiled, scene["x"][ok], scene["y"][ok])
+    assert f1.all() and f2.all()
+    dc = np.asarray(tab_pos["col"])[j1] - np.asarray(tiled["col"])[j2]
+    dr = np.asarray(tab_pos["row"])[j1] - np.asarray(tiled["row"])[j2]
+    # Same stamps, same fits: positions agree to round-off.
+    assert np.max(np.hypot(dc, dr)) < 1e-6
+    assert abs(len(tiled) - len(tab_pos)) <= 0.01 * len(tab_pos)
+    # Each star once: no duplicates from overlapping halos.
+    d = cKDTree(np.column_stack([tiled["col"], tiled["row"]])).query(
+        np.column_stack([tiled["col"], tiled["row"]]), k=2)[0][:, 1]
+    assert d.min() > 1.0
+
+
+def test_memory_mapped_fits_scaled_per_slice(tmp_path):
+    rng = np.random.default_rng(4)
+    u16 = rng.integers(0, 65536, (40, 30)).astype(np.uint16)
+    f32 = rng.normal(0, 1, (40, 30)).astype(np.float32)
+    fits_io = pytest.importorskip("astropy.io.fits")
+    fits_io.PrimaryHDU(u16).writeto(tmp_path / "u.fits")
+    fits_io.PrimaryHDU(f32).writeto(tmp_path / "f.fits")
+    hdu = fits_io.PrimaryHDU((u16 // 4).astype(np.int16))
+    hdu.header["BSCALE"], hdu.header["BZERO"] = 0.5, 100.0
+    hdu.writeto(tmp_path / "s.fits")
+    img, hdr = open_fits_memmap(tmp_path / "u.fits")
+    assert hdr["BZERO"] == 32768 and img.dtype == np.uint16 and img.shape == (40, 30)
+    assert np.array_equal(img[5:9, ::3], u16[5:9, ::3])
+    assert np.array_equal(img[np.array([[1], [7]]), np.array([[2, 3]])], u16[[[1], [7]], [[2, 3]]])
+    img, _ = open_fits_memmap(tmp_path / "f.fits")
+    assert np.array_equal(img[...], f32)
+    img, _ = open_fits_memmap(tmp_path / "s.fits")
+    assert img.dtype == np.float32
+    assert np.allclose(img[...], 100.0 + 0.5 * (u16 // 4))

@@ -2,17 +2,19 @@
 
 ``detect_stars(image, *, pixsize_um, ...)`` is the array-in, table-out core;
 ``detect_plate(path)`` reads a scan first; ``add_detect_parser`` and
-``cmd_detect`` are the command line. Submodules: ``background`` (sky and noise
+``cmd_detect`` are the command line; ``open_fits_memmap`` maps a FITS scan
+for tile-by-tile reading. Submodules: ``background`` (sky and noise
 mesh), ``segment`` (matched filter, components, peaks), ``centroid`` (batched
 Gaussian fits, windowed centroids), ``artefacts`` (shape flags and bits).
 """
 from pipeline.detect.artefacts import (
     ARTEFACT, BLENDED, EDGE, FLAG_BITS, LINEAR, NOFIT, SATURATED, SHARP)
 from pipeline.detect.command import add_detect_parser, cmd_detect, detect_plate, read_scan
-from pipeline.detect.core import decide_polarity, detect_stars
+from pipeline.detect.core import decide_polarity, detect_stars, tile_grid
+from pipeline.detect.reader import ScaledImage, open_fits_memmap
 
 __all__ = [
     "detect_stars", "detect_plate", "read_scan", "add_detect_parser", "cmd_detect",
     "decide_polarity", "FLAG_BITS", "SATURATED", "BLENDED", "EDGE", "ARTEFACT", "NOFIT",
-    "SHARP", "LINEAR",
+    "SHARP", "LINEAR", "tile_grid", "ScaledImage", "open_fits_memmap",
 ]

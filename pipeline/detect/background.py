@@ -186,7 +186,7 @@ def _box_starts(length, box):
     return np.round(np.linspace(0, length - box, n)).astype(np.intp), box
 
 
-def clipped_stats(samples, n_iter=5):
+def clipped_stats(samples, n_iter=5, presorted=False):
     """Sigma-clipped sky mode and noise of each row of ``samples``.
 
     Parameters
@@ -195,6 +195,8 @@ def clipped_stats(samples, n_iter=5):
         Pixel values of each box (any order).
     n_iter : int
         Clipping iterations (+-3 sigma about the median).
+    presorted : bool
+        Rows are already sorted (ascending).
 
     Returns
     -------
@@ -205,7 +207,9 @@ def clipped_stats(samples, n_iter=5):
         fraction of pixels kept by the clipping, and ``(mean - median) / sigma``
         of the clipped values (sources make it large; fog does not).
     """
-    s = np.sort(np.asarray(samples, dtype=np.float32), axis=1)
+    s = np.asarray(samples, dtype=np.float32)
+    if not presorted:
+        s = np.sort(s, axis=1)
     nb, n = s.shape
     rows = np.arange(nb)
     # One global searchsorted serves every box: each sorted row is lifted by
@@ -252,6 +256,157 @@ def clipped_stats(samples, n_iter=5):
     return mode, sig, m / n, skew
 
 
+@dataclass
+class Survey:
+    """What one sampled pass over a scan tells: box statistics, tails and extremes.
+
+    Attributes
+    ----------
+    geometry : tuple
+        ``(row_starts, box_rows, col_starts, box_cols)`` of the boxes.
+    raw : tuple of ndarray
+        ``(mode, sigma, kept, skew)`` per box (shape (n_box_rows, n_box_cols))
+        of the raw pixels (:func:`clipped_stats`).
+    transformed : tuple of ndarray or None
+        The same of the transformed pixels, when a transform was given.
+    n_bright, n_dark : int
+        Sampled pixels beyond +-``k_sigma`` box noise from their box's sky.
+    vmax, n_max, vmin, n_min : float, int, float, int
+        Extreme sampled values and how many samples share them.
+    n_samples : int
+    """
+
+    geometry: tuple
+    raw: tuple
+    transformed: tuple | None
+    n_bright: int
+    n_dark: int
+    vmax: float
+    n_max: int
+    vmin: float
+    n_min: int
+    n_samples: int
+
+
+def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chunk_samples=1 << 22):
+    """Sample every box of a scan once (a regular sub-lattice), box row by box row.
+
+    One pass gives the sky statistics of the raw pixels, the polarity tails,
+    the extremes (a clip level) and, through ``transform`` (a monotonic map
+    of sorted samples to sorted working values, e.g. to density), the sky
+    statistics on the working scale, without a second read of the image and
+    with memory bounded by ``chunk_samples``.
+
+    Parameters
+    ----------
+    image : array-like, shape (n_rows, n_cols)
+        The scan (an ndarray or memory map; only the sampled pixels are read).
+    box_px : int
+        Box size, pixels.
+    max_samples : int
+        Pixels sampled per box.
+    transform : callable, optional
+        ``transform(sorted_samples) -> sorted float32 samples`` on the
+        working scale (rows sorted ascending on output).
+    k_sigma : float
+        Tail limit for the polarity counts, box-noise sigma.
+    chunk_samples : int
+        Samples gathered at once.
+
+    Returns
+    -------
+    Survey
+    """
+    n_rows, n_cols = image.shape
+    rs, bh = _box_starts(n_rows, box_px)
+    cs, bw = _box_starts(n_cols, box_px)
+    step = max(1, int(np.ceil(np.sqrt(bh * bw / max_samples))))
+    dr = np.arange(0, bh, step)
+    dc = np.arange(0, bw, step)
+    ci = (cs[:, None] + dc[None, :]).ravel()                        # (nbx * nc,)
+    per_row = cs.size * dr.size * dc.size
+    rows_per_chunk = max(1, int(chunk_samples // per_row))
+    raw_stats, tr_stats = [], []
+    n_hi = n_lo = n_max = n_min = 0
+    vmax, vmin = -np.inf, np.inf
+    for i0 in range(0, rs.size, rows_per_chunk):
+        i1 = min(i0 + rows_per_chunk, rs.size)
+        ri = (rs[i0:i1, None] + dr[None, :]).ravel()
+        sub = np.asarray(image[ri[:, None], ci[None, :]], dtype=np.float32)
+        # (nby, nr, nbx, nc) -> one row per box.
+        sub = sub.reshape(i1 - i0, dr.size, cs.size, dc.size).transpose(0, 2, 1, 3)
+        sub = sub.reshape((i1 - i0) * cs.size, dr.size * dc.size)
+        if not np.isfinite(sub).all():
+            med = np.nanmedian(np.where(np.isfinite(sub), sub, np.nan), axis=1)
+            sub = np.where(np.isfinite(sub), sub, np.nan_to_num(med, nan=0.0)[:, None])
+        sub.sort(axis=1)
+        st = clipped_stats(sub, presorted=True)
+        raw_stats.append(st)
+        mode, sig = st[0][:, None], st[1][:, None]
+        n_hi += int(np.count_nonzero(sub > mode + k_sigma * sig))
+        n_lo += int(np.count_nonzero(sub < mode - k_sigma * sig))
+        hi, lo = float(sub[:, -1].max()), float(sub[:, 0].min())
+        if hi > vmax:
+            vmax, n_max = hi, 0
+        if hi == vmax:
+            n_max += int(np.count_nonzero(sub == hi))
+        if lo < vmin:
+            vmin, n_min = lo, 0
+        if lo == vmin:
+            n_min += int(np.count_nonzero(sub == lo))
+        if transform is not None:
+            tr_stats.append(clipped_stats(transform(sub), presorted=True))
+
+    def stack(parts):
+        return tuple(np.concatenate([p[k] for p in parts]).reshape(rs.size, cs.size) for k in range(4))
+
+    return Survey(geometry=(rs, bh, cs, bw), raw=stack(raw_stats),
+                  transformed=stack(tr_stats) if transform is not None else None,
+                  n_bright=n_hi, n_dark=n_lo, vmax=vmax, n_max=n_max, vmin=vmin, n_min=n_min,
+                  n_samples=rs.size * per_row)
+
+
+def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
+    """Clean the box statistics into a :class:`BackgroundMesh`.
+
+    A box is swamped when the clipping threw out much of it or its noise is
+    far above the typical one (a halo, a saturated core, the plate edge); it
+    takes its nearest good neighbour's values. Boxes that sources contaminate
+    (many pixels clipped, or a skewed remainder) take the median of their
+    neighbours (the mesh continued linearly at its border); clean boxes keep
+    their own values so that a curved fog is not flattened.
+
+    Parameters
+    ----------
+    stats : tuple of ndarray
+        ``(mode, sigma, kept, skew)`` per box.
+    geometry : tuple
+        ``(row_starts, box_rows, col_starts, box_cols)``.
+    shape : tuple of int
+        Image shape.
+    filter_boxes : int
+        Median filter size over the mesh; 1 for none.
+    """
+    mode, sig, kept, skew = (np.array(v, dtype=np.float64) for v in stats)
+    rs, bh, cs, bw = geometry
+    med_sig = np.median(sig)
+    bad = (kept < 0.5) | (sig > 3.0 * med_sig) | ~np.isfinite(mode)
+    n_bad = int(bad.sum())
+    if bad.any() and not bad.all():
+        _, (ii, jj) = ndimage.distance_transform_edt(bad, return_indices=True)
+        mode = mode[ii, jj]
+        sig = sig[ii, jj]
+    if filter_boxes > 1 and min(mode.shape) > 1:
+        med_mode = _median_filter_mesh(mode, filter_boxes)
+        med_sig = _median_filter_mesh(sig, filter_boxes)
+        dirty = (kept < 0.9) | (np.abs(skew) > 0.3)
+        mode = np.where(dirty, med_mode, mode)
+        sig = np.where(dirty, med_sig, sig)
+        n_bad += int((dirty & ~bad).sum())
+    return BackgroundMesh(row_centres=rs + (bh - 1) / 2.0, col_centres=cs + (bw - 1) / 2.0,
+                          level=mode, rms=sig, shape=tuple(shape), n_bad=n_bad)
+
+
 def estimate_background(image, box_px=64, filter_boxes=3, max_samples=1024):
     """Background and noise mesh of a 2-D image.
 
@@ -273,46 +428,8 @@ def estimate_background(image, box_px=64, filter_boxes=3, max_samples=1024):
     -------
     BackgroundMesh
     """
-    img = np.asarray(image)
-    n_rows, n_cols = img.shape
-    rs, bh = _box_starts(n_rows, box_px)
-    cs, bw = _box_starts(n_cols, box_px)
-    step = max(1, int(np.ceil(np.sqrt(bh * bw / max_samples))))
-    dr = np.arange(0, bh, step)
-    dc = np.arange(0, bw, step)
-    ri = (rs[:, None] + dr[None, :])                                # (nby, nr)
-    ci = (cs[:, None] + dc[None, :])                                # (nbx, nc)
-    # Gather the sub-lattice of every box at once: (nby, nr, nbx, nc).
-    sub = img[ri[:, :, None, None], ci[None, None, :, :]].astype(np.float32)
-    sub = sub.transpose(0, 2, 1, 3).reshape(rs.size * cs.size, dr.size * dc.size)
-    mode, sig, kept, skew = (v.reshape(rs.size, cs.size) for v in clipped_stats(sub))
-    # A box is swamped when the clipping threw out much of it or its noise is
-    # far above the typical one (a halo, a saturated core, the plate edge).
-    med_sig = np.median(sig)
-    bad = (kept < 0.5) | (sig > 3.0 * med_sig) | ~np.isfinite(mode)
-    n_bad = int(bad.sum())
-    if bad.any() and not bad.all():
-        _, (ii, jj) = ndimage.distance_transform_edt(bad, return_indices=True)
-        mode = mode[ii, jj]
-        sig = sig[ii, jj]
-    if filter_boxes > 1 and min(mode.shape) > 1:
-        # The median filter replaces boxes that sources contaminate (many
-        # pixels clipped, or a skewed remainder), but as a smoother it would
-        # also flatten a curved fog, so clean boxes keep their own values.
-        med_mode = _median_filter_mesh(mode, filter_boxes)
-        med_sig = _median_filter_mesh(sig, filter_boxes)
-        dirty = (kept < 0.9) | (np.abs(skew) > 0.3)
-        mode = np.where(dirty, med_mode, mode)
-        sig = np.where(dirty, med_sig, sig)
-        n_bad += int((dirty & ~bad).sum())
-    return BackgroundMesh(
-        row_centres=rs + (bh - 1) / 2.0,
-        col_centres=cs + (bw - 1) / 2.0,
-        level=mode.astype(np.float64),
-        rms=sig.astype(np.float64),
-        shape=(n_rows, n_cols),
-        n_bad=n_bad,
-    )
+    sv = survey(image, box_px=box_px, max_samples=max_samples)
+    return mesh_from_stats(sv.raw, sv.geometry, image.shape, filter_boxes)
 
 
 def subtract_background(image, mesh, out=None, strip_rows=512):

@@ -150,15 +150,6 @@ def _model_and_jacobian(p, dx1, dy1):
     return B + ae, J.reshape(n, -1, N_PAR)
 
 
-def _chi2(p, data, w, dx1, dy1):
-    x0, y0, A, B, a, b, c = (p[:, i, None, None] for i in range(N_PAR))
-    ux = dx1[None, None, :] - x0
-    uy = dy1[None, :, None] - y0
-    q = a * ux * ux + 2.0 * b * ux * uy + c * uy * uy
-    r = data - B - A * np.exp(-0.5 * np.minimum(q, 700.0))
-    return (w * r * r).sum(axis=(1, 2))
-
-
 def _valid(p, half, min_sigma_px):
     det = p[:, 4] * p[:, 6] - p[:, 5] ** 2
     amax = 1.0 / min_sigma_px ** 2
@@ -167,7 +158,7 @@ def _valid(p, half, min_sigma_px):
             & (np.abs(p[:, 0]) < half) & (np.abs(p[:, 1]) < half))
 
 
-def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol=1e-7):
+def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol_sigma=0.01, chunk=256):
     """Batched Levenberg-Marquardt fit of an elliptical Gaussian plus constant.
 
     Parameters
@@ -186,6 +177,13 @@ def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol=1e-7):
     min_sigma_px : float
         Narrowest Gaussian allowed (keeps a single hot pixel from driving the
         width to zero).
+    tol_sigma : float
+        A star is converged when its proposed position step is below this
+        fraction of its position error (or 1e-4 px) and the last step gained
+        under 0.01 in chi-square (in units of the residual variance): further
+        steps would move nothing by more than the noise swamps.
+    chunk : int
+        Stars fitted together (their arrays stay in cache).
 
     Returns
     -------
@@ -198,25 +196,41 @@ def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol=1e-7):
     ok : ndarray of bool (n,)
         Converged to valid parameters with enough pixels.
     """
+    n = stamps.shape[0]
+    p = np.array(p0, dtype=float)
+    cov = np.full((n, N_PAR, N_PAR), np.nan)
+    rvar = np.full(n, np.nan)
+    ok = np.zeros(n, dtype=bool)
+    for a in range(0, n, chunk):
+        sl = slice(a, min(a + chunk, n))
+        p[sl], cov[sl], rvar[sl], ok[sl] = _fit_chunk(stamps[sl], weight[sl], p[sl], n_iter,
+                                                      min_sigma_px, tol_sigma)
+    return p, cov, rvar, ok
+
+
+def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma):
     n, s, _ = stamps.shape
     half = (s - 1) // 2
     d1 = np.arange(-half, half + 1, dtype=float)
-    w = weight.astype(np.float64)
-    p = np.array(p0, dtype=float)
+    wf = weight.reshape(n, -1).astype(np.float64)
+    data = stamps.reshape(n, -1).astype(np.float64)
+    npix = wf.sum(axis=1)
+    dof = np.maximum(npix - N_PAR, 1.0)
     lam = np.full(n, 1e-3)
-    chi = _chi2(p, stamps, w, d1, d1)
+    m, J = _model_and_jacobian(p, d1, d1)
+    r = data - m.reshape(n, -1)
+    chi = (wf * r * r).sum(axis=1)
     active = np.ones(n, dtype=bool)
     eye = np.eye(N_PAR)
+    # The model and Jacobian of an accepted trial serve the next step.
     for _ in range(n_iter):
         ia = np.flatnonzero(active)
         if ia.size == 0:
             break
-        m, J = _model_and_jacobian(p[ia], d1, d1)
-        wf = w[ia].reshape(ia.size, -1)
-        r = (stamps[ia] - m).reshape(ia.size, -1)
-        Jw = J * wf[:, :, None]
-        N = np.matmul(Jw.transpose(0, 2, 1), J)
-        g = np.einsum("npk,np->nk", Jw, r)
+        Ja, ra, wa = J[ia], r[ia], wf[ia]
+        Jw = Ja * wa[:, :, None]
+        N = np.matmul(Jw.transpose(0, 2, 1), Ja)
+        g = np.einsum("npk,np->nk", Jw, ra)
         diag = np.einsum("nkk->nk", N)
         Nd = N + lam[ia, None, None] * diag[:, :, None] * eye[None] + 1e-12 * eye[None]
         try:
@@ -230,32 +244,55 @@ def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol=1e-7):
                     step[k] = 0.0
         trial = p[ia] + step
         ok_t = _valid(trial, half, min_sigma_px) & np.all(np.isfinite(trial), axis=1)
-        chi_t = np.where(ok_t, _chi2(np.where(ok_t[:, None], trial, p[ia]), stamps[ia], w[ia], d1, d1),
-                         np.inf)
+        m_t, J_t = _model_and_jacobian(np.where(ok_t[:, None], trial, p[ia]), d1, d1)
+        r_t = data[ia] - m_t.reshape(ia.size, -1)
+        chi_t = np.where(ok_t, (wa * r_t * r_t).sum(axis=1), np.inf)
         better = chi_t < chi[ia]
-        p[ia[better]] = trial[better]
-        rel = np.where(better, (chi[ia] - chi_t) / np.maximum(chi[ia], 1e-300), 0.0)
-        chi[ia[better]] = chi_t[better]
+        # Chi-square gain in units of the residual variance: below 0.01 every
+        # parameter is within ~0.1 sigma of the minimum.
+        gain = np.where(better, (chi[ia] - chi_t) / np.maximum(chi[ia] / dof[ia], 1e-300), 0.0)
+        ib = ia[better]
+        p[ib] = trial[better]
+        J[ib] = J_t[better]
+        r[ib] = r_t[better]
+        chi[ib] = chi_t[better]
         lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), lam[ia] * 8.0)
-        # Converged when the proposed position step is negligible (accepted or
-        # not: at the minimum, round-off makes tiny steps fail).
-        small = (np.abs(step[:, 0]) < 1e-4) & (np.abs(step[:, 1]) < 1e-4)
-        done = (small & (~better | (rel < tol))) | (lam[ia] > 1e8)
+        # Converged when the proposed position step is negligible against the
+        # position error (accepted or not: at the minimum, round-off makes
+        # tiny steps fail); the error from the diagonal understates it, which
+        # only tightens the test.
+        with np.errstate(all="ignore"):
+            err = np.sqrt(chi[ia] / dof[ia] / np.maximum(np.minimum(diag[:, 0], diag[:, 1]), 1e-300))
+        tol = np.maximum(1e-4, tol_sigma * np.nan_to_num(err, nan=0.0))
+        small = (np.abs(step[:, 0]) < tol) & (np.abs(step[:, 1]) < tol)
+        done = (small & (gain < 0.01)) | (lam[ia] > 1e8)
         active[ia[done]] = False
-    m, J = _model_and_jacobian(p, d1, d1)
-    wf = w.reshape(n, -1)
-    npix = wf.sum(axis=1)
-    dof = np.maximum(npix - N_PAR, 1.0)
     rvar = chi / dof
-    N = np.matmul((J * wf[:, :, None]).transpose(0, 2, 1), J)
+    Jw = J * wf[:, :, None]
+    N = np.matmul(Jw.transpose(0, 2, 1), J)
     cov = np.full((n, N_PAR, N_PAR), np.nan)
     good = _valid(p, half, min_sigma_px) & (npix > 2 * N_PAR) & np.isfinite(chi)
     if good.any():
-        cond_ok = np.linalg.cond(N[good]) < 1e14
-        gi = np.flatnonzero(good)[cond_ok]
-        cov[gi] = np.linalg.inv(N[gi]) * rvar[gi, None, None]
-        good[:] = False
-        good[gi] = True
+        gi = np.flatnonzero(good)
+        # Equilibrate before inverting; a singular or hopeless matrix is no fit.
+        dg = np.sqrt(np.maximum(np.einsum("nkk->nk", N[gi]), 1e-300))
+        Ns = N[gi] / (dg[:, :, None] * dg[:, None, :])
+        try:
+            inv = np.linalg.inv(Ns)
+            fine = np.ones(gi.size, dtype=bool)
+        except np.linalg.LinAlgError:
+            inv = np.full_like(Ns, np.nan)
+            fine = np.zeros(gi.size, dtype=bool)
+            for k in range(gi.size):
+                try:
+                    inv[k] = np.linalg.inv(Ns[k])
+                    fine[k] = True
+                except np.linalg.LinAlgError:
+                    pass
+        # Inverse of a badly conditioned matrix: large, or not an inverse.
+        fine &= np.all(np.isfinite(inv), axis=(1, 2)) & (np.abs(inv).max(axis=(1, 2)) < 1e10)
+        cov[gi] = inv / (dg[:, :, None] * dg[:, None, :]) * rvar[gi, None, None]
+        good[gi] = fine
     good &= np.isfinite(cov[:, 0, 0]) & (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0)
     return p, cov, rvar, good
 

@@ -108,12 +108,30 @@ def read_scan(path):
 def detect_plate(plate_image_path, **kwargs):
     """Detect the stars of a scanned plate file (see :func:`detect_stars` for ``kwargs``).
 
-    ``pixsize_um`` defaults to the plate's own keywords.
+    FITS scans are memory-mapped (:func:`pipeline.detect.reader.open_fits_memmap`)
+    and read tile by tile, so peak memory stays a few tiles whatever the scan
+    size; TIFF scans go through :func:`read_scan`. ``pixsize_um`` defaults
+    to the plate's own keywords.
     """
     from pipeline.detect.core import detect_stars
 
-    image, px, keys = read_scan(plate_image_path)
-    kwargs.setdefault("pixsize_um", px)
+    path = Path(plate_image_path)
+    if path.suffix.lower() in (".fits", ".fit", ".fts") and path.exists():
+        # Memory-mapped, scaled tile by tile: the scan is never copied whole.
+        from pipeline.detect.reader import open_fits_memmap
+
+        image, keys = open_fits_memmap(path)
+        px = None
+        if "pixsize_um" not in kwargs:
+            try:
+                px = _pixsize_from_keys(keys, path)
+            except PlateError:
+                # Keywords may live elsewhere (a sidecar): ask the I/O stage.
+                _, px, keys = read_scan(path)
+    else:
+        image, px, keys = read_scan(path)
+    if px is not None:
+        kwargs.setdefault("pixsize_um", px)
     tab = detect_stars(image, **kwargs)
     tab.meta["plate"] = str(keys.get("PLATENUM", keys.get("platenum", Path(plate_image_path).stem)))
     if keys.get("TELESCOP") or keys.get("telescop"):

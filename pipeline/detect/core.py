@@ -1,16 +1,21 @@
-"""Star images on a scan -> star table: the detection stage, array in, table out.
+"""Star images on a scan -> star table: the detection stage, array in, table out, in tiles.
 
-Stages (each a function that a later tiled driver can call per tile):
-
-1. background and noise mesh on the raw scan (:mod:`.background`);
-2. polarity from the tails of the background-subtracted pixels, then the
-   image is turned bright-on-dark: a negative (scanned in transmission) by
-   default into photographic density ``-log10(counts)``, a positive as it is;
-3. matched filter, threshold in units of the filtered noise, 8-connected
-   components, peaks split where the filtered image dips (:mod:`.segment`);
-4. per source a batched Gaussian fit with local background on a stamp,
-   saturated pixels masked (:mod:`.centroid`);
-5. shape flags (:mod:`.artefacts`) and the table.
+1. One sampled pass over the scan (:func:`.background.survey`): sky and
+   noise of every box of the mesh, the polarity from the tails (star images
+   fill one tail, noise both), the clip level from the extremes, and the sky
+   on the working scale (photographic density ``-log10(counts)`` for a
+   negative scanned in transmission, else the counts, turned bright-on-dark).
+2. The scan is cut into overlapping tiles (cores on a grid, a halo of
+   :data:`HALO_PX` around each) processed by a thread pool; per tile:
+   conversion to float32 on the working scale, matched filter, threshold
+   against the sky + k sigma maps (constant per 8 x 8 block), 8-connected
+   components on the sparse above-threshold pixels, peaks split where the
+   filtered image dips (:mod:`.segment`), and for every source whose peak
+   lies in the core a batched Gaussian fit with a local sky on a stamp
+   (:mod:`.centroid`). Peak memory is a few tiles, whatever the scan size;
+   the scan itself may be a memory map.
+3. Shape flags over the whole plate (the stellar locus) and the table
+   (:mod:`.artefacts`).
 
 The table is a valid star list of plate-io.md (``x_mm, y_mm, flux,
 sigma_x_um, sigma_y_um``) in the plate frame of plate-model.md:
@@ -19,8 +24,10 @@ sigma_x_um, sigma_y_um``) in the plate frame of plate-model.md:
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,87 +36,109 @@ from astropy.table import Table
 from scipy.spatial import cKDTree
 
 from pipeline.detect import artefacts as af
-from pipeline.detect.background import BackgroundMesh, estimate_background, subtract_background
+from pipeline.detect.background import BackgroundMesh, mesh_from_stats, survey
 from pipeline.detect.centroid import (
     border_stats, extract_stamps, fit_gaussians, gaussian_shape, shape_errors, windowed_centroid)
 from pipeline.detect.segment import (
-    FWHM_PER_SIGMA, filtered_noise_gain, find_peaks, label_components, matched_filter,
-    split_peaks, threshold_mask)
+    FWHM_PER_SIGMA, component_moments, filtered_noise_gain, find_peaks, kernel_noise_gain,
+    label_sparse, matched_filter, split_peaks, threshold_indices)
 
 POLARITIES = ("auto", "negative", "positive")
 SCALES = ("auto", "linear", "density")
 DEFAULT_FWHM_PX = 3.0
-STRIP_ROWS = 512
+BLOCK = 8            # threshold maps are constant over BLOCK x BLOCK pixels
+HALO_PX = 64         # tile overlap: > the largest stamp half-size (40) + filter radius
+DEFAULT_TILE_PX = 2048
+N_PILOT = 4          # tiles that fix the kernel FWHM on a large scan
+
+
+def decide_polarity(n_bright, n_dark):
+    """``"positive"`` (stars bright on the sky) when the bright tail holds more pixels, else ``"negative"``.
+
+    ``n_bright, n_dark``: pixels beyond +-5 noise sigma of their sky; star
+    images fill one tail, noise fills both equally.
+    """
+    return "positive" if n_bright >= n_dark else "negative"
+
+
+def find_saturation(extreme, n_extreme, sky, rms, sign, min_pixels=4, min_sigma=20.0):
+    """The clip level of a scan, if its star cores are clipped flat, else None.
+
+    The extreme sampled value (the maximum for bright stars, the minimum for
+    dark ones) is a clip level when at least ``min_pixels`` samples share it
+    and it lies far from the sky.
+    """
+    if not np.isfinite(extreme):
+        return None
+    far = sign * (float(extreme) - sky) > min_sigma * rms
+    return float(extreme) if (n_extreme >= min_pixels and far) else None
 
 
 @dataclass
-class _Segmentation:
-    filtered: np.ndarray
-    gain: float
-    comps: object
-    sources: object
-    fwhm_px: float
+class _Context:
+    """What every tile needs: the scan, its scale, the sky mesh (working units), the settings."""
+
+    raw: object
+    sign: float
+    density: bool
+    floor: float
+    lut: np.ndarray | None
+    mesh: BackgroundMesh
+    sat_level: float | None
+    threshold_sigma: float
+    min_area: int
+    dip_sigma: float
+    fill: float
+
+    def work(self, win):
+        """A raw window on the working scale, float32, stars positive."""
+        win = np.asarray(win)
+        if self.lut is not None:
+            out = self.lut[win]
+        elif self.density:
+            out = np.asarray(win, dtype=np.float32)
+            np.maximum(out, np.float32(self.floor), out=out)
+            np.log10(out, out=out)
+            np.negative(out, out=out)
+        else:
+            out = np.multiply(win, np.float32(self.sign), dtype=np.float32)
+        if win.dtype.kind == "f":
+            bad = ~np.isfinite(out)
+            if bad.any():
+                out[bad] = self.fill
+        return out
 
 
-def decide_polarity(image, mesh, k_sigma=5.0, step=2):
-    """Whether stars are bright (``"positive"``) or dark (``"negative"``) on the sky.
-
-    Counts the background-subtracted pixels beyond ``+k_sigma`` and beyond
-    ``-k_sigma`` noise: star images fill one tail, noise fills both equally.
-
-    Parameters
-    ----------
-    image : ndarray
-        The scan (raw polarity).
-    mesh : BackgroundMesh
-        Its background mesh.
-    k_sigma : float
-    step : int
-        Sub-lattice step (every ``step``-th row and column are counted).
+def tile_grid(shape, tile_px, halo=HALO_PX):
+    """Tile cores covering an image, on the BLOCK grid, and their windows (core + halo).
 
     Returns
     -------
-    polarity : str
-    n_bright, n_dark : int
-        Pixel counts in the two tails.
+    list of ((r0, r1, c0, c1), (R0, R1, C0, C1))
+        Core and window bounds, pixels.
     """
-    n_hi = n_lo = 0
-    for r0 in range(0, image.shape[0], STRIP_ROWS):
-        sl = slice(r0, min(r0 + STRIP_ROWS, image.shape[0]), step)
-        cs = slice(None, None, step)
-        thr = mesh.evaluate(rows=sl, cols=cs, which="rms") * np.float32(k_sigma)
-        block = image[sl, cs] - mesh.evaluate(rows=sl, cols=cs)
-        n_hi += int(np.count_nonzero(block > thr))
-        n_lo += int(np.count_nonzero(block < -thr))
-    return ("positive" if n_hi >= n_lo else "negative"), n_hi, n_lo
+    def cuts(n):
+        k = max(1, int(np.ceil(n / tile_px)))
+        e = (np.round(np.linspace(0, n, k + 1) / BLOCK) * BLOCK).astype(int)
+        e[-1] = n
+        return np.unique(e)
+
+    er, ec = cuts(shape[0]), cuts(shape[1])
+    out = []
+    for r0, r1 in zip(er[:-1], er[1:]):
+        for c0, c1 in zip(ec[:-1], ec[1:]):
+            win = (max(r0 - halo, 0), min(r1 + halo, shape[0]), max(c0 - halo, 0), min(c1 + halo, shape[1]))
+            out.append(((int(r0), int(r1), int(c0), int(c1)), tuple(int(v) for v in win)))
+    return out
 
 
-def find_saturation(raw, sign, mesh, min_pixels=4, min_sigma=20.0):
-    """The clip level of a scan, if its star cores are clipped flat, else None.
-
-    The extreme value (the maximum for bright stars, the minimum for dark
-    ones) is a clip level when at least ``min_pixels`` pixels share it and it
-    lies far from the sky.
-    """
-    ext = raw.max() if sign > 0 else raw.min()
-    if not np.isfinite(ext):
-        return None
-    n_ext = np.count_nonzero(raw == ext)
-    far = sign * (float(ext) - float(np.median(mesh.level))) > min_sigma * mesh.global_rms
-    return float(ext) if (n_ext >= min_pixels and far) else None
+def _block_centres(a0, a1):
+    return np.minimum(np.arange(a0 + BLOCK // 2, a1 + BLOCK - 1, BLOCK), a1 - 1)[: -(-(a1 - a0) // BLOCK)]
 
 
-def _segment(work, mesh, fwhm_px, threshold_sigma, min_area, saturated_at, dip_sigma):
-    filtered = matched_filter(work, fwhm_px)
-    gain = filtered_noise_gain(work, filtered, mesh)
-    mask = threshold_mask(filtered, mesh, threshold_sigma * gain, STRIP_ROWS)
-    labels, idx, comps = label_components(mask, filtered, saturated_at, min_area)
-    del mask
-    prow, pcol, pval, plab = find_peaks(filtered, idx, labels, comps.keep)
-    del labels, idx
-    noise_f = gain * mesh.value_at(prow, pcol, which="rms")
-    sources = split_peaks(filtered, prow, pcol, pval, plab, noise_f, dip_sigma=dip_sigma)
-    return _Segmentation(filtered, gain, comps, sources, fwhm_px)
+def _block_maps(mesh, R0, R1, C0, C1):
+    rows, cols = _block_centres(R0, R1), _block_centres(C0, C1)
+    return mesh.evaluate(rows=rows, cols=cols), mesh.evaluate(rows=rows, cols=cols, which="rms")
 
 
 def _ladder(h0, h_max):
@@ -151,19 +180,27 @@ def _neighbour_masks(src_r, src_c, reach, half, members, all_r, all_c, all_val, 
     return bad
 
 
-def _measure(seg, work, raw, sign, sat_level, mesh, bkg_to_raw, h_max=40, say=None):
-    """Fit every source of a segmentation; returns a dict of per-source arrays (pixel units).
+def _sky_plane(mesh, row, col, step=8.0):
+    """Sky level and its gradient (per pixel, along rows and columns) at scattered points."""
+    lv = mesh.value_at(row, col)
+    g_r = (mesh.value_at(row + step, col) - mesh.value_at(row - step, col)) / (2 * step)
+    g_c = (mesh.value_at(row, col + step) - mesh.value_at(row, col - step)) / (2 * step)
+    return lv, g_r, g_c
 
-    ``sign`` is the raw polarity (+1 bright stars), for the saturation test on
-    ``raw``; ``bkg_to_raw(level, b)`` turns the mesh level plus the fitted
-    local sky (working units) into raw image units.
+
+def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=40):
+    """Fit the sources ``own`` of a tile's segmentation; a dict of per-source arrays (global pixels).
+
+    Stamps are cut from the tile's working image with the mesh sky (a plane
+    per stamp) subtracted; the fit adds its own constant. Neighbours among
+    all sources of the window (``src``) are masked out of each stamp.
     """
-    src = seg.sources
-    comps = seg.comps
-    n = src.row.size
-    s0 = seg.fwhm_px / FWHM_PER_SIGMA
-    h0 = max(3, int(np.ceil(1.5 * seg.fwhm_px)))
-    li = src.label - 1
+    ids = np.flatnonzero(own)
+    n = ids.size
+    mesh = ctx.mesh
+    s0 = fwhm_px / FWHM_PER_SIGMA
+    h0 = max(3, int(np.ceil(1.5 * fwhm_px)))
+    li = src.label[ids] - 1
     n_sat = comps.n_sat[li]
     r_sat = np.sqrt(n_sat / np.pi)
     # Stamp size from the minor axis of a round component (a wide star); a
@@ -183,43 +220,68 @@ def _measure(seg, work, raw, sign, sat_level, mesh, bkg_to_raw, h_max=40, say=No
     out["fit_ok"] = np.zeros(n, dtype=bool)
     out["edge_stamp"] = np.zeros(n, dtype=bool)
     out["saturated"] = saturated
-    out["half"] = ladder[grp]
-    noise = mesh.value_at(src.row, src.col, which="rms")
-    level_raw = mesh.value_at(src.row, src.col, which="level")
+    g_row, g_col = src.row[ids] + R0, src.col[ids] + C0
+    noise_all = mesh.value_at(src.row + R0, src.col + C0, which="rms")
+    noise = noise_all[ids]
+    level, g_r, g_c = _sky_plane(mesh, g_row.astype(float), g_col.astype(float))
+    all_r, all_c = src.row.astype(float), src.col.astype(float)
     for g, half in enumerate(ladder):
-        members = np.flatnonzero(grp == g)
-        if members.size == 0:
+        sel = np.flatnonzero(grp == g)
+        if sel.size == 0:
             continue
+        members = ids[sel]
         r, c = src.row[members], src.col[members]
         st, inside = extract_stamps(work, r, c, half)
+        d = np.arange(-half, half + 1, dtype=float)
+        st -= (level[sel, None, None] + g_r[sel, None, None] * d[None, :, None]
+               + g_c[sel, None, None] * d[None, None, :])
+        st[~inside] = 0.0
         usable = inside.copy()
-        if sat_level is not None and saturated[members].any():
-            rst, _ = extract_stamps(raw, r, c, half)
-            usable &= ~(sign * (rst - sat_level) >= 0)
-        reach = half * np.sqrt(2.0) + 3.0 * seg.fwhm_px
+        if ctx.sat_level is not None and saturated[sel].any():
+            rst, _ = extract_stamps(raw_win, r, c, half)
+            usable &= ~(ctx.sign * (rst - ctx.sat_level) >= 0)
+        reach = half * np.sqrt(2.0) + 3.0 * fwhm_px
         nb = _neighbour_masks(r.astype(float), c.astype(float), reach, half, members,
-                              src.row.astype(float), src.col.astype(float), src.value,
-                              seg.gain * noise, s0)
+                              all_r, all_c, src.value, gain * noise_all, s0)
         usable &= ~nb
         win_w = inside & ~nb
-        win_sig = np.where(saturated[members], np.maximum(s0, r_sat[members]), s0)
-        wx, wy, wsx, wsy, wok = windowed_centroid(st, win_w, win_sig, noise=noise[members])
+        win_sig = np.where(saturated[sel], np.maximum(s0, r_sat[sel]), s0)
+        # Start: the 3 x 3 centroid of the core (within half a pixel of the
+        # truth, ample for the fit); saturated images (a flat top) start from
+        # the windowed centroid with a window as wide as the clipped disc.
+        c3 = st[:, half - 1:half + 2, half - 1:half + 2]
+        c3w = np.maximum(c3 - np.median(st[:, [0, -1], :].reshape(sel.size, -1), axis=1)[:, None, None], 0.0)
+        norm3 = np.maximum(c3w.sum(axis=(1, 2)), 1e-300)
+        d3 = np.array([-1.0, 0.0, 1.0])
+        wx = (c3w * d3[None, None, :]).sum(axis=(1, 2)) / norm3
+        wy = (c3w * d3[None, :, None]).sum(axis=(1, 2)) / norm3
+        wsx = wsy = np.full(sel.size, np.nan)
+        wok = np.ones(sel.size, dtype=bool)
+        if saturated[sel].any():
+            k = np.flatnonzero(saturated[sel])
+            wx[k], wy[k], wsx[k], wsy[k], wok[k] = windowed_centroid(st[k], win_w[k], win_sig[k],
+                                                                     noise=noise[sel][k])
         # Sky from the stamp border, amplitude from the centre.
         b0 = border_stats(st, usable)[0]
         b0 = np.where(np.isfinite(b0), b0, 0.0)
-        core = st[:, half - 1:half + 2, half - 1:half + 2].reshape(members.size, -1).max(axis=1)
-        sgs = np.where(saturated[members], np.maximum(s0, 0.5 * r_sat[members]), s0)
-        a_sat = (core - b0) * np.exp(np.minimum(r_sat[members] ** 2 / (2.0 * sgs ** 2), 30.0))
-        a0 = np.where(saturated[members], a_sat, core - b0)
+        core = c3.reshape(sel.size, -1).max(axis=1)
+        sgs = np.where(saturated[sel], np.maximum(s0, 0.5 * r_sat[sel]), s0)
+        a_sat = (core - b0) * np.exp(np.minimum(r_sat[sel] ** 2 / (2.0 * sgs ** 2), 30.0))
+        a0 = np.where(saturated[sel], a_sat, core - b0)
         p0 = np.column_stack([np.where(wok, wx, 0.0), np.where(wok, wy, 0.0), np.maximum(a0, 1e-6),
-                              b0, 1.0 / sgs ** 2, np.zeros(members.size), 1.0 / sgs ** 2])
+                              b0, 1.0 / sgs ** 2, np.zeros(sel.size), 1.0 / sgs ** 2])
         p, cov, rvar, ok = fit_gaussians(st, usable, p0)
-        # A fit that wandered from the windowed centroid by more than a sigma is suspect.
-        ok &= np.hypot(p[:, 0] - wx, p[:, 1] - wy) < np.maximum(2.0 * s0, 0.5 * r_sat[members] + s0)
+        # A fit that wandered from its start by more than a sigma or two is suspect.
+        ok &= np.hypot(p[:, 0] - wx, p[:, 1] - wy) < np.maximum(2.0 * s0, 0.5 * r_sat[sel] + s0)
+        # Where the fit failed: SExtractor's windowed centroid.
+        k = np.flatnonzero(~ok & ~saturated[sel])
+        if k.size:
+            wx[k], wy[k], wsx[k], wsy[k], _ = windowed_centroid(st[k], win_w[k], win_sig[k],
+                                                                noise=noise[sel][k])
         flux, flux_err, fwhm, ell, theta = gaussian_shape(p, cov)
         s_fwhm, s_ell = shape_errors(p, cov)
         ok &= np.isfinite(flux) & np.isfinite(flux_err) & (flux > 0)
-        m = members
+        m = sel
         out["dx"][m] = np.where(ok, p[:, 0], wx)
         out["dy"][m] = np.where(ok, p[:, 1], wy)
         out["sx"][m] = np.where(ok, np.sqrt(cov[:, 0, 0]), wsx)
@@ -233,16 +295,69 @@ def _measure(seg, work, raw, sign, sat_level, mesh, bkg_to_raw, h_max=40, say=No
         out["theta"][m] = np.where(ok, theta, np.nan)
         out["fwhm_err"][m] = np.where(ok, s_fwhm, np.nan)
         out["ell_err"][m] = np.where(ok, s_ell, np.nan)
-        out["bkg"][m] = bkg_to_raw(level_raw[m], np.where(ok, p[:, 3], b0))
+        out["bkg"][m] = np.where(ok, p[:, 3], b0)
         out["fit_ok"][m] = ok
         out["edge_stamp"][m] = ~inside.all(axis=(1, 2))
-        if say:
-            say(f"fitted {members.size} sources on {2 * half + 1}^2 stamps "
-                f"({int(ok.sum())} converged)")
+    out["bkg_level"] = level
     out["noise"] = noise
-    out["row"] = src.row + out["dy"]
-    out["col"] = src.col + out["dx"]
+    out["row"] = g_row + out["dy"]
+    out["col"] = g_col + out["dx"]
     return out
+
+
+def _tile_gain(work, filtered, level_b, rms_b, fwhm_px):
+    """Filtered/raw noise ratio on the lattice of block centres of one tile (the kernel's if too few)."""
+    sl = (slice(BLOCK // 2, None, BLOCK),) * 2
+    a, b = work[sl], filtered[sl]
+    k0, k1 = min(a.shape[0], level_b.shape[0]), min(a.shape[1], level_b.shape[1])
+    args = [v[:k0, :k1].astype(np.float64) for v in (a, b, level_b, rms_b)]
+    g = filtered_noise_gain(*args) if k0 * k1 >= 16 else float("nan")
+    return g if np.isfinite(g) and g > 0 else kernel_noise_gain(fwhm_px)
+
+
+def _process_tile(ctx, tile, fwhm_px):
+    """Detect and measure the sources whose peaks lie in one tile's core; a dict of arrays.
+
+    The filtered-noise gain (which sets the threshold) is measured on the
+    tile itself: grain correlation and the mesh's own error vary over a plate.
+    """
+    (r0, r1, c0, c1), (R0, R1, C0, C1) = tile
+    raw_win = ctx.raw[R0:R1, C0:C1]
+    work = ctx.work(raw_win)
+    filtered = matched_filter(work, fwhm_px)
+    level_b, rms_b = _block_maps(ctx.mesh, R0, R1, C0, C1)
+    gain = _tile_gain(work, filtered, level_b, rms_b, fwhm_px)
+    n_cols = C1 - C0
+    idx = threshold_indices(filtered, level_b, np.float32(ctx.threshold_sigma * gain) * rms_b, BLOCK)
+    lab, n = label_sparse(idx, n_cols)
+    pr, pc = idx // n_cols, idx % n_cols
+    sky_pix = level_b[pr // BLOCK, pc // BLOCK]
+    sat = None
+    if ctx.sat_level is not None:
+        sat = ctx.sign * (np.asarray(raw_win)[pr, pc] - ctx.sat_level) >= 0
+    comps = component_moments(idx, lab, n, n_cols, filtered.ravel()[idx] - sky_pix, sat, ctx.min_area)
+    prow, pcol, pval, plab = find_peaks(filtered, idx, lab, comps.keep)
+    base = level_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
+    noise_f = gain * ctx.mesh.value_at(prow + R0, pcol + C0, which="rms")
+    src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma)
+    del filtered
+    gr, gc = src.row + R0, src.col + C0
+    own = (gr >= r0) & (gr < r1) & (gc >= c0) & (gc < c1)
+    meas = _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain)
+    li = src.label[own] - 1
+    n_src_comp = np.bincount(src.label, minlength=comps.n + 1)[src.label]
+    meas["blended"] = src.blended[own]
+    meas["n_src_comp"] = n_src_comp[own]
+    meas["var_major"] = comps.var_major[li]
+    meas["var_minor"] = comps.var_minor[li]
+    meas["gain"] = np.full(meas["row"].size, gain)
+    meas["tile_gain"] = np.array([gain])
+    return meas
+
+
+def _concat(parts):
+    keys = parts[0].keys()
+    return {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
 def _estimate_fwhm(meas):
@@ -254,15 +369,29 @@ def _estimate_fwhm(meas):
     return float(np.median(meas["fwhm"][good]))
 
 
+def _pilot_tiles(tiles, shape, n_pilot=N_PILOT):
+    """Indices of the tiles nearest the centres of the four quadrants (all, when few)."""
+    if len(tiles) <= n_pilot:
+        return list(range(len(tiles)))
+    centres = np.array([[(t[0][0] + t[0][1]) / 2, (t[0][2] + t[0][3]) / 2] for t in tiles])
+    q = np.array([[f * shape[0], g * shape[1]] for f in (0.25, 0.75) for g in (0.25, 0.75)])
+    pick = cKDTree(centres).query(q)[1]
+    return sorted(set(int(i) for i in pick))
+
+
 def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, threshold_sigma=5.0, scale="auto",
                  fwhm_px=None, box_px=64, min_area=2, edge_margin_px=None, dip_sigma=4.0,
-                 sharp_ratio=0.75, max_ellipticity=0.5, verbose=False):
+                 sharp_ratio=0.75, max_ellipticity=0.5, tile_px=DEFAULT_TILE_PX, workers=None,
+                 verbose=False, progress=None):
     """Detect and measure the star images of a scanned plate.
 
     Parameters
     ----------
-    image : ndarray, shape (NAXIS2, NAXIS1)
-        The scan ``img[row, col]``; uint8, uint16 or float.
+    image : array-like, shape (NAXIS2, NAXIS1)
+        The scan ``img[row, col]``; uint8, uint16 or float; an ndarray, a
+        memory map, or any object with ``shape``, ``dtype`` and numpy-style
+        slicing (:class:`pipeline.detect.reader.ScaledImage`). It is read
+        tile by tile, never copied whole.
     pixsize_um : float or (float, float)
         Pixel size ``(PIXSIZE1, PIXSIZE2)`` along columns and rows, um.
     polarity : {"auto", "negative", "positive"}
@@ -284,7 +413,8 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         density for negatives, linear for positives.
     fwhm_px : float, optional
         Stellar FWHM for the matched filter, pixels. Default: 3 px, then
-        the median FWHM of the fitted stars if that differs by over 30 %.
+        the median FWHM of the fitted stars (of up to four pilot tiles) if
+        that differs by over 30 %.
     box_px : int
         Background mesh box, pixels.
     min_area : int
@@ -301,8 +431,14 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         (``SHARP | ARTEFACT``).
     max_ellipticity : float
         Fits more elongated than this are hairs/scratches (``LINEAR | ARTEFACT``).
+    tile_px : int
+        Side of the tile cores, pixels (a halo of 64 px is added).
+    workers : int, optional
+        Threads over tiles (default: 2, or 1 on a single core).
     verbose : bool
         Progress on stderr.
+    progress : callable, optional
+        ``progress(done, total)`` after each tile.
 
     Returns
     -------
@@ -324,8 +460,8 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     t_start = time.perf_counter()
     say = (lambda msg: print(f"detect: {msg} [{time.perf_counter() - t_start:.2f} s]",
                              file=sys.stderr, flush=True)) if verbose else None
-    raw = np.asarray(image)
-    if raw.ndim != 2 or min(raw.shape) < 16:
+    raw = image if (hasattr(image, "shape") and hasattr(image, "dtype")) else np.asarray(image)
+    if len(raw.shape) != 2 or min(raw.shape) < 16:
         raise PlateError("<image>", f"detection needs a 2-D image of at least 16 x 16 pixels, got shape {raw.shape}")
     if scale not in SCALES:
         raise PlateError("<image>", f"scale must be one of {', '.join(SCALES)}, got {scale!r}")
@@ -334,88 +470,127 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     px_um = np.broadcast_to(np.asarray(pixsize_um, dtype=float), (2,))
     if not np.all(np.isfinite(px_um) & (px_um > 0)):
         raise PlateError("<image>", f"pixel size must be positive, got {pixsize_um!r}")
-    if not raw.flags.c_contiguous:
+    dtype = np.dtype(raw.dtype)
+    if dtype.kind not in "uif":
+        raise PlateError("<image>", f"the scan must hold integers or floats, got {dtype}")
+    if isinstance(raw, np.ndarray) and not raw.flags.c_contiguous:
         raw = np.ascontiguousarray(raw)
     n_rows, n_cols = raw.shape
+    if scale == "density" and polarity == "positive":
+        raise PlateError("<image>", "the density scale is for negatives (stars dark in transmission)")
 
-    if raw.dtype.kind == "f":
-        bad = ~np.isfinite(raw)
-        if bad.any():
-            raw = raw.copy()
-            raw[bad] = np.median(raw[~bad]) if (~bad).any() else 0.0
-    elif raw.dtype.kind not in "ui":
-        raise PlateError("<image>", f"the scan must hold integers or floats, got {raw.dtype}")
-    # Polarity and clip level need only a coarse mesh of the raw pixels; the
-    # full one is made on the scale the stars are measured on.
-    mesh = estimate_background(raw, box_px=box_px, max_samples=256)
+    # 1. One sampled pass: raw sky, tails, extremes, and the sky in density if it may serve.
+    maybe_density = scale == "density" or (scale == "auto" and polarity != "positive")
+    lut = None
+    floor = 1e-30
+    transform = None
+    if maybe_density:
+        coarse = np.asarray(raw[::max(1, n_rows // 64), ::max(1, n_cols // 64)], dtype=np.float64)
+        floor = max(1e-4 * float(np.nanmedian(coarse)), 1e-30)
+        if dtype.kind in "ui" and dtype.itemsize <= 2:
+            lo = int(np.iinfo(dtype).min)
+            if lo == 0:
+                values = np.arange(0, int(np.iinfo(dtype).max) + 1, dtype=np.float64)
+                lut = (-np.log10(np.maximum(values, floor))).astype(np.float32)
+
+        def transform(sorted_samples):
+            # Density falls as counts rise: reversed rows stay sorted.
+            return (-np.log10(np.maximum(sorted_samples[:, ::-1].astype(np.float64), floor))).astype(np.float32)
+
+    sv = survey(raw, box_px=box_px, max_samples=1024, transform=transform)
+    mode_raw, sig_raw = sv.raw[0], sv.raw[1]
     if polarity == "auto":
-        pol, n_hi, n_lo = decide_polarity(raw, mesh)
+        pol, n_hi, n_lo = decide_polarity(sv.n_bright, sv.n_dark), sv.n_bright, sv.n_dark
     else:
         pol, n_hi, n_lo = polarity, -1, -1
     sign = 1.0 if pol == "positive" else -1.0
-    if say:
-        say(f"polarity {pol} (tails: {n_hi} bright, {n_lo} dark pixels)")
-    sat_level = float(saturation) if saturation is not None else find_saturation(raw, sign, mesh)
     if scale == "density" and sign > 0:
         raise PlateError("<image>", "the density scale is for negatives (stars dark in transmission)")
+    if say:
+        say(f"polarity {pol} (tails: {n_hi} bright, {n_lo} dark of {sv.n_samples} sampled pixels)")
+    sky_raw, rms_raw = float(np.median(mode_raw)), float(np.median(sig_raw))
+    if saturation is not None:
+        sat_level = float(saturation)
+    elif sign > 0:
+        sat_level = find_saturation(sv.vmax, sv.n_max, sky_raw, rms_raw, sign)
+    else:
+        sat_level = find_saturation(sv.vmin, sv.n_min, sky_raw, rms_raw, sign)
     density = scale == "density" or (scale == "auto" and sign < 0)
     if density:
         # Transmission -> photographic density, where fog is additive, grain
         # has one level and star images keep their shape: D = -log10(counts)
         # (the scanner's unknown full scale is a constant the sky absorbs).
-        floor = max(1e-4 * float(np.median(mesh.level)), 1e-30)
-        work = _density(raw, floor)           # the one full-size working copy
-        mesh = estimate_background(work, box_px=box_px)
-        subtract_background(work, mesh, out=work, strip_rows=STRIP_ROWS)
-
-        def bkg_to_raw(level, b):
-            return 10.0 ** (-(level + b))
+        mesh = mesh_from_stats(sv.transformed, sv.geometry, (n_rows, n_cols))
     else:
-        mesh = estimate_background(raw, box_px=box_px)
-        # The one full-size working copy, converted and sky-subtracted in one pass.
-        work = subtract_background(raw, mesh, strip_rows=STRIP_ROWS)
-        if sign < 0:
-            np.negative(work, out=work)
-
-        def bkg_to_raw(level, b):
-            return level + sign * b
+        mode, sig, kept, skew = sv.raw
+        mesh = mesh_from_stats((sign * mode, sig, kept, sign * skew), sv.geometry, (n_rows, n_cols))
+        lut = None
+    del sv
+    ctx = _Context(raw=raw, sign=sign, density=density, floor=floor, lut=lut, mesh=mesh,
+                   sat_level=sat_level, threshold_sigma=float(threshold_sigma), min_area=int(min_area),
+                   dip_sigma=float(dip_sigma), fill=float(np.median(mesh.level)))
     if say:
         say(f"background mesh {mesh.level.shape[0]}x{mesh.level.shape[1]} boxes of {box_px} px "
             f"({'density' if density else 'linear'} scale), sky {np.median(mesh.level):.4g}, "
             f"noise {mesh.global_rms:.4g}")
 
-    def sat_test(raw_window):
-        if sat_level is None:
-            return None
-        flat = raw_window.ravel()
-        return lambda idx: sign * (flat[idx] - sat_level) >= 0
+    # 2. Tiles: pilot tiles fix the kernel FWHM, then the rest.
+    tiles = tile_grid((n_rows, n_cols), int(tile_px))
+    n_workers = int(workers) if workers else min(2, os.cpu_count() or 1)
+    pilots = _pilot_tiles(tiles, (n_rows, n_cols))
+    results = [None] * len(tiles)
+    done = [0]
 
-    # Kernel FWHM: when not given, measure it on the detections of a first
-    # pass and filter again if the guess was far off (a mismatch of 30 %
-    # costs under 4 % of the matched filter's S/N).
-    fwhm_k = float(fwhm_px) if fwhm_px is not None else DEFAULT_FWHM_PX
-    for attempt in range(3):
-        seg = _segment(work, mesh, fwhm_k, threshold_sigma, min_area, sat_test(raw), dip_sigma)
-        del seg.filtered
-        if say:
-            say(f"kernel FWHM {fwhm_k:.2f} px: {seg.comps.n} components, {seg.sources.row.size} sources "
-                f"(filtered noise gain {seg.gain:.3f})")
-        meas = _measure(seg, work, raw, sign, sat_level, mesh, bkg_to_raw, say=say)
-        est = _estimate_fwhm(meas) if fwhm_px is None else None
-        if est is None or abs(est / fwhm_k - 1.0) < 0.3 or attempt == 2:
-            break
-        fwhm_k = float(np.clip(est, 1.0, 30.0))
-    tab = _build_table(seg, meas, px_um, (n_rows, n_cols), sign, sat_level, edge_margin_px,
-                       sharp_ratio, max_ellipticity)
+    def run(indices, fwhm_k, pool):
+        def one(i):
+            res = _process_tile(ctx, tiles[i], fwhm_k)
+            done[0] += 1
+            if progress is not None:
+                progress(done[0], len(tiles))
+            return res
+        return list(pool.map(one, indices)) if pool is not None else [one(i) for i in indices]
+
+    pool = ThreadPoolExecutor(n_workers) if n_workers > 1 and len(tiles) > 1 else None
+    try:
+        fwhm_k = float(fwhm_px) if fwhm_px is not None else DEFAULT_FWHM_PX
+        for attempt in range(3):
+            done[0] = 0
+            pilot_res = run(pilots, fwhm_k, pool)
+            est = _estimate_fwhm(_concat(pilot_res)) if fwhm_px is None else None
+            if say:
+                n_src = sum(r["row"].size for r in pilot_res)
+                say(f"kernel FWHM {fwhm_k:.2f} px on {len(pilots)} pilot tile(s): {n_src} sources "
+                    f"(stars' FWHM {est if est is None else round(est, 2)})")
+            if est is None or abs(est / fwhm_k - 1.0) < 0.3 or attempt == 2:
+                break
+            fwhm_k = float(np.clip(est, 1.0, 30.0))
+        for i, r in zip(pilots, pilot_res):
+            results[i] = r
+        rest = [i for i in range(len(tiles)) if results[i] is None]
+        for i, r in zip(rest, run(rest, fwhm_k, pool)):
+            results[i] = r
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    tile_gains = np.concatenate([r.pop("tile_gain") for r in results])
+    meas = _concat(results)
+    gain = float(np.median(tile_gains))
+    if say:
+        say(f"{len(tiles)} tile(s) of up to {tile_px} px: {meas['row'].size} sources measured")
+
+    # 3. Flags over the plate and the table.
+    tab = _build_table(meas, fwhm_k, ctx, px_um, (n_rows, n_cols), edge_margin_px, sharp_ratio,
+                       max_ellipticity)
     tab.meta.update({
-        "polarity": pol, "polarity_tail_pixels": [n_hi, n_lo],
+        "polarity": pol, "polarity_tail_pixels": [int(n_hi), int(n_lo)],
         "scale": "density" if density else "linear",
         "pixsize_um": [float(px_um[0]), float(px_um[1])],
         "naxis1": int(n_cols), "naxis2": int(n_rows),
         "fwhm_kernel_px": fwhm_k, "threshold_sigma": float(threshold_sigma),
-        "filtered_noise_gain": float(seg.gain),
+        "filtered_noise_gain": gain,
         "sky_level": float(np.median(mesh.level)), "sky_noise": mesh.global_rms,
         "saturation": sat_level, "background_box_px": int(box_px),
+        "tiles": len(tiles), "tile_px": int(tile_px), "workers": n_workers,
         "flag_bits": dict(af.FLAG_BITS),
         "frame": "x_mm = (col - (NAXIS1-1)/2) * PIXSIZE1/1000; y_mm = (row - (NAXIS2-1)/2) * PIXSIZE2/1000",
         "detect_seconds": round(time.perf_counter() - t_start, 3),
@@ -426,70 +601,47 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     return tab
 
 
-def _density(raw, floor, strip_rows=256):
-    """``-log10(max(raw, floor))`` as float32, strip by strip; 8/16-bit scans through a look-up table."""
-    out = np.empty(raw.shape, dtype=np.float32)
-    lut = lo = None
-    if raw.dtype.kind in "ui" and raw.dtype.itemsize <= 2:
-        lo = int(np.iinfo(raw.dtype).min)
-        values = np.arange(lo, int(np.iinfo(raw.dtype).max) + 1, dtype=np.float64)
-        lut = (-np.log10(np.maximum(values, floor))).astype(np.float32)
-    for r0 in range(0, raw.shape[0], strip_rows):
-        sl = slice(r0, min(r0 + strip_rows, raw.shape[0]))
-        blk = out[sl]
-        if lut is not None:
-            # Strip-wise take keeps the index conversion to intp small.
-            np.take(lut, raw[sl].astype(np.intp) - lo if lo else raw[sl], out=blk)
-        else:
-            blk[...] = raw[sl]
-            np.maximum(blk, np.float32(floor), out=blk)
-            np.log10(blk, out=blk)
-            np.negative(blk, out=blk)
-    return out
+def _bkg_to_raw(ctx, level, b):
+    """Mesh level plus fitted local sky (working units) -> raw image units."""
+    if ctx.density:
+        return 10.0 ** (-(level + b))
+    return ctx.sign * (level + b)
 
 
-def _window_mesh(mesh, r0, c0, nr, nc):
-    """The same background mesh seen from a window of the image (shifted knots)."""
-    return BackgroundMesh(row_centres=mesh.row_centres - r0, col_centres=mesh.col_centres - c0,
-                          level=mesh.level, rms=mesh.rms, shape=(nr, nc), n_bad=mesh.n_bad)
-
-
-def _build_table(seg, meas, px_um, shape, sign, sat_level, edge_margin_px, sharp_ratio,
-                 max_ellipticity):
+def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, max_ellipticity):
     n_rows, n_cols = shape
-    src, comps = seg.sources, seg.comps
-    li = src.label - 1
-    n = src.row.size
+    n = meas["row"].size
     flags = np.zeros(n, dtype=np.int32)
     flags[meas["saturated"]] |= af.SATURATED
-    flags[src.blended] |= af.BLENDED
-    margin = edge_margin_px if edge_margin_px is not None else max(10.0, 3.0 * seg.fwhm_px)
+    flags[meas["blended"]] |= af.BLENDED
+    margin = edge_margin_px if edge_margin_px is not None else max(10.0, 3.0 * fwhm_k)
     row, col = meas["row"], meas["col"]
     near = (row < margin) | (col < margin) | (row > n_rows - 1 - margin) | (col > n_cols - 1 - margin)
     flags[near | meas["edge_stamp"]] |= af.EDGE
     flags[~meas["fit_ok"]] |= af.NOFIT
-    logf = np.log10(np.maximum(meas["flux"], 1e-30))
-    snr = meas["flux"] / meas["flux_err"]
-    trusted = meas["fit_ok"] & ~meas["saturated"] & ~src.blended & (snr > 15) & (meas["ell"] < 0.3)
+    with np.errstate(all="ignore"):
+        logf = np.log10(np.maximum(meas["flux"], 1e-30))
+        snr = meas["flux"] / meas["flux_err"]
+    trusted = meas["fit_ok"] & ~meas["saturated"] & ~meas["blended"] & (snr > 15) & (meas["ell"] < 0.3)
     locus = af.stellar_locus(logf[trusted], meas["fwhm"][trusted])
     # Below S/N 10 a fitted width is too unstable to call a source dust.
     sharp = (af.sharp_flags(logf, meas["fwhm"], meas["fwhm_err"], locus, sharp_ratio)
              & ~meas["saturated"] & (snr >= 10))
-    n_src_comp = np.bincount(src.label, minlength=comps.n + 1)[src.label]
     with np.errstate(all="ignore"):
-        elong = np.sqrt(comps.var_major[li] / np.maximum(comps.var_minor[li], 1e-12))
-    linear = af.linear_flags(meas["ell"], meas["ell_err"], elong, np.sqrt(comps.var_major[li]),
-                             n_src_comp, meas["fit_ok"], seg.fwhm_px, max_ellipticity)
+        elong = np.sqrt(meas["var_major"] / np.maximum(meas["var_minor"], 1e-12))
+    major = np.sqrt(meas["var_major"])
+    linear = af.linear_flags(meas["ell"], meas["ell_err"], elong, major, meas["n_src_comp"],
+                             meas["fit_ok"], fwhm_k, max_ellipticity)
     # A faint star's component above the threshold can be a sliver; only a
     # component longer than any star pair is a hair at any S/N.
-    very_long = (elong > 4.0) & (np.sqrt(comps.var_major[li]) > 4.0 * seg.fwhm_px)
+    very_long = (elong > 4.0) & (major > 4.0 * fwhm_k)
     linear &= (snr >= 10) | very_long
     flags[sharp] |= af.SHARP | af.ARTEFACT
     flags[linear] |= af.LINEAR | af.ARTEFACT
 
     x_mm = (col - (n_cols - 1) / 2.0) * px_um[0] / 1000.0
     y_mm = (row - (n_rows - 1) / 2.0) * px_um[1] / 1000.0
-    order = np.argsort(-np.nan_to_num(meas["flux"], nan=-np.inf), kind="stable")
+    order = np.lexsort((col, row, -np.nan_to_num(meas["flux"], nan=-np.inf)))
     t = Table()
     t["x_mm"] = x_mm[order] * u.mm
     t["y_mm"] = y_mm[order] * u.mm
@@ -502,7 +654,7 @@ def _build_table(seg, meas, px_um, shape, sign, sat_level, edge_margin_px, sharp
     t["fwhm_px"] = meas["fwhm"][order] * u.pix
     t["ellipticity"] = meas["ell"][order]
     t["theta_deg"] = meas["theta"][order] * u.deg
-    t["background"] = meas["bkg"][order]
+    t["background"] = _bkg_to_raw(ctx, meas["bkg_level"], meas["bkg"])[order]
     t["snr"] = snr[order]
     t["flags"] = flags[order]
     for name in ("saturated", "blended", "edge", "artefact"):

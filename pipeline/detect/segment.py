@@ -1,66 +1,47 @@
-"""Matched filtering, thresholding, connected components and peak splitting.
+"""Matched filtering, thresholding, connected components and peak splitting, per tile.
 
-Everything after the threshold works on the (few) pixels above it, as flat
-index arrays, so its cost scales with the number of star pixels and not with
-the scan; only the filter, the threshold and the labelling touch every pixel.
+Only the filter and the threshold touch every pixel (both in float32 numpy
+passes over blocks of rows that stay in cache, so they release the GIL and a
+thread pool over tiles uses both cores). Everything after the threshold works
+on the (few) pixels above it as flat index arrays: the 8-connected components
+are found on that sparse pixel list by a graph search, with no full-size label
+image, so its cost scales with the number of star pixels and not with the scan.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
 
 
-def gaussian_kernel_1d(fwhm_px, truncate=3.0):
-    """Unit-sum sampled 1-D Gaussian of the given FWHM, float32, radius ``truncate`` sigma."""
+def gaussian_kernel_1d(fwhm_px, truncate=2.5):
+    """Unit-sum sampled 1-D Gaussian of the given FWHM, float32, radius ``round(truncate sigma)``.
+
+    At 2.5 sigma the truncation keeps over 99.9 % of the matched filter's S/N.
+    """
     sigma = fwhm_px / FWHM_PER_SIGMA
-    r = max(1, int(truncate * sigma + 0.5))
+    r = max(1, int(round(truncate * sigma)))
     x = np.arange(-r, r + 1)
     k = np.exp(-0.5 * (x / sigma) ** 2)
     return (k / k.sum()).astype(np.float32)
 
 
-def _rows(a, idx):
-    """``a[idx]`` for a run of row indices, as a slice (a view) when they are consecutive."""
-    if idx[-1] - idx[0] == idx.size - 1:
-        return a[idx[0]:idx[-1] + 1]
-    return a[idx]
-
-
-def _correlate_rows_symmetric(a, k, out, t0=0, t1=None):
-    """Rows ``t0:t1`` of ``a`` correlated along axis 0 with a symmetric kernel, into ``out``.
-
-    Rows beyond the ends of ``a`` repeat its first/last row ('nearest').
-    Whole-row slices keep every operation a contiguous stream; scipy's
-    axis-0 pass walks the memory across rows and is ~3x slower.
-    """
-    n = a.shape[0]
-    t1 = n if t1 is None else t1
-    r = k.size // 2
-    t = np.arange(t0, t1)
-    np.multiply(a[t0:t1], k[r], out=out)
-    for i in range(1, r + 1):
-        pair = _rows(a, np.clip(t - i, 0, n - 1)) + _rows(a, np.clip(t + i, 0, n - 1))
-        pair *= k[r + i]
-        out += pair
-    return out
-
-
 def matched_filter(image, fwhm_px, out=None, block_rows=64):
-    """Correlate with a unit-sum Gaussian of the stellar FWHM (float32, separable, 3 sigma).
+    """Correlate with a unit-sum Gaussian of the stellar FWHM (float32, separable).
 
-    Works in blocks of ``block_rows`` rows (with a halo of the kernel
-    radius), so the temporaries stay in cache and a tiled driver can call it
-    per tile; edges are continued ('nearest').
+    Works in blocks of ``block_rows`` rows with a halo of the kernel radius,
+    edges continued ('nearest'); every operation is a numpy pass over a
+    cache-sized block (symmetric taps added in pairs first).
 
     Parameters
     ----------
-    image : ndarray, float32
-        Background-subtracted image, stars positive.
+    image : ndarray, float32, shape (n_rows, n_cols)
+        Stars positive (a smooth sky may remain: the kernel has unit sum).
     fwhm_px : float
         FWHM of the kernel, pixels.
     out : ndarray, optional
@@ -68,15 +49,41 @@ def matched_filter(image, fwhm_px, out=None, block_rows=64):
     """
     k = gaussian_kernel_1d(fwhm_px)
     r = k.size // 2
-    n = image.shape[0]
+    n, m = image.shape
     if out is None:
         out = np.empty(image.shape, dtype=np.float32)
+    pad = np.empty((block_rows + 2 * r, m + 2 * r), dtype=np.float32)
+    rowp = np.empty((block_rows + 2 * r, m), dtype=np.float32)
+    tmp = np.empty((block_rows + 2 * r, m), dtype=np.float32)
+    kk = [np.float32(v) for v in k[r:]]
     for r0 in range(0, n, block_rows):
         r1 = min(r0 + block_rows, n)
-        lo, hi = max(r0 - r, 0), min(r1 + r, n)
-        rows = ndimage.correlate1d(image[lo:hi], k, axis=1, output=np.float32, mode="nearest")
-        # The halo rows stand in for the neighbours; only a true image border is clamped.
-        _correlate_rows_symmetric(rows, k, out[r0:r1], r0 - lo, r1 - lo)
+        nb = r1 - r0 + 2 * r
+        src = np.clip(np.arange(r0 - r, r1 + r), 0, n - 1)
+        p = pad[:nb]
+        lo, hi = r0 - r, r1 + r
+        if lo >= 0 and hi <= n:
+            p[:, r:r + m] = image[lo:hi]
+        else:
+            p[:, r:r + m] = image[src]
+        p[:, :r] = p[:, r:r + 1]
+        p[:, r + m:] = p[:, r + m - 1:r + m]
+        # Row pass (along columns).
+        rp, t = rowp[:nb], tmp[:nb]
+        np.multiply(p[:, r:r + m], kk[0], out=rp)
+        for i in range(1, r + 1):
+            np.add(p[:, r - i:r - i + m], p[:, r + i:r + i + m], out=t)
+            t *= kk[i]
+            rp += t
+        # Column pass (along rows), into the output block.
+        o = out[r0:r1]
+        h = r1 - r0
+        np.multiply(rp[r:r + h], kk[0], out=o)
+        tt = t[:h]
+        for i in range(1, r + 1):
+            np.add(rp[r - i:r - i + h], rp[r + i:r + i + h], out=tt)
+            tt *= kk[i]
+            o += tt
     return out
 
 
@@ -96,42 +103,88 @@ def robust_std(x):
     wings of filtered star images inflate the estimate.
     """
     x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return float("nan")
     return 1.4826 * float(np.median(np.abs(x - np.median(x))))
 
 
-def filtered_noise_gain(image, filtered, mesh, step=8):
-    """Ratio of the noise of the filtered image to that of the image, measured.
+def filtered_noise_gain(image, filtered, level, rms):
+    """Ratio of the noise of the filtered image to that of the image, measured on a lattice.
 
     Grain noise on a scan is not white, and the background map has its own
-    error that the filter does not average down, so the ratio is measured on
-    a lattice of pixels (both normalised by the noise map) rather than taken
-    from the kernel; the MAD ignores the star pixels.
+    error that the filter does not average down, so the ratio is measured
+    (both normalised by the noise map) rather than taken from the kernel; the
+    MAD ignores the star pixels.
+
+    Parameters
+    ----------
+    image, filtered : ndarray
+        Lattice samples of the working image and of its filtered version.
+    level, rms : ndarray
+        Background level and noise at the same samples.
     """
-    rows = slice(step // 2, None, step)
-    cols = slice(step // 2, None, step)
-    rms = mesh.evaluate(rows=rows, cols=cols, which="rms")
-    si = robust_std(image[rows, cols] / rms)
-    sf = robust_std(filtered[rows, cols] / rms)
+    si = robust_std((image - level) / rms)
+    sf = robust_std((filtered - level) / rms)
     return float(sf / si) if si > 0 else float("nan")
 
 
-def threshold_mask(filtered, mesh, level, strip_rows=512, block=8):
-    """Boolean map ``filtered > level * rms_map``, strip by strip.
+def threshold_indices(filtered, level_b, thr_b, block):
+    """Flat indices of the pixels with ``filtered > level + thr``, the maps constant per block.
 
-    The noise map varies over tens of boxes, so it is evaluated once per
-    ``block`` x ``block`` pixels and repeated (an error far below 0.1 %).
+    ``level_b`` and ``thr_b`` (shape ``(ceil(n_rows / block), ceil(n_cols / block))``)
+    are the sky and the threshold above it at block centres; they change by far
+    less than the filtered noise over a block, and comparing block-rows against
+    a row of block values avoids any full-size threshold image.
     """
     n_rows, n_cols = filtered.shape
+    lim = np.repeat((level_b + thr_b).astype(np.float32), block, axis=1)[:, :n_cols]
     mask = np.empty(filtered.shape, dtype=bool)
-    cols = np.minimum(np.arange(block // 2, n_cols + block - 1, block), n_cols - 1)[: -(-n_cols // block)]
-    for r0 in range(0, n_rows, strip_rows):
-        r1 = min(r0 + strip_rows, n_rows)
-        rows = np.minimum(np.arange(r0 + block // 2, r1 + block - 1, block), n_rows - 1)[: -(-(r1 - r0) // block)]
-        thr = mesh.evaluate(rows=rows, cols=cols, which="rms")
-        thr *= np.float32(level)
-        thr = np.repeat(np.repeat(thr, block, axis=0), block, axis=1)[: r1 - r0, :n_cols]
-        np.greater(filtered[r0:r1], thr, out=mask[r0:r1])
-    return mask
+    for i, r0 in enumerate(range(0, n_rows, block)):
+        np.greater(filtered[r0:r0 + block], lim[i], out=mask[r0:r0 + block])
+    return np.flatnonzero(mask)
+
+
+def label_sparse(idx, n_cols):
+    """8-connected components of a sparse set of pixels.
+
+    Parameters
+    ----------
+    idx : ndarray of intp, sorted
+        Flat indices (``row * n_cols + col``) of the set pixels.
+    n_cols : int
+
+    Returns
+    -------
+    lab : ndarray of intp
+        Component label (1..n) of each pixel, numbered in raster order of
+        the components' first pixels.
+    n : int
+    """
+    m = idx.size
+    if m == 0:
+        return np.zeros(0, dtype=np.intp), 0
+    col = idx % n_cols
+    src, dst = [], []
+    # Forward neighbours: right, and the three below.
+    for off, need in ((1, col < n_cols - 1), (n_cols - 1, col > 0), (n_cols, None),
+                      (n_cols + 1, col < n_cols - 1)):
+        q = idx + off
+        pos = np.minimum(np.searchsorted(idx, q), m - 1)
+        hit = idx[pos] == q
+        if need is not None:
+            hit &= need
+        src.append(np.flatnonzero(hit))
+        dst.append(pos[hit])
+    src = np.concatenate(src)
+    dst = np.concatenate(dst)
+    g = coo_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(m, m)).tocsr()
+    n, comp = connected_components(g, directed=True, connection="weak")
+    # Renumber in order of first appearance (raster order), 1-based.
+    first = np.full(n, m, dtype=np.intp)
+    np.minimum.at(first, comp, np.arange(m))
+    rank = np.empty(n, dtype=np.intp)
+    rank[np.argsort(first, kind="stable")] = np.arange(1, n + 1)
+    return rank[comp], int(n)
 
 
 @dataclass
@@ -139,7 +192,7 @@ class Components:
     """Connected components above threshold and their shape moments.
 
     Arrays are indexed by component label - 1. Positions in pixels (row, col),
-    second moments weighted by the filtered signal.
+    second moments weighted by the filtered signal above the sky.
     """
 
     n: int
@@ -148,17 +201,13 @@ class Components:
     col: np.ndarray
     var_major: np.ndarray
     var_minor: np.ndarray
-    row_min: np.ndarray
-    row_max: np.ndarray
-    col_min: np.ndarray
-    col_max: np.ndarray
     n_sat: np.ndarray
     keep: np.ndarray
 
 
 @dataclass
 class Sources:
-    """Peaks kept as sources: integer peak pixel, filtered peak value, component label."""
+    """Peaks kept as sources: integer peak pixel, filtered peak above the sky, component label."""
 
     row: np.ndarray
     col: np.ndarray
@@ -167,32 +216,25 @@ class Sources:
     blended: np.ndarray
 
 
-def label_components(mask, filtered, saturated_at=None, min_area=5):
-    """Label 8-connected components of ``mask`` and measure them.
+def component_moments(idx, lab, n, n_cols, weight, saturated=None, min_area=5):
+    """Area, weighted centroid and second-moment eigenvalues of each component.
 
     Parameters
     ----------
-    mask : ndarray of bool
-    filtered : ndarray
-        Matched-filtered image (moment weights, peak values).
-    saturated_at : callable, optional
-        ``saturated_at(flat_idx) -> bool array``: which of the given pixels are
-        saturated (counted per component).
+    idx, lab : ndarray
+        Flat indices of the set pixels and their labels (1..n).
+    weight : ndarray
+        Moment weight of each pixel (filtered signal above the sky, >= 0).
+    saturated : ndarray of bool, optional
+        Which pixels are saturated (counted per component).
     min_area : int
         Components smaller than this (pixels) are marked not kept.
 
     Returns
     -------
-    labels : ndarray of int32
-    idx : ndarray of intp
-        Flat indices of the mask pixels.
-    comps : Components
+    Components
     """
-    labels, n = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool), output=np.int32)
-    n_cols = mask.shape[1]
-    idx = np.flatnonzero(mask)
-    lab = labels.ravel()[idx]
-    w = np.maximum(filtered.ravel()[idx].astype(np.float64), 0.0)
+    w = np.maximum(np.asarray(weight, dtype=np.float64), 0.0)
     r = (idx // n_cols).astype(np.float64)
     c = (idx % n_cols).astype(np.float64)
     nb = n + 1
@@ -207,41 +249,33 @@ def label_components(mask, filtered, saturated_at=None, min_area=5):
     vrc = np.bincount(lab, w * dr * dc, nb) / sw
     half_tr = 0.5 * (vrr + vcc)
     disc = np.sqrt(np.maximum(0.25 * (vrr - vcc) ** 2 + vrc ** 2, 0.0))
-    order = np.argsort(lab, kind="stable")
-    ls = lab[order]
-    starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]]) if ls.size else np.array([], int)
-    present = ls[starts] if ls.size else np.array([], int)
-    ext = {}
-    for name, v, fn in (("row_min", r, np.minimum), ("row_max", r, np.maximum),
-                        ("col_min", c, np.minimum), ("col_max", c, np.maximum)):
-        out = np.zeros(nb)
-        if ls.size:
-            out[present] = fn.reduceat(v[order], starts)
-        ext[name] = out[1:]
-    if saturated_at is not None:
-        n_sat = np.bincount(lab, saturated_at(idx).astype(np.float64), nb)[1:]
-    else:
-        n_sat = np.zeros(n)
-    comps = Components(
-        n=n, area=area[1:], row=mr[1:], col=mc[1:],
-        var_major=(half_tr + disc)[1:], var_minor=np.maximum(half_tr - disc, 0.0)[1:],
-        n_sat=n_sat.astype(np.intp), keep=area[1:] >= min_area, **ext,
-    )
-    return labels, idx, comps
+    n_sat = (np.bincount(lab, saturated.astype(np.float64), nb)[1:] if saturated is not None
+             else np.zeros(n))
+    return Components(n=n, area=area[1:], row=mr[1:], col=mc[1:],
+                      var_major=(half_tr + disc)[1:], var_minor=np.maximum(half_tr - disc, 0.0)[1:],
+                      n_sat=n_sat.astype(np.intp), keep=area[1:] >= min_area)
 
 
-def find_peaks(filtered, idx, labels, keep):
-    """Local maxima of the filtered image among the mask pixels of kept components.
+def find_peaks(filtered, idx, lab, keep):
+    """Local maxima of the filtered image among the set pixels of kept components.
 
     Ties on a flat top are broken by raster order, so a plateau gives one peak.
-    Pixels on the image border are never peaks.
+    Pixels on the border of the array are never peaks.
+
+    Returns
+    -------
+    row, col : ndarray of intp
+    value : ndarray, float64
+        Filtered value at the peak.
+    label : ndarray
     """
     n_rows, n_cols = filtered.shape
     f = filtered.ravel()
-    lab = labels.ravel()[idx]
     r = idx // n_cols
     c = idx % n_cols
-    inner = (r > 0) & (r < n_rows - 1) & (c > 0) & (c < n_cols - 1) & keep[lab - 1]
+    inner = (r > 0) & (r < n_rows - 1) & (c > 0) & (c < n_cols - 1)
+    if lab.size:
+        inner &= keep[lab - 1]
     cand = idx[inner]
     v = f[cand]
     is_max = np.ones(cand.size, dtype=bool)
@@ -254,28 +288,32 @@ def find_peaks(filtered, idx, labels, keep):
             # Earlier neighbours must be strictly lower, later ones not higher.
             is_max &= (v > nv) if off < 0 else (v >= nv)
     pk = cand[is_max]
-    return pk // n_cols, pk % n_cols, f[pk].astype(np.float64), labels.ravel()[pk]
+    return pk // n_cols, pk % n_cols, f[pk].astype(np.float64), lab[inner][is_max]
 
 
-def split_peaks(filtered, prow, pcol, pval, plab, noise_f, dip_sigma=4.0, dip_fraction=0.05,
+def split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=None, dip_sigma=4.0, dip_fraction=0.05,
                 n_line=16):
     """Keep the peaks that are separate stars; merge the others into a higher peak.
 
     A peak is its own source when the filtered image dips, on the straight
     line to the nearest higher peak of the same component, by more than
-    ``max(dip_sigma * noise, dip_fraction * peak)`` below it. Noise bumps on
-    the wings of a bright star and on a flat saturated top do not dip.
+    ``max(dip_sigma * noise, dip_fraction * (peak - base))`` below it. Noise
+    bumps on the wings of a bright star and on a flat saturated top do not dip.
 
     Parameters
     ----------
     noise_f : ndarray
         Filtered-image noise at each peak.
+    base : ndarray, optional
+        Sky under each peak in the filtered image (default 0).
 
     Returns
     -------
     Sources
+        ``value`` is the filtered peak above ``base``.
     """
     n = prow.size
+    base = np.zeros(n) if base is None else np.asarray(base, dtype=float)
     if n == 0:
         e = np.array([], dtype=np.intp)
         return Sources(e, e, np.array([]), e, np.array([], dtype=bool))
@@ -306,7 +344,7 @@ def split_peaks(filtered, prow, pcol, pval, plab, noise_f, dip_sigma=4.0, dip_fr
         cc = np.rint(pcol[sec][:, None] + t[None, :] * (pcol[target] - pcol[sec])[:, None]).astype(np.intp)
         low = filtered[rr, cc].min(axis=1)
         dip = pval[sec] - low
-        keep[sec] = dip > np.maximum(dip_sigma * noise_f[sec], dip_fraction * pval[sec])
-    kr, kc, kv, kl = prow[keep], pcol[keep], pval[keep], plab[keep]
+        keep[sec] = dip > np.maximum(dip_sigma * noise_f[sec], dip_fraction * (pval[sec] - base[sec]))
+    kr, kc, kv, kl = prow[keep], pcol[keep], (pval - base)[keep], plab[keep]
     counts = np.bincount(kl, minlength=plab.max() + 1)
     return Sources(kr, kc, kv, kl, counts[kl] > 1)
