@@ -1,27 +1,37 @@
-"""Benchmark: pipeline.detect.detect_stars against sep on one simulated scan.
+"""Benchmark: pipeline.detect against sep on simulated 16-bit scans (speed, memory, precision).
 
-    python bench/detect.py                      # 4000^2, ~2000 stars
-    python bench/detect.py --size 7200 --stars 3000 --negative
+    python bench/detect.py                      # 4000^2 speed scan + 4000^2 precision scan (~1 min)
+    python bench/detect.py --size 12000         # a 12,000^2 speed scan as well
+    python bench/detect.py --size 20000         # 20,000^2: peak RSS of the memory-mapped run
+    python bench/detect.py --size 4000 --no-precision --no-sep
 
-The scan: pixel-integrated Gaussian stars (FWHM ``--fwhm`` px) at random
-sub-pixel positions, fluxes log-uniform in matched-filter S/N from 5 to
-``--snr-max``, a fog gradient, background-limited Gaussian noise, 16-bit,
-clipped at ``--saturation``; optionally a negative (dark stars on bright,
-a linear inversion of the counts, so measured with ``scale="linear"``).
-sep (``pip install sep==1.4.1``, the ``bench`` extra) runs Background +
-extract (matched Gaussian filter of the true FWHM, the same threshold) +
-winpos; it is given the bright-on-dark float32 image (the flip is not timed
-for it). Both are matched to the truth within 1.5 px.
+Scans are written once as FITS (16-bit, BZERO = 32768, as scanners write
+them) under ``bench/out/`` (gitignored) and reused; each is generated strip
+by strip, so even the 20,000^2 one needs little memory. The pipeline runs in
+a fresh process on the memory-mapped file (:func:`pipeline.detect.open_fits_memmap`,
+scaled tile by tile), so its peak resident memory is its own; sep runs in
+another process on the image loaded as float32 (loading not timed), with
+``sep.Background`` + ``sep.extract`` (matched Gaussian of the true FWHM, the
+same threshold) + ``sep.winpos``.
+
+Speed scans: pixel-integrated Gaussian stars (FWHM 3 px) at random positions,
+125 per megapixel, matched-filter S/N log-uniform 5..1000, a fog gradient,
+Gaussian sky noise, clipped at 60,000. Precision scan: 9,000 stars on a
+jittered grid (isolated by construction), 3,000 in each S/N bin 10-20, 40-80,
+200-400, so that RMS/CRB per bin is known to ~1 %.
 
 The Cramer-Rao bound of a coordinate for a Gaussian star (std s px, flux F)
 on background-limited white noise sigma per pixel is
 ``sqrt(8 pi) s^2 sigma / F = sqrt(2) s / SNR`` with ``SNR = F / (sqrt(4 pi) s sigma)``
 the matched-filter signal-to-noise ratio; pixel integration is allowed for
-by ``s^2 -> s^2 + 1/12``.
+by ``s^2 -> s^2 + 1/12`` (docs/detect.md).
 """
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
+import os
+import resource
 import sys
 import time
 from pathlib import Path
@@ -30,164 +40,238 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.special import erf
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-import pipeline  # noqa: E402,F401  (IERS settings first)
-from pipeline.detect import detect_stars  # noqa: E402
-
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+OUT = ROOT / "bench" / "out"
 SNR_BINS = ((10, 20), (40, 80), (200, 400))
+FWHM, NOISE, SKY, SAT = 3.0, 20.0, 3000.0, 60000.0
+DENSITY_PER_MPX = 125
 
 
-def simulate_scan(size, n_stars, fwhm_px, noise, sky, snr_max, saturation, seed, negative):
-    """A 16-bit scan with known star positions; returns (image, x, y, flux, snr, s_px)."""
+def _truth_speed(size, n_stars, seed):
     rng = np.random.default_rng(seed)
-    s = fwhm_px / 2.3548
-    margin = 12
-    x = rng.uniform(margin, size - 1 - margin, n_stars)
-    y = rng.uniform(margin, size - 1 - margin, n_stars)
-    snr = 10 ** rng.uniform(np.log10(5.0), np.log10(snr_max), n_stars)
-    flux = snr * noise * np.sqrt(4 * np.pi) * s
-    img = rng.normal(0.0, noise, (size, size)).astype(np.float32)
-    # Fog: a gentle tilt and a broad bump, a few hundred counts over the scan.
-    ramp = np.linspace(-1.0, 1.0, size, dtype=np.float32)
-    img += np.float32(sky) + np.float32(8 * noise) * ramp[None, :] + np.float32(4 * noise) * ramp[:, None] ** 2
+    x = rng.uniform(12, size - 13, n_stars)
+    y = rng.uniform(12, size - 13, n_stars)
+    snr = 10 ** rng.uniform(np.log10(5.0), np.log10(1000.0), n_stars)
+    return x, y, snr
+
+
+def _truth_precision(size, n_per_bin, seed):
+    rng = np.random.default_rng(seed)
+    n = 3 * n_per_bin
+    side = int(np.ceil(np.sqrt(n)))
+    g = np.linspace(20, size - 21, side)
+    X, Y = np.meshgrid(g, g)
+    x = X.ravel()[:n] + rng.uniform(-4, 4, n)
+    y = Y.ravel()[:n] + rng.uniform(-4, 4, n)
+    snr = np.concatenate([10 ** rng.uniform(np.log10(lo), np.log10(hi), n_per_bin) for lo, hi in SNR_BINS])
+    rng.shuffle(snr)
+    return x, y, snr
+
+
+def write_scan(path, size, x, y, snr, seed, strip=1024):
+    """A 16-bit FITS scan (BZERO 32768) with the given stars, written strip by strip."""
+    from astropy.io import fits
+
+    rng = np.random.default_rng(seed + 1000)
+    s = FWHM / 2.3548
+    flux = snr * NOISE * np.sqrt(4 * np.pi) * s
     h = int(np.ceil(5 * s)) + 1
     off = np.arange(-h, h + 1)
-    c0 = np.rint(x).astype(int)
-    r0 = np.rint(y).astype(int)
-    cc = c0[:, None] + off[None, :]
-    rr = r0[:, None] + off[None, :]
-    s2 = np.sqrt(2.0) * s
-    gx = 0.5 * (erf((cc + 0.5 - x[:, None]) / s2) - erf((cc - 0.5 - x[:, None]) / s2))
-    gy = 0.5 * (erf((rr + 0.5 - y[:, None]) / s2) - erf((rr - 0.5 - y[:, None]) / s2))
-    stamps = (flux[:, None, None] * gy[:, :, None] * gx[:, None, :]).astype(np.float32)
-    np.add.at(img, (np.broadcast_to(rr[:, :, None], stamps.shape), np.broadcast_to(cc[:, None, :], stamps.shape)),
-              stamps)
-    np.minimum(img, saturation, out=img)
-    if negative:
-        # Transmission: the sky bright, clipped cores flat at the darkest level.
-        img = np.float32(saturation + 0.1 * sky) - img
-    img = np.clip(np.rint(img), 0, 65535).astype(np.uint16)
-    return img, x, y, flux, snr, s
+    hdr = fits.Header()
+    hdr["SIMPLE"], hdr["BITPIX"], hdr["NAXIS"] = True, 16, 2
+    hdr["NAXIS1"], hdr["NAXIS2"] = size, size
+    hdr["BZERO"], hdr["BSCALE"] = 32768, 1
+    hdr["PIXSIZE1"], hdr["PIXSIZE2"] = 25.0, 25.0
+    tmp = path.with_suffix(".part")
+    ramp_c = np.linspace(-1.0, 1.0, size, dtype=np.float32)
+    order = np.argsort(y)
+    ys = y[order]
+    with open(tmp, "wb") as fh:
+        fh.write(hdr.tostring().encode("ascii"))
+        for r0 in range(0, size, strip):
+            r1 = min(r0 + strip, size)
+            img = rng.standard_normal((r1 - r0, size), dtype=np.float32)
+            img *= np.float32(NOISE)
+            ramp_r = np.linspace(-1.0, 1.0, size, dtype=np.float32)[r0:r1]
+            img += np.float32(SKY) + np.float32(8 * NOISE) * ramp_c[None, :]
+            img += (np.float32(4 * NOISE) * ramp_r ** 2)[:, None]
+            a, b = np.searchsorted(ys, [r0 - h - 1, r1 + h + 1])
+            k = order[a:b]
+            if k.size:
+                c0, rr0 = np.rint(x[k]).astype(int), np.rint(y[k]).astype(int)
+                cc, rr = c0[:, None] + off, rr0[:, None] + off
+                q = np.sqrt(2.0) * s
+                gx = 0.5 * (erf((cc + 0.5 - x[k, None]) / q) - erf((cc - 0.5 - x[k, None]) / q))
+                gy = 0.5 * (erf((rr + 0.5 - y[k, None]) / q) - erf((rr - 0.5 - y[k, None]) / q))
+                st = (flux[k, None, None] * gy[:, :, None] * gx[:, None, :]).astype(np.float32)
+                R = np.broadcast_to(rr[:, :, None], st.shape) - r0
+                C = np.broadcast_to(cc[:, None, :], st.shape)
+                inside = (R >= 0) & (R < r1 - r0)
+                np.add.at(img, (R[inside], C[inside]), st[inside])
+            np.minimum(img, np.float32(SAT), out=img)
+            np.rint(img, out=img)
+            np.clip(img, 0, 65535, out=img)
+            fh.write((img.astype(np.int32) - 32768).astype(">i2").tobytes())
+        pad = (-fh.tell()) % 2880
+        fh.write(b"\0" * pad)
+    os.replace(tmp, path)
 
 
-def run_sep(img_bright, fwhm_px, thresh):
-    """sep.Background + extract + winpos; returns (seconds, x, y, winpos flags).
+def get_scan(kind, size, seed):
+    """Path and truth (x, y, snr) of a cached scan, generated if absent."""
+    OUT.mkdir(parents=True, exist_ok=True)
+    if kind == "speed":
+        n = int(DENSITY_PER_MPX * size * size / 1e6)
+        x, y, snr = _truth_speed(size, n, seed)
+    else:
+        x, y, snr = _truth_precision(size, 3000, seed)
+    path = OUT / f"detect_{kind}_{size}_s{seed}.fits"
+    if not path.exists():
+        t0 = time.perf_counter()
+        write_scan(path, size, x, y, snr, seed)
+        print(f"wrote {path.name} ({size}x{size}, {x.size} stars) in {time.perf_counter() - t0:.1f} s")
+    return path, x, y, snr
 
-    The Gaussian filter kernel has the true FWHM; sep's 'conv' threshold is
-    in units of the unfiltered pixel noise, so it is scaled by the kernel's
-    noise gain sqrt(sum k^2) / sum k to mean the same matched-filter S/N as
-    ours. (sep's 'matched' mode needs a full noise map and is ~10x slower.)
-    """
+
+def _peak_rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def job_pipeline(path, workers):
+    """In a fresh process: bare pass, then detect_stars on the memory-mapped scan."""
+    import pipeline  # noqa: F401  (IERS settings)
+    from pipeline.detect import detect_stars, open_fits_memmap
+
+    img, _ = open_fits_memmap(path)
+    rss0 = _peak_rss_mb()
+    # One bare pass: read and convert every pixel once (the floor of any reader of this file).
+    t0 = time.perf_counter()
+    for r0 in range(0, img.shape[0], 512):
+        img[r0:r0 + 512].max()
+    t_bare = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), time.process_time()
+    tab = detect_stars(img, pixsize_um=25.0, scale="linear", workers=workers)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    good = ~np.asarray(tab["artefact"])
+    return dict(seconds=dt, cpu=cpu, bare=t_bare, rss_mb=_peak_rss_mb(), rss_start_mb=rss0,
+                col=np.asarray(tab["col"])[good], row=np.asarray(tab["row"])[good], n=len(tab),
+                tiles=tab.meta["tiles"], workers=tab.meta["workers"])
+
+
+def job_sep(path):
+    """In a fresh process: sep.Background + extract + winpos on the scan as float32 (loading not timed)."""
     import sep
+    from astropy.io import fits
 
-    s = fwhm_px / 2.3548
+    data = np.ascontiguousarray(fits.getdata(path), dtype=np.float32)
+    s = FWHM / 2.3548
     r = int(np.ceil(3.0 * s))
     k1 = np.exp(-0.5 * (np.arange(-r, r + 1) / s) ** 2)
     kernel = np.outer(k1, k1).astype(np.float32)
+    # sep's 'conv' threshold is in unfiltered-noise units: scale by the kernel's noise gain.
     gain = float(np.sqrt((kernel ** 2).sum()) / kernel.sum())
-    t0 = time.perf_counter()
-    data = np.ascontiguousarray(img_bright, dtype=np.float32)
+    t0, c0 = time.perf_counter(), time.process_time()
     bkg = sep.Background(data, bw=64, bh=64, fw=3, fh=3)
     bkg.subfrom(data)
-    for pixstack in (300000, 3000000, 30000000):
+    for pixstack in (300000, 3000000, 30000000, 300000000):
         sep.set_extract_pixstack(pixstack)
         try:
-            objs = sep.extract(data, thresh * gain, err=bkg.globalrms, minarea=5,
+            objs = sep.extract(data, 5.0 * gain, err=bkg.globalrms, minarea=5,
                                filter_kernel=kernel, filter_type="conv")
             break
         except Exception:  # noqa: BLE001 - sep signals a full pixel stack this way
-            if pixstack == 30000000:
+            if pixstack == 300000000:
                 raise
-    xw, yw, flag = sep.winpos(data, objs["x"], objs["y"], np.full(len(objs), s))
-    dt = time.perf_counter() - t0
-    return dt, np.asarray(xw), np.asarray(yw), flag
+    xw, yw, _ = sep.winpos(data, objs["x"], objs["y"], np.full(len(objs), s))
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return dict(seconds=dt, cpu=cpu, col=np.asarray(xw), row=np.asarray(yw), n=len(objs))
 
 
-def score(col, row, x, y, snr, crb, isolated, valid=None):
-    """Completeness, spurious fraction and per-bin RMS and RMS/CRB (per coordinate).
+def _run_child(fn, *args):
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        return pool.apply(fn, args)
 
-    Completeness counts every star; the RMS only the ``isolated`` ones (no
-    other star within 4 FWHM), since neither code deblends unresolved pairs.
-    """
-    if valid is None:
-        valid = np.ones(col.size, dtype=bool)
-    col, row = col[valid], row[valid]
+
+def score(col, row, x, y, snr, isolated):
+    """Completeness at S/N > 10, spurious fraction, and per S/N bin (n, RMS px, RMS/CRB) per coordinate."""
+    s_eff = np.sqrt((FWHM / 2.3548) ** 2 + 1.0 / 12.0)
+    flux = snr * NOISE * np.sqrt(4 * np.pi) * (FWHM / 2.3548)
+    crb = np.sqrt(8 * np.pi) * s_eff ** 2 * NOISE / flux
     d, j = cKDTree(np.column_stack([col, row])).query(np.column_stack([x, y]))
     found = d < 1.5
     matched = np.zeros(col.size, dtype=bool)
     matched[j[found]] = True
     res = {"complete_snr10": float(found[snr > 10].mean()),
+           "complete_10_20": float(found[(snr > 10) & (snr < 20)].mean()),
            "spurious": float((~matched).sum() / max(col.size, 1))}
-    ex = col[j] - x
-    ey = row[j] - y
+    ex, ey = col[j] - x, row[j] - y
     for lo, hi in SNR_BINS:
         m = found & isolated & (snr >= lo) & (snr < hi)
         if m.sum() < 5:
-            res[f"{lo}-{hi}"] = (int(m.sum()), np.nan, np.nan)
+            res[f"{lo}-{hi}"] = (int(m.sum()), np.nan, np.nan, np.nan)
             continue
         e = np.concatenate([ex[m], ey[m]])
         c = np.concatenate([crb[m], crb[m]])
-        res[f"{lo}-{hi}"] = (int(m.sum()), float(np.sqrt(np.mean(e ** 2))), float(np.sqrt(np.mean((e / c) ** 2))))
+        ratio = float(np.sqrt(np.mean((e / c) ** 2)))
+        # Relative standard error of an RMS from 2m roughly Gaussian values: 1 / sqrt(4 m).
+        res[f"{lo}-{hi}"] = (int(m.sum()), float(np.sqrt(np.mean(e ** 2))), ratio, ratio / np.sqrt(4 * m.sum()))
     return res
+
+
+def print_table(rows):
+    print(f"{'':9s} {'complete':>8s} {'(10-20)':>8s} {'spurious':>8s} " + " ".join(
+        f"{f'S/N {lo}-{hi}: n rms_px rms/CRB':>38s}" for lo, hi in SNR_BINS))
+    for name, r in rows:
+        cells = " ".join(f"{r[f'{lo}-{hi}'][0]:>11d} {r[f'{lo}-{hi}'][1]:8.4f} "
+                         f"{r[f'{lo}-{hi}'][2]:7.3f}+-{r[f'{lo}-{hi}'][3]:.3f}" for lo, hi in SNR_BINS)
+        print(f"{name:9s} {r['complete_snr10']:8.4f} {r['complete_10_20']:8.4f} {r['spurious']:8.4f} {cells}")
+
+
+def run_one(kind, size, seed, use_sep, workers):
+    path, x, y, snr = get_scan(kind, size, seed)
+    dnn = cKDTree(np.column_stack([x, y])).query(np.column_stack([x, y]), k=2)[0][:, 1]
+    isolated = dnn > 4.0 * FWHM
+    mpix = size * size / 1e6
+    load = os.getloadavg()
+    ours = _run_child(job_pipeline, str(path), workers)
+    print(f"\n{kind} scan {size}x{size} ({x.size} stars, {mpix:.0f} Mpx), load average {load[0]:.2f}:")
+    print(f"  bare pass over the memory-mapped scan: {ours['bare']:.2f} s ({mpix / ours['bare']:.0f} Mpx/s)")
+    print(f"  pipeline: {ours['seconds']:.2f} s wall, {ours['cpu']:.2f} s CPU, {mpix / ours['seconds']:.1f} Mpx/s, "
+          f"{ours['n']} sources, {ours['tiles']} tiles on {ours['workers']} threads, "
+          f"peak RSS {ours['rss_mb']:.0f} MB (after imports {ours['rss_start_mb']:.0f} MB)")
+    rows = [("pipeline", score(ours["col"], ours["row"], x, y, snr, isolated))]
+    if use_sep:
+        sp = _run_child(job_sep, str(path))
+        print(f"  sep:      {sp['seconds']:.2f} s wall, {sp['cpu']:.2f} s CPU, {mpix / sp['seconds']:.1f} Mpx/s, "
+              f"{sp['n']} sources")
+        print(f"  time ratio pipeline / sep = {ours['seconds'] / sp['seconds']:.2f} "
+              f"(CPU {ours['cpu'] / sp['cpu']:.2f})")
+        rows.append(("sep", score(sp["col"], sp["row"], x, y, snr, isolated)))
+    print_table(rows)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", type=int, default=4000, help="scan side, pixels (default 4000)")
-    ap.add_argument("--stars", type=int, default=2000)
-    ap.add_argument("--fwhm", type=float, default=3.0, help="stellar FWHM, px")
-    ap.add_argument("--noise", type=float, default=20.0, help="sky noise per pixel, counts")
-    ap.add_argument("--sky", type=float, default=3000.0)
-    ap.add_argument("--snr-max", type=float, default=1000.0)
-    ap.add_argument("--saturation", type=float, default=60000.0)
-    ap.add_argument("--negative", action="store_true", help="dark stars on a bright sky")
-    ap.add_argument("--threshold", type=float, default=5.0)
+    ap.add_argument("--size", type=int, nargs="+", default=[4000],
+                    help="speed-scan sides, pixels (default 4000; 12000 and 20000 for the big ones)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=None, help="pipeline threads (default 2)")
     ap.add_argument("--no-sep", action="store_true", help="time the pipeline only")
+    ap.add_argument("--no-precision", action="store_true", help="skip the 4000^2 precision scan")
     args = ap.parse_args(argv)
-
-    t0 = time.perf_counter()
-    img, x, y, flux, snr, s = simulate_scan(args.size, args.stars, args.fwhm, args.noise, args.sky,
-                                            args.snr_max, args.saturation, args.seed, args.negative)
-    print(f"simulated {args.size}x{args.size} uint16 scan, {args.stars} stars, FWHM {args.fwhm} px "
-          f"({'negative' if args.negative else 'positive'}) in {time.perf_counter() - t0:.1f} s")
-    s_eff = np.sqrt(s ** 2 + 1.0 / 12.0)
-    crb = np.sqrt(8 * np.pi) * s_eff ** 2 * args.noise / flux
-    mpix = args.size ** 2 / 1e6
-    dnn = cKDTree(np.column_stack([x, y])).query(np.column_stack([x, y]), k=2)[0][:, 1]
-    isolated = dnn > 4.0 * args.fwhm
-
-    t0 = time.perf_counter()
-    # The simulated negative is a linear inversion of the counts (not a
-    # transmission scan), so both codes measure on the linear scale.
-    tab = detect_stars(img, pixsize_um=25.0, threshold_sigma=args.threshold, scale="linear")
-    t_ours = time.perf_counter() - t0
-    good = ~np.asarray(tab["artefact"])
-    ours = score(np.asarray(tab["col"]), np.asarray(tab["row"]), x, y, snr, crb, isolated, good)
-    print(f"pipeline: {t_ours:.2f} s, {mpix / t_ours:.1f} Mpix/s, {len(tab)} sources "
-          f"(polarity {tab.meta['polarity']}, kernel FWHM {tab.meta['fwhm_kernel_px']:.2f} px)")
-    rows = [("pipeline", ours)]
-    if not args.no_sep:
+    use_sep = not args.no_sep
+    if use_sep:
         try:
             import sep  # noqa: F401
         except ImportError:
             print("sep not installed (pip install sep==1.4.1); pipeline only")
-        else:
-            bright = img.astype(np.float32)
-            if args.negative:
-                bright = np.float32(args.saturation + 0.1 * args.sky) - bright
-            t_sep, xs, ys, flag = run_sep(bright, args.fwhm, args.threshold)
-            sepr = score(xs, ys, x, y, snr, crb, isolated)
-            print(f"sep:      {t_sep:.2f} s, {mpix / t_sep:.1f} Mpix/s, {xs.size} sources")
-            print(f"time ratio pipeline / sep = {t_ours / t_sep:.2f}")
-            rows.append(("sep", sepr))
-    print(f"{'':10s} {'complete':>9s} {'spurious':>9s} " + " ".join(
-        f"{f'S/N {lo}-{hi}: n rms_px rms/CRB':>34s}" for lo, hi in SNR_BINS))
-    for name, r in rows:
-        cells = " ".join(f"{r[f'{lo}-{hi}'][0]:>14d} {r[f'{lo}-{hi}'][1]:9.4f} {r[f'{lo}-{hi}'][2]:9.3f}"
-                         for lo, hi in SNR_BINS)
-        print(f"{name:10s} {r['complete_snr10']:9.4f} {r['spurious']:9.4f} {cells}")
+            use_sep = False
+    for size in args.size:
+        run_one("speed", size, args.seed, use_sep, args.workers)
+    if not args.no_precision:
+        run_one("precision", 4000, args.seed, use_sep, args.workers)
     return 0
 
 

@@ -60,13 +60,17 @@ def sharp_flags(log_flux, fwhm_px, fwhm_err, locus, ratio=0.6, n_sigma=4.0):
 
     ``fwhm_err`` is the standard error of each FWHM; a faint star whose
     width is merely noisy is not dust unless it lies ``n_sigma`` below the locus.
+    The test is of the hypothesis "a star of the locus width", so the error is
+    the one such a star would have: at a given S/N a width's error scales with
+    the width, and a fit that fell narrow by chance reports too small an error.
     """
     if locus is None:
         return np.zeros(np.shape(fwhm_px), dtype=bool)
     loc = locus(log_flux)
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):
+        err_null = np.nan_to_num(fwhm_err, nan=np.inf) * np.maximum(loc / fwhm_px, 1.0)
         return (np.isfinite(fwhm_px) & (fwhm_px < ratio * loc)
-                & (loc - fwhm_px > n_sigma * np.nan_to_num(fwhm_err, nan=np.inf)))
+                & (loc - fwhm_px > n_sigma * err_null))
 
 
 def linear_flags(fit_ellipticity, ellipticity_err, comp_elongation, comp_major_sigma_px, comp_n_sources,

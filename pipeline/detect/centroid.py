@@ -130,24 +130,35 @@ def windowed_centroid(stamps, weight, sigma_px, x0=None, y0=None, n_iter=10, noi
     return x, y, sx, sy, ok
 
 
-def _model_and_jacobian(p, dx1, dy1):
-    """Model (n, s, s) and Jacobian (n, s*s, 7) of the Gaussian + constant at parameters p (n, 7)."""
+def _model_and_jacobian(p, dx1, dy1, w=None, dtype=np.float64):
+    """Model (n, s*s) and transposed Jacobian (n, 7, s*s) of the Gaussian + constant at p (n, 7).
+
+    With ``w`` (n, s*s, 0/1) the Jacobian rows of unused pixels are zeroed,
+    so that ``Jt @ Jt.T`` is the normal matrix. The parameter-major layout
+    keeps every write and the normal-matrix product contiguous.
+    """
+    n = p.shape[0]
+    p = p.astype(dtype, copy=False)
+    dx1, dy1 = dx1.astype(dtype, copy=False), dy1.astype(dtype, copy=False)
     x0, y0, A, B, a, b, c = (p[:, i, None, None] for i in range(N_PAR))
     ux = dx1[None, None, :] - x0
     uy = dy1[None, :, None] - y0
-    q = a * ux * ux + 2.0 * b * ux * uy + c * uy * uy
-    e = np.exp(-0.5 * np.minimum(q, 700.0))
+    uxx, uxy, uyy = ux * ux, ux * uy, uy * uy
+    q = a * uxx + 2.0 * b * uxy + c * uyy
+    e = np.exp(np.minimum(q, 80.0) * dtype(-0.5))
     ae = A * e
-    n = p.shape[0]
-    J = np.empty((n,) + e.shape[1:] + (N_PAR,))
-    J[..., 0] = ae * (a * ux + b * uy)
-    J[..., 1] = ae * (b * ux + c * uy)
-    J[..., 2] = e
-    J[..., 3] = 1.0
-    J[..., 4] = -0.5 * ae * ux * ux
-    J[..., 5] = -ae * ux * uy
-    J[..., 6] = -0.5 * ae * uy * uy
-    return B + ae, J.reshape(n, -1, N_PAR)
+    Jt = np.empty((n, N_PAR) + e.shape[1:], dtype=dtype)
+    np.multiply(ae, a * ux + b * uy, out=Jt[:, 0])
+    np.multiply(ae, b * ux + c * uy, out=Jt[:, 1])
+    Jt[:, 2] = e
+    Jt[:, 3] = 1.0
+    np.multiply(ae, -0.5 * uxx, out=Jt[:, 4])
+    np.multiply(ae, -uxy, out=Jt[:, 5])
+    np.multiply(ae, -0.5 * uyy, out=Jt[:, 6])
+    Jt = Jt.reshape(n, N_PAR, -1)
+    if w is not None:
+        Jt *= w[:, None, :].astype(dtype, copy=False)
+    return (B + ae).reshape(n, -1), Jt
 
 
 def _valid(p, half, min_sigma_px):
@@ -158,7 +169,7 @@ def _valid(p, half, min_sigma_px):
             & (np.abs(p[:, 0]) < half) & (np.abs(p[:, 1]) < half))
 
 
-def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol_sigma=0.01, chunk=256):
+def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol_sigma=0.01, chunk=256, free=None):
     """Batched Levenberg-Marquardt fit of an elliptical Gaussian plus constant.
 
     Parameters
@@ -184,13 +195,18 @@ def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol_sigma=0.
         steps would move nothing by more than the noise swamps.
     chunk : int
         Stars fitted together (their arrays stay in cache).
+    free : ndarray of bool, shape (7,) or (n, 7), optional
+        Which parameters are fitted (default all); the others keep their
+        start values, e.g. the shape ``(a, b, c)`` of the plate's PSF for
+        faint stars, whose own widths the noise cannot fix.
 
     Returns
     -------
     p : ndarray (n, 7)
         Fitted parameters.
     cov : ndarray (n, 7, 7)
-        Their covariance, scaled by the residual variance of each stamp.
+        Their covariance, scaled by the residual variance of each stamp
+        (zero rows and columns for fixed parameters).
     rchi2 : ndarray (n,)
         Residual variance per pixel (image units squared).
     ok : ndarray of bool (n,)
@@ -201,36 +217,57 @@ def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol_sigma=0.
     cov = np.full((n, N_PAR, N_PAR), np.nan)
     rvar = np.full(n, np.nan)
     ok = np.zeros(n, dtype=bool)
+    fr = np.broadcast_to(np.ones(N_PAR, dtype=bool) if free is None else np.asarray(free, dtype=bool),
+                         (n, N_PAR))
     for a in range(0, n, chunk):
         sl = slice(a, min(a + chunk, n))
         p[sl], cov[sl], rvar[sl], ok[sl] = _fit_chunk(stamps[sl], weight[sl], p[sl], n_iter,
-                                                      min_sigma_px, tol_sigma)
+                                                      min_sigma_px, tol_sigma, fr[sl])
     return p, cov, rvar, ok
 
 
-def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma):
+def _restrict(N, fixed):
+    """Normal matrices with the fixed parameters' rows and columns replaced by the identity."""
+    if not fixed.any():
+        return N
+    keep = ~fixed
+    N = N * (keep[:, :, None] & keep[:, None, :])
+    k = np.arange(N_PAR)
+    N[:, k, k] += fixed
+    return N
+
+
+def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
     n, s, _ = stamps.shape
     half = (s - 1) // 2
     d1 = np.arange(-half, half + 1, dtype=float)
     wf = weight.reshape(n, -1).astype(np.float64)
     data = stamps.reshape(n, -1).astype(np.float64)
     npix = wf.sum(axis=1)
-    dof = np.maximum(npix - N_PAR, 1.0)
+    fixed = ~free
+    dof = np.maximum(npix - free.sum(axis=1), 1.0)
     lam = np.full(n, 1e-3)
-    m, J = _model_and_jacobian(p, d1, d1)
-    r = data - m.reshape(n, -1)
-    chi = (wf * r * r).sum(axis=1)
+    # Iterations in float32 (the steps need no more; the pixel values are
+    # integers or density to 1e-4), the final covariance in float64.
+    f32 = np.float32
+    data32, wf32 = data.astype(f32), wf.astype(f32)
+    m, J = _model_and_jacobian(p, d1, d1, wf32, f32)
+    r = (data32 - m) * wf32
+    chi = np.einsum("np,np->n", r, r, dtype=np.float64)
     active = np.ones(n, dtype=bool)
     eye = np.eye(N_PAR)
-    # The model and Jacobian of an accepted trial serve the next step.
+    # The model and Jacobian of an accepted trial serve the next step; the
+    # Jacobian and residuals carry the pixel mask, so J^T J is the normal matrix.
     for _ in range(n_iter):
         ia = np.flatnonzero(active)
         if ia.size == 0:
             break
-        Ja, ra, wa = J[ia], r[ia], wf[ia]
-        Jw = Ja * wa[:, :, None]
-        N = np.matmul(Jw.transpose(0, 2, 1), Ja)
-        g = np.einsum("npk,np->nk", Jw, ra)
+        whole = ia.size == n
+        Ja = J if whole else J[ia]
+        ra = r if whole else r[ia]
+        fx = fixed if whole else fixed[ia]
+        N = _restrict(np.matmul(Ja, Ja.transpose(0, 2, 1)).astype(np.float64), fx)
+        g = np.where(fx, 0.0, np.matmul(Ja, ra[:, :, None])[:, :, 0].astype(np.float64))
         diag = np.einsum("nkk->nk", N)
         Nd = N + lam[ia, None, None] * diag[:, :, None] * eye[None] + 1e-12 * eye[None]
         try:
@@ -244,9 +281,10 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma):
                     step[k] = 0.0
         trial = p[ia] + step
         ok_t = _valid(trial, half, min_sigma_px) & np.all(np.isfinite(trial), axis=1)
-        m_t, J_t = _model_and_jacobian(np.where(ok_t[:, None], trial, p[ia]), d1, d1)
-        r_t = data[ia] - m_t.reshape(ia.size, -1)
-        chi_t = np.where(ok_t, (wa * r_t * r_t).sum(axis=1), np.inf)
+        wa = wf32 if whole else wf32[ia]
+        m_t, J_t = _model_and_jacobian(np.where(ok_t[:, None], trial, p[ia]), d1, d1, wa, f32)
+        r_t = ((data32 if whole else data32[ia]) - m_t) * wa
+        chi_t = np.where(ok_t, np.einsum("np,np->n", r_t, r_t, dtype=np.float64), np.inf)
         better = chi_t < chi[ia]
         # Chi-square gain in units of the residual variance: below 0.01 every
         # parameter is within ~0.1 sigma of the minimum.
@@ -267,9 +305,11 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma):
         small = (np.abs(step[:, 0]) < tol) & (np.abs(step[:, 1]) < tol)
         done = (small & (gain < 0.01)) | (lam[ia] > 1e8)
         active[ia[done]] = False
+    m, J = _model_and_jacobian(p, d1, d1, wf)
+    r = (data - m) * wf
+    chi = np.where(np.isfinite(chi), (r * r).sum(axis=1), chi)
     rvar = chi / dof
-    Jw = J * wf[:, :, None]
-    N = np.matmul(Jw.transpose(0, 2, 1), J)
+    N = _restrict(np.matmul(J, J.transpose(0, 2, 1)), fixed)
     cov = np.full((n, N_PAR, N_PAR), np.nan)
     good = _valid(p, half, min_sigma_px) & (npix > 2 * N_PAR) & np.isfinite(chi)
     if good.any():
@@ -292,6 +332,9 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma):
         # Inverse of a badly conditioned matrix: large, or not an inverse.
         fine &= np.all(np.isfinite(inv), axis=(1, 2)) & (np.abs(inv).max(axis=(1, 2)) < 1e10)
         cov[gi] = inv / (dg[:, :, None] * dg[:, None, :]) * rvar[gi, None, None]
+        # Fixed parameters have no variance.
+        fr = free[gi]
+        cov[gi] *= fr[:, :, None] & fr[:, None, :]
         good[gi] = fine
     good &= np.isfinite(cov[:, 0, 0]) & (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0)
     return p, cov, rvar, good

@@ -50,6 +50,9 @@ BLOCK = 8            # threshold maps are constant over BLOCK x BLOCK pixels
 HALO_PX = 64         # tile overlap: > the largest stamp half-size (40) + filter radius
 DEFAULT_TILE_PX = 2048
 N_PILOT = 4          # tiles that fix the kernel FWHM on a large scan
+FAINT_SNR = 25.0     # below this matched-filter S/N the shape is fixed to the tile's PSF
+SHAPE_SNR = 8.0      # from this S/N on, a free fit measures the source's own shape (for flags)
+FREE_POSITION = np.array([True, True, True, True, False, False, False])   # x0, y0, A, B
 
 
 def decide_polarity(n_bright, n_dark):
@@ -225,10 +228,22 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=4
     noise = noise_all[ids]
     level, g_r, g_c = _sky_plane(mesh, g_row.astype(float), g_col.astype(float))
     all_r, all_c = src.row.astype(float), src.col.astype(float)
-    for g, half in enumerate(ladder):
-        sel = np.flatnonzero(grp == g)
+    # Faint sources are fitted with the shape of the tile's brighter stars
+    # (their own widths are noise), after those.
+    faint = (src.value[ids] / (gain * noise) < FAINT_SNR) & ~saturated
+    abc = np.full((n, 3), np.nan)
+    shape0 = np.array([1.0 / s0 ** 2, 0.0, 1.0 / s0 ** 2])
+    passes = [(f, g, half) for f in (False, True) for g, half in enumerate(ladder)]
+    for faint_pass, g, half in passes:
+        sel = np.flatnonzero((grp == g) & (faint == faint_pass))
         if sel.size == 0:
             continue
+        if faint_pass:
+            # The PSF shape of this tile: median of its good, unsaturated, single bright fits.
+            ref = out["fit_ok"] & ~saturated & ~faint & (out["flux"] / out["flux_err"] > 20) & (out["ell"] < 0.3)
+            ref &= ~src.blended[ids]
+            if ref.sum() >= 5:
+                shape0 = np.median(abc[ref], axis=0)
         members = ids[sel]
         r, c = src.row[members], src.col[members]
         st, inside = extract_stamps(work, r, c, half)
@@ -270,7 +285,10 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=4
         a0 = np.where(saturated[sel], a_sat, core - b0)
         p0 = np.column_stack([np.where(wok, wx, 0.0), np.where(wok, wy, 0.0), np.maximum(a0, 1e-6),
                               b0, 1.0 / sgs ** 2, np.zeros(sel.size), 1.0 / sgs ** 2])
-        p, cov, rvar, ok = fit_gaussians(st, usable, p0)
+        if faint_pass:
+            p0[:, 4:7] = shape0
+        p, cov, rvar, ok = fit_gaussians(st, usable, p0, free=FREE_POSITION if faint_pass else None)
+        abc[sel] = p[:, 4:7]
         # A fit that wandered from its start by more than a sigma or two is suspect.
         ok &= np.hypot(p[:, 0] - wx, p[:, 1] - wy) < np.maximum(2.0 * s0, 0.5 * r_sat[sel] + s0)
         # Where the fit failed: SExtractor's windowed centroid.
@@ -290,11 +308,22 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=4
         out["flux"][m] = np.where(ok, flux, ap)
         out["flux_err"][m] = np.where(ok, flux_err, np.sqrt(inside.sum(axis=(1, 2))) * noise[m])
         out["peak"][m] = np.where(ok, p[:, 2], core - b0)
-        out["fwhm"][m] = np.where(ok, fwhm, np.nan)
-        out["ell"][m] = np.where(ok, ell, np.nan)
-        out["theta"][m] = np.where(ok, theta, np.nan)
-        out["fwhm_err"][m] = np.where(ok, s_fwhm, np.nan)
-        out["ell_err"][m] = np.where(ok, s_ell, np.nan)
+        shaped = ok & (not faint_pass)
+        if faint_pass:
+            # The position is the fixed-shape fit's (the ML one for a known
+            # PSF); the shape flags at S/N >= 10 need the source's own shape:
+            # a free fit started from the fixed solution gives it.
+            k = np.flatnonzero(ok & (src.value[members] / (gain * noise[sel]) >= SHAPE_SNR))
+            if k.size:
+                p2, cov2, _, ok2 = fit_gaussians(st[k], usable[k], p[k], n_iter=8)
+                _, _, fwhm[k], ell[k], theta[k] = gaussian_shape(p2, cov2)
+                s_fwhm[k], s_ell[k] = shape_errors(p2, cov2)
+                shaped[k] = ok2 & np.isfinite(fwhm[k])
+        out["fwhm"][m] = np.where(shaped, fwhm, np.nan)
+        out["ell"][m] = np.where(shaped, ell, np.nan)
+        out["theta"][m] = np.where(shaped, theta, np.nan)
+        out["fwhm_err"][m] = np.where(shaped, s_fwhm, np.nan)
+        out["ell_err"][m] = np.where(shaped, s_ell, np.nan)
         out["bkg"][m] = np.where(ok, p[:, 3], b0)
         out["fit_ok"][m] = ok
         out["edge_stamp"][m] = ~inside.all(axis=(1, 2))
