@@ -331,8 +331,12 @@ def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chun
     vmax, vmin = -np.inf, np.inf
     for i0 in range(0, rs.size, rows_per_chunk):
         i1 = min(i0 + rows_per_chunk, rs.size)
-        ri = (rs[i0:i1, None] + dr[None, :]).ravel()
-        sub = np.asarray(image[ri[:, None], ci[None, :]], dtype=np.float32)
+        # Strided row slices of each box row (contiguous reads), then the
+        # sampled columns: far cheaper than one 2-D fancy gather.
+        sub = np.empty((i1 - i0, dr.size, ci.size), dtype=np.float32)
+        for k, i in enumerate(range(i0, i1)):
+            rows = np.asarray(image[rs[i]:rs[i] + dr[-1] + 1:step])
+            sub[k] = rows[:, ci]
         # (nby, nr, nbx, nc) -> one row per box.
         sub = sub.reshape(i1 - i0, dr.size, cs.size, dc.size).transpose(0, 2, 1, 3)
         sub = sub.reshape((i1 - i0) * cs.size, dr.size * dc.size)

@@ -169,7 +169,7 @@ def _valid(p, half, min_sigma_px):
             & (np.abs(p[:, 0]) < half) & (np.abs(p[:, 1]) < half))
 
 
-def fit_gaussians(stamps, weight, p0, n_iter=20, min_sigma_px=0.15, tol_sigma=0.01, chunk=256, free=None):
+def fit_gaussians(stamps, weight, p0, n_iter=10, min_sigma_px=0.15, tol_sigma=0.03, chunk=512, free=None):
     """Batched Levenberg-Marquardt fit of an elliptical Gaussian plus constant.
 
     Parameters
@@ -303,7 +303,7 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
             err = np.sqrt(chi[ia] / dof[ia] / np.maximum(np.minimum(diag[:, 0], diag[:, 1]), 1e-300))
         tol = np.maximum(1e-4, tol_sigma * np.nan_to_num(err, nan=0.0))
         small = (np.abs(step[:, 0]) < tol) & (np.abs(step[:, 1]) < tol)
-        done = (small & (gain < 0.01)) | (lam[ia] > 1e8)
+        done = (small & (gain < 0.03)) | (lam[ia] > 1e8)
         active[ia[done]] = False
     m, J = _model_and_jacobian(p, d1, d1, wf)
     r = (data - m) * wf

@@ -336,10 +336,12 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=4
 
 def _tile_gain(work, filtered, level_b, rms_b, fwhm_px):
     """Filtered/raw noise ratio on the lattice of block centres of one tile (the kernel's if too few)."""
-    sl = (slice(BLOCK // 2, None, BLOCK),) * 2
+    # Every other block centre: ~17,000 samples per 2k tile fix the ratio to ~1 %.
+    sl = (slice(BLOCK // 2, None, 2 * BLOCK),) * 2
     a, b = work[sl], filtered[sl]
-    k0, k1 = min(a.shape[0], level_b.shape[0]), min(a.shape[1], level_b.shape[1])
-    args = [v[:k0, :k1].astype(np.float64) for v in (a, b, level_b, rms_b)]
+    lv, rm = level_b[::2, ::2], rms_b[::2, ::2]
+    k0, k1 = min(a.shape[0], lv.shape[0]), min(a.shape[1], lv.shape[1])
+    args = [v[:k0, :k1].astype(np.float64) for v in (a, b, lv, rm)]
     g = filtered_noise_gain(*args) if k0 * k1 >= 16 else float("nan")
     return g if np.isfinite(g) and g > 0 else kernel_noise_gain(fwhm_px)
 

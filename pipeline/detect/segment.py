@@ -180,8 +180,7 @@ def label_sparse(idx, n_cols):
     g = coo_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(m, m)).tocsr()
     n, comp = connected_components(g, directed=True, connection="weak")
     # Renumber in order of first appearance (raster order), 1-based.
-    first = np.full(n, m, dtype=np.intp)
-    np.minimum.at(first, comp, np.arange(m))
+    _, first = np.unique(comp, return_index=True)
     rank = np.empty(n, dtype=np.intp)
     rank[np.argsort(first, kind="stable")] = np.arange(1, n + 1)
     return rank[comp], int(n)
