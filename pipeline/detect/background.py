@@ -201,8 +201,10 @@ def clipped_stats(samples, n_iter=5, presorted=False):
     Returns
     -------
     mode, sigma, kept_fraction, skew : ndarray, shape (n_boxes,)
-        SExtractor's mode estimate ``2.5 median - 1.5 mean`` (the median where
-        the distribution is too skewed for it), the std of the clipped values
+        The sky: the clipped mean where the clipped values are symmetric
+        (``|skew| <= 0.1``), SExtractor's mode estimate ``2.5 median - 1.5 mean``
+        where sources skew them, the median where they are too skewed for it;
+        the std of the clipped values
         (clipping iterates on the 15.87/84.13 % quantile width), the
         fraction of pixels kept by the clipping, and ``(mean - median) / sigma``
         of the clipped values (sources make it large; fog does not).
@@ -252,7 +254,10 @@ def clipped_stats(samples, n_iter=5, presorted=False):
     msq = d.sum(axis=1, where=keep, dtype=np.float64) / m - mean_d ** 2
     sig = np.sqrt(np.maximum(msq, 1e-24)) / _TRUNC_STD
     skew = (mean - med) / sig
-    mode = np.where(np.abs(skew) > 0.3, med, 2.5 * med - 1.5 * mean)
+    # A clean box (no skew beyond ~3x its sampling noise) takes the clipped
+    # mean, half as noisy as the mode estimate, which only pays where faint
+    # sources skew the pixels.
+    mode = np.where(np.abs(skew) > 0.3, med, np.where(np.abs(skew) > 0.1, 2.5 * med - 1.5 * mean, mean))
     return mode, sig, m / n, skew
 
 

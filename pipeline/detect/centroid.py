@@ -281,13 +281,31 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
                     step[k] = 0.0
         trial = p[ia] + step
         ok_t = _valid(trial, half, min_sigma_px) & np.all(np.isfinite(trial), axis=1)
+        # Converged when the proposed position step is negligible against the
+        # position error and the chi-square gain is below 0.03 residual
+        # variances (every parameter within ~0.2 sigma of the minimum); the
+        # error from the diagonal understates it, which only tightens the test.
+        rv = np.maximum(chi[ia] / dof[ia], 1e-300)
+        with np.errstate(all="ignore"):
+            err = np.sqrt(rv / np.maximum(np.minimum(diag[:, 0], diag[:, 1]), 1e-300))
+        tol = np.maximum(1e-4, tol_sigma * np.nan_to_num(err, nan=0.0))
+        small = (np.abs(step[:, 0]) < tol) & (np.abs(step[:, 1]) < tol)
+        # A Gauss-Newton step predicts its own gain, 2 step.g - step.N.step: a
+        # negligible one is taken without evaluating the model there.
+        pred = (2.0 * np.einsum("nk,nk->n", step, g) - np.einsum("nk,nkl,nl->n", step, N, step)) / rv
+        early = small & ok_t & (pred < 0.03)
+        p[ia[early]] = trial[early]
+        active[ia[early]] = False
+        keep = ~early
+        ia, trial, ok_t, step, small = ia[keep], trial[keep], ok_t[keep], step[keep], small[keep]
+        if ia.size == 0:
+            break
+        whole = ia.size == n
         wa = wf32 if whole else wf32[ia]
         m_t, J_t = _model_and_jacobian(np.where(ok_t[:, None], trial, p[ia]), d1, d1, wa, f32)
         r_t = ((data32 if whole else data32[ia]) - m_t) * wa
         chi_t = np.where(ok_t, np.einsum("np,np->n", r_t, r_t, dtype=np.float64), np.inf)
         better = chi_t < chi[ia]
-        # Chi-square gain in units of the residual variance: below 0.01 every
-        # parameter is within ~0.1 sigma of the minimum.
         gain = np.where(better, (chi[ia] - chi_t) / np.maximum(chi[ia] / dof[ia], 1e-300), 0.0)
         ib = ia[better]
         p[ib] = trial[better]
@@ -295,14 +313,7 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
         r[ib] = r_t[better]
         chi[ib] = chi_t[better]
         lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), lam[ia] * 8.0)
-        # Converged when the proposed position step is negligible against the
-        # position error (accepted or not: at the minimum, round-off makes
-        # tiny steps fail); the error from the diagonal understates it, which
-        # only tightens the test.
-        with np.errstate(all="ignore"):
-            err = np.sqrt(chi[ia] / dof[ia] / np.maximum(np.minimum(diag[:, 0], diag[:, 1]), 1e-300))
-        tol = np.maximum(1e-4, tol_sigma * np.nan_to_num(err, nan=0.0))
-        small = (np.abs(step[:, 0]) < tol) & (np.abs(step[:, 1]) < tol)
+        # (accepted or not: at the minimum, round-off makes tiny steps fail)
         done = (small & (gain < 0.03)) | (lam[ia] > 1e8)
         active[ia[done]] = False
     m, J = _model_and_jacobian(p, d1, d1, wf)

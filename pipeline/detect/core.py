@@ -528,7 +528,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
             # Density falls as counts rise: reversed rows stay sorted.
             return (-np.log10(np.maximum(sorted_samples[:, ::-1].astype(np.float64), floor))).astype(np.float32)
 
-    sv = survey(raw, box_px=box_px, max_samples=1024, transform=transform)
+    sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
     mode_raw, sig_raw = sv.raw[0], sv.raw[1]
     if polarity == "auto":
         pol, n_hi, n_lo = decide_polarity(sv.n_bright, sv.n_dark), sv.n_bright, sv.n_dark
