@@ -316,11 +316,10 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
         # (accepted or not: at the minimum, round-off makes tiny steps fail)
         done = (small & (gain < 0.03)) | (lam[ia] > 1e8)
         active[ia[done]] = False
-    m, J = _model_and_jacobian(p, d1, d1, wf)
-    r = (data - m) * wf
-    chi = np.where(np.isfinite(chi), (r * r).sum(axis=1), chi)
+    # The covariance from the last accepted Jacobian (float32 is ample for
+    # an error); early-stopped stars moved by a negligible step since.
     rvar = chi / dof
-    N = _restrict(np.matmul(J, J.transpose(0, 2, 1)), fixed)
+    N = _restrict(np.matmul(J, J.transpose(0, 2, 1)).astype(np.float64), fixed)
     cov = np.full((n, N_PAR, N_PAR), np.nan)
     good = _valid(p, half, min_sigma_px) & (npix > 2 * N_PAR) & np.isfinite(chi)
     if good.any():

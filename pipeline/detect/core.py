@@ -183,15 +183,26 @@ def _neighbour_masks(src_r, src_c, reach, half, members, all_r, all_c, all_val, 
     return bad
 
 
-def _sky_plane(mesh, row, col, step=8.0):
-    """Sky level and its gradient (per pixel, along rows and columns) at scattered points."""
-    lv = mesh.value_at(row, col)
-    g_r = (mesh.value_at(row + step, col) - mesh.value_at(row - step, col)) / (2 * step)
-    g_c = (mesh.value_at(row, col + step) - mesh.value_at(row, col - step)) / (2 * step)
+def _sky_plane(level_b, row, col):
+    """Sky level and its gradient per pixel (along rows, columns) at window pixels, from the block map.
+
+    The gradient is a central difference over two blocks (16 px), one-sided
+    at the window's border.
+    """
+    nbr, nbc = level_b.shape
+    i, j = row // BLOCK, col // BLOCK
+    lv = level_b[i, j].astype(np.float64)
+    i0, i1 = np.maximum(i - 1, 0), np.minimum(i + 1, nbr - 1)
+    j0, j1 = np.maximum(j - 1, 0), np.minimum(j + 1, nbc - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        g_r = np.where(i1 > i0, (level_b[i1, j].astype(np.float64) - level_b[i0, j]) / ((i1 - i0) * BLOCK), 0.0)
+        g_c = np.where(j1 > j0, (level_b[i, j1].astype(np.float64) - level_b[i, j0]) / ((j1 - j0) * BLOCK), 0.0)
+    # The level at the pixel itself, not at its block centre.
+    lv += g_r * (row - (i * BLOCK + BLOCK // 2)) + g_c * (col - (j * BLOCK + BLOCK // 2))
     return lv, g_r, g_c
 
 
-def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=40):
+def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b, rms_b, h_max=40):
     """Fit the sources ``own`` of a tile's segmentation; a dict of per-source arrays (global pixels).
 
     Stamps are cut from the tile's working image with the mesh sky (a plane
@@ -224,9 +235,9 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, h_max=4
     out["edge_stamp"] = np.zeros(n, dtype=bool)
     out["saturated"] = saturated
     g_row, g_col = src.row[ids] + R0, src.col[ids] + C0
-    noise_all = mesh.value_at(src.row + R0, src.col + C0, which="rms")
+    noise_all = rms_b[src.row // BLOCK, src.col // BLOCK].astype(np.float64)
     noise = noise_all[ids]
-    level, g_r, g_c = _sky_plane(mesh, g_row.astype(float), g_col.astype(float))
+    level, g_r, g_c = _sky_plane(level_b, src.row[ids], src.col[ids])
     all_r, all_c = src.row.astype(float), src.col.astype(float)
     # Faint sources are fitted with the shape of the tile's brighter stars
     # (their own widths are noise), after those.
@@ -369,12 +380,12 @@ def _process_tile(ctx, tile, fwhm_px):
     comps = component_moments(idx, lab, n, n_cols, filtered.ravel()[idx] - sky_pix, sat, ctx.min_area)
     prow, pcol, pval, plab = find_peaks(filtered, idx, lab, comps.keep)
     base = level_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
-    noise_f = gain * ctx.mesh.value_at(prow + R0, pcol + C0, which="rms")
+    noise_f = gain * rms_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
     src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma)
     del filtered
     gr, gc = src.row + R0, src.col + C0
     own = (gr >= r0) & (gr < r1) & (gc >= c0) & (gc < c1)
-    meas = _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain)
+    meas = _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b, rms_b)
     li = src.label[own] - 1
     n_src_comp = np.bincount(src.label, minlength=comps.n + 1)[src.label]
     meas["blended"] = src.blended[own]
