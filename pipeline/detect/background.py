@@ -293,7 +293,8 @@ class Survey:
     n_samples: int
 
 
-def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chunk_samples=1 << 22):
+def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chunk_samples=1 << 20,
+           map_fn=None):
     """Sample every box of a scan once (a regular sub-lattice), box row by box row.
 
     One pass gives the sky statistics of the raw pixels, the polarity tails,
@@ -317,6 +318,9 @@ def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chun
         Tail limit for the polarity counts, box-noise sigma.
     chunk_samples : int
         Samples gathered at once.
+    map_fn : callable, optional
+        ``map``-like function over the chunks (e.g. a thread pool's ``map``;
+        sorting and the clipping passes release the GIL).
 
     Returns
     -------
@@ -331,10 +335,8 @@ def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chun
     ci = (cs[:, None] + dc[None, :]).ravel()                        # (nbx * nc,)
     per_row = cs.size * dr.size * dc.size
     rows_per_chunk = max(1, int(chunk_samples // per_row))
-    raw_stats, tr_stats = [], []
-    n_hi = n_lo = n_max = n_min = 0
-    vmax, vmin = -np.inf, np.inf
-    for i0 in range(0, rs.size, rows_per_chunk):
+
+    def one(i0):
         i1 = min(i0 + rows_per_chunk, rs.size)
         # Strided row slices of each box row (contiguous reads), then the
         # sampled columns: far cheaper than one 2-D fancy gather.
@@ -350,21 +352,23 @@ def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chun
             sub = np.where(np.isfinite(sub), sub, np.nan_to_num(med, nan=0.0)[:, None])
         sub.sort(axis=1)
         st = clipped_stats(sub, presorted=True)
-        raw_stats.append(st)
         mode, sig = st[0][:, None], st[1][:, None]
-        n_hi += int(np.count_nonzero(sub > mode + k_sigma * sig))
-        n_lo += int(np.count_nonzero(sub < mode - k_sigma * sig))
+        n_hi = int(np.count_nonzero(sub > mode + k_sigma * sig))
+        n_lo = int(np.count_nonzero(sub < mode - k_sigma * sig))
         hi, lo = float(sub[:, -1].max()), float(sub[:, 0].min())
-        if hi > vmax:
-            vmax, n_max = hi, 0
-        if hi == vmax:
-            n_max += int(np.count_nonzero(sub == hi))
-        if lo < vmin:
-            vmin, n_min = lo, 0
-        if lo == vmin:
-            n_min += int(np.count_nonzero(sub == lo))
-        if transform is not None:
-            tr_stats.append(clipped_stats(transform(sub), presorted=True))
+        ext = (hi, int(np.count_nonzero(sub == hi)), lo, int(np.count_nonzero(sub == lo)))
+        tr = clipped_stats(transform(sub), presorted=True) if transform is not None else None
+        return st, tr, n_hi, n_lo, ext
+
+    parts = list((map_fn or map)(one, range(0, rs.size, rows_per_chunk)))
+    raw_stats = [q[0] for q in parts]
+    tr_stats = [q[1] for q in parts]
+    n_hi = sum(q[2] for q in parts)
+    n_lo = sum(q[3] for q in parts)
+    vmax = max(q[4][0] for q in parts)
+    n_max = sum(q[4][1] for q in parts if q[4][0] == vmax)
+    vmin = min(q[4][2] for q in parts)
+    n_min = sum(q[4][3] for q in parts if q[4][2] == vmin)
 
     def stack(parts):
         return tuple(np.concatenate([p[k] for p in parts]).reshape(rs.size, cs.size) for k in range(4))

@@ -539,7 +539,12 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
             # Density falls as counts rise: reversed rows stay sorted.
             return (-np.log10(np.maximum(sorted_samples[:, ::-1].astype(np.float64), floor))).astype(np.float32)
 
-    sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
+    n_workers = int(workers) if workers else min(2, os.cpu_count() or 1)
+    if n_workers > 1:
+        with ThreadPoolExecutor(n_workers) as sp:
+            sv = survey(raw, box_px=box_px, max_samples=512, transform=transform, map_fn=sp.map)
+    else:
+        sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
     mode_raw, sig_raw = sv.raw[0], sv.raw[1]
     if polarity == "auto":
         pol, n_hi, n_lo = decide_polarity(sv.n_bright, sv.n_dark), sv.n_bright, sv.n_dark
@@ -578,7 +583,6 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
 
     # 2. Tiles: pilot tiles fix the kernel FWHM, then the rest.
     tiles = tile_grid((n_rows, n_cols), int(tile_px))
-    n_workers = int(workers) if workers else min(2, os.cpu_count() or 1)
     pilots = _pilot_tiles(tiles, (n_rows, n_cols))
     results = [None] * len(tiles)
     done = [0]
