@@ -93,18 +93,19 @@ class _Context:
     dip_sigma: float
     fill: float
 
-    def work(self, win):
-        """A raw window on the working scale, float32, stars positive."""
+    def work(self, win, out=None):
+        """Raw values on the working scale (float32 unless ``out`` says otherwise), stars positive."""
         win = np.asarray(win)
-        if self.lut is not None:
-            out = self.lut[win]
+        if out is None:
+            out = np.empty(win.shape, dtype=np.float32)
+        if self.lut is not None and win.dtype.kind in "ui":
+            np.take(self.lut, win, out=out)
         elif self.density:
-            out = np.asarray(win, dtype=np.float32)
-            np.maximum(out, np.float32(self.floor), out=out)
+            np.maximum(win, self.floor, out=out, casting="unsafe")
             np.log10(out, out=out)
             np.negative(out, out=out)
         else:
-            out = np.multiply(win, np.float32(self.sign), dtype=np.float32)
+            np.multiply(win, self.sign, out=out, casting="unsafe")
         if win.dtype.kind == "f":
             bad = ~np.isfinite(out)
             if bad.any():
@@ -202,11 +203,11 @@ def _sky_plane(level_b, row, col):
     return lv, g_r, g_c
 
 
-def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b, rms_b, h_max=40):
+def _measure(ctx, src, comps, own, raw_win, R0, C0, fwhm_px, gain, level_b, rms_b, h_max=40):
     """Fit the sources ``own`` of a tile's segmentation; a dict of per-source arrays (global pixels).
 
-    Stamps are cut from the tile's working image with the mesh sky (a plane
-    per stamp) subtracted; the fit adds its own constant. Neighbours among
+    Stamps are cut from the tile's raw window, put on the working scale, and
+    the mesh sky (a plane per stamp) is subtracted; the fit adds its own constant. Neighbours among
     all sources of the window (``src``) are masked out of each stamp.
     """
     ids = np.flatnonzero(own)
@@ -257,7 +258,8 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b
                 shape0 = np.median(abc[ref], axis=0)
         members = ids[sel]
         r, c = src.row[members], src.col[members]
-        st, inside = extract_stamps(work, r, c, half)
+        st, inside = extract_stamps(raw_win, r, c, half)
+        st = ctx.work(st, out=st)
         d = np.arange(-half, half + 1, dtype=float)
         st -= (level[sel, None, None] + g_r[sel, None, None] * d[None, :, None]
                + g_c[sel, None, None] * d[None, None, :])
@@ -266,6 +268,7 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b
         if ctx.sat_level is not None and saturated[sel].any():
             rst, _ = extract_stamps(raw_win, r, c, half)
             usable &= ~(ctx.sign * (rst - ctx.sat_level) >= 0)
+            del rst
         reach = half * np.sqrt(2.0) + 3.0 * fwhm_px
         nb = _neighbour_masks(r.astype(float), c.astype(float), reach, half, members,
                               all_r, all_c, src.value, gain * noise_all, s0)
@@ -345,11 +348,11 @@ def _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b
     return out
 
 
-def _tile_gain(work, filtered, level_b, rms_b, fwhm_px):
+def _tile_gain(ctx, raw_win, filtered, level_b, rms_b, fwhm_px):
     """Filtered/raw noise ratio on the lattice of block centres of one tile (the kernel's if too few)."""
     # Every other block centre: ~17,000 samples per 2k tile fix the ratio to ~1 %.
     sl = (slice(BLOCK // 2, None, 2 * BLOCK),) * 2
-    a, b = work[sl], filtered[sl]
+    a, b = ctx.work(raw_win[sl]), filtered[sl]
     lv, rm = level_b[::2, ::2], rms_b[::2, ::2]
     k0, k1 = min(a.shape[0], lv.shape[0]), min(a.shape[1], lv.shape[1])
     args = [v[:k0, :k1].astype(np.float64) for v in (a, b, lv, rm)]
@@ -365,10 +368,11 @@ def _process_tile(ctx, tile, fwhm_px):
     """
     (r0, r1, c0, c1), (R0, R1, C0, C1) = tile
     raw_win = ctx.raw[R0:R1, C0:C1]
-    work = ctx.work(raw_win)
-    filtered = matched_filter(work, fwhm_px)
+    # The working scale exists only block by block inside the filter; stamps
+    # are converted from the raw window.
+    filtered = matched_filter(raw_win, fwhm_px, convert=ctx.work)
     level_b, rms_b = _block_maps(ctx.mesh, R0, R1, C0, C1)
-    gain = _tile_gain(work, filtered, level_b, rms_b, fwhm_px)
+    gain = _tile_gain(ctx, raw_win, filtered, level_b, rms_b, fwhm_px)
     n_cols = C1 - C0
     idx = threshold_indices(filtered, level_b, np.float32(ctx.threshold_sigma * gain) * rms_b, BLOCK)
     lab, n = label_sparse(idx, n_cols)
@@ -385,7 +389,7 @@ def _process_tile(ctx, tile, fwhm_px):
     del filtered
     gr, gc = src.row + R0, src.col + C0
     own = (gr >= r0) & (gr < r1) & (gc >= c0) & (gc < c1)
-    meas = _measure(ctx, src, comps, own, work, raw_win, R0, C0, fwhm_px, gain, level_b, rms_b)
+    meas = _measure(ctx, src, comps, own, raw_win, R0, C0, fwhm_px, gain, level_b, rms_b)
     li = src.label[own] - 1
     n_src_comp = np.bincount(src.label, minlength=comps.n + 1)[src.label]
     meas["blended"] = src.blended[own]

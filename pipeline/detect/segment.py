@@ -31,7 +31,7 @@ def gaussian_kernel_1d(fwhm_px, truncate=2.5):
     return (k / k.sum()).astype(np.float32)
 
 
-def matched_filter(image, fwhm_px, out=None, block_rows=64):
+def matched_filter(image, fwhm_px, out=None, block_rows=64, convert=None):
     """Correlate with a unit-sum Gaussian of the stellar FWHM (float32, separable).
 
     Works in blocks of ``block_rows`` rows with a halo of the kernel radius,
@@ -46,6 +46,10 @@ def matched_filter(image, fwhm_px, out=None, block_rows=64):
         FWHM of the kernel, pixels.
     out : ndarray, optional
         float32 array for the result.
+    convert : callable, optional
+        ``convert(raw_rows, out)`` writes raw rows onto the working scale
+        (float32) into ``out``; applied block by block, so the converted
+        image never exists whole.
     """
     k = gaussian_kernel_1d(fwhm_px)
     r = k.size // 2
@@ -62,10 +66,11 @@ def matched_filter(image, fwhm_px, out=None, block_rows=64):
         src = np.clip(np.arange(r0 - r, r1 + r), 0, n - 1)
         p = pad[:nb]
         lo, hi = r0 - r, r1 + r
-        if lo >= 0 and hi <= n:
-            p[:, r:r + m] = image[lo:hi]
+        blk = image[lo:hi] if (lo >= 0 and hi <= n) else image[src]
+        if convert is not None:
+            convert(blk, p[:, r:r + m])
         else:
-            p[:, r:r + m] = image[src]
+            p[:, r:r + m] = blk
         p[:, :r] = p[:, r:r + 1]
         p[:, r + m:] = p[:, r + m - 1:r + m]
         # Row pass (along columns).
