@@ -478,3 +478,19 @@ def test_memory_mapped_fits_scaled_per_slice(tmp_path):
     img, _ = open_fits_memmap(tmp_path / "s.fits")
     assert img.dtype == np.float32
     assert np.allclose(img[...], 100.0 + 0.5 * (u16 // 4))
+
+
+def test_sparse_labels_equal_scipy_labels():
+    """Components of the above-threshold pixels found from their flat indices equal ndimage.label's."""
+    from scipy import ndimage
+
+    from pipeline.detect.segment import label_sparse
+
+    rng = np.random.default_rng(8)
+    for frac in (0.05, 0.3, 0.6):
+        mask = rng.random((120, 171)) < frac
+        mask[:, -1] |= mask[:, 0]               # runs touching both borders must not wrap
+        lab, n = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
+        idx = np.flatnonzero(mask)
+        lab2, n2 = label_sparse(idx, mask.shape[1])
+        assert n2 == n and np.array_equal(lab2, lab.ravel()[idx])

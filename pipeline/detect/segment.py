@@ -152,6 +152,11 @@ def threshold_indices(filtered, level_b, thr_b, block):
 def label_sparse(idx, n_cols):
     """8-connected components of a sparse set of pixels.
 
+    The pixels are grouped into runs along rows; a run touches the runs of
+    the next row whose column span overlaps its own widened by one pixel
+    (found by binary search, as each row's runs are sorted and disjoint);
+    the graph of runs is then split into connected components.
+
     Parameters
     ----------
     idx : ndarray of intp, sorted
@@ -168,27 +173,29 @@ def label_sparse(idx, n_cols):
     m = idx.size
     if m == 0:
         return np.zeros(0, dtype=np.intp), 0
-    col = idx % n_cols
-    src, dst = [], []
-    # Forward neighbours: right, and the three below.
-    for off, need in ((1, col < n_cols - 1), (n_cols - 1, col > 0), (n_cols, None),
-                      (n_cols + 1, col < n_cols - 1)):
-        q = idx + off
-        pos = np.minimum(np.searchsorted(idx, q), m - 1)
-        hit = idx[pos] == q
-        if need is not None:
-            hit &= need
-        src.append(np.flatnonzero(hit))
-        dst.append(pos[hit])
-    src = np.concatenate(src)
-    dst = np.concatenate(dst)
-    g = coo_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(m, m)).tocsr()
+    row = idx // n_cols
+    brk = np.flatnonzero((np.diff(idx) != 1) | (np.diff(row) != 0)) + 1
+    start = np.r_[0, brk]
+    end = np.r_[brk, m] - 1
+    k0, k1 = idx[start], idx[end]                     # first and last key of each run
+    r_run = row[start]
+    c0 = k0 - r_run * n_cols
+    c1 = k1 - r_run * n_cols
+    nxt = (r_run + 1) * n_cols
+    lo_key = nxt + np.maximum(c0 - 1, 0)
+    hi_key = nxt + np.minimum(c1 + 1, n_cols - 1)
+    first = np.searchsorted(k1, lo_key, side="left")
+    last = np.searchsorted(k0, hi_key, side="right")
+    cnt = np.maximum(last - first, 0)
+    src = np.repeat(np.arange(start.size), cnt)
+    dst = first[src] + (np.arange(src.size) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    g = coo_matrix((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(start.size,) * 2).tocsr()
     n, comp = connected_components(g, directed=True, connection="weak")
-    # Renumber in order of first appearance (raster order), 1-based.
-    _, first = np.unique(comp, return_index=True)
+    # Renumber in order of first appearance (runs are in raster order), 1-based.
+    _, first_run = np.unique(comp, return_index=True)
     rank = np.empty(n, dtype=np.intp)
-    rank[np.argsort(first, kind="stable")] = np.arange(1, n + 1)
-    return rank[comp], int(n)
+    rank[np.argsort(first_run, kind="stable")] = np.arange(1, n + 1)
+    return np.repeat(rank[comp], end - start + 1), int(n)
 
 
 @dataclass
