@@ -214,7 +214,7 @@ def _measure(ctx, src, comps, own, raw_win, R0, C0, fwhm_px, gain, level_b, rms_
     n = ids.size
     mesh = ctx.mesh
     s0 = fwhm_px / FWHM_PER_SIGMA
-    h0 = max(3, int(np.ceil(1.5 * fwhm_px)))
+    h0 = max(3, int(np.ceil(1.25 * fwhm_px)))
     li = src.label[ids] - 1
     n_sat = comps.n_sat[li]
     r_sat = np.sqrt(n_sat / np.pi)
