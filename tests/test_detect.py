@@ -494,3 +494,23 @@ def test_sparse_labels_equal_scipy_labels():
         idx = np.flatnonzero(mask)
         lab2, n2 = label_sparse(idx, mask.shape[1])
         assert n2 == n and np.array_equal(lab2, lab.ravel()[idx])
+
+
+def test_float_scan_with_blank_pixels_and_progress():
+    """A float scan with NaN gaps (unscanned strips) is detected; progress reports every tile."""
+    rng = np.random.default_rng(12)
+    shape = (300, 340)
+    img = SKY + rng.normal(0, NOISE, shape)
+    xs, ys = np.array([60.3, 170.8, 250.1]), np.array([80.6, 150.2, 220.9])
+    render(shape, xs, ys, snr_to_flux(np.array([60.0, 80.0, 40.0])), S_PX, out=img)
+    img = img.astype(np.float32)
+    img[:, 300:] = np.nan                     # a blank strip at the right
+    img[5, 7] = np.inf
+    calls = []
+    tab = detect_stars(img, pixsize_um=25.0, tile_px=128, workers=2,
+                       progress=lambda done, total: calls.append((done, total)))
+    found, j = match(tab, xs, ys, tol=0.2)
+    assert found.all()
+    assert len(tab) == 3
+    total = tab.meta["tiles"]
+    assert total == 9 and sorted(d for d, _ in calls)[-1] == total and all(t == total for _, t in calls)

@@ -383,8 +383,9 @@ def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
     """Clean the box statistics into a :class:`BackgroundMesh`.
 
     A box is swamped when the clipping threw out much of it or its noise is
-    far above the typical one (a halo, a saturated core, the plate edge); it
-    takes its nearest good neighbour's values. Boxes that sources contaminate
+    far above the typical one (a halo, a saturated core, the plate edge), or
+    blank when its noise is far below (an unscanned strip); it takes its
+    nearest good neighbour's values. Boxes that sources contaminate
     (many pixels clipped, or a skewed remainder) take the median of their
     neighbours (the mesh continued linearly at its border); clean boxes keep
     their own values so that a curved fog is not flattened.
@@ -403,7 +404,8 @@ def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
     mode, sig, kept, skew = (np.array(v, dtype=np.float64) for v in stats)
     rs, bh, cs, bw = geometry
     med_sig = np.median(sig)
-    bad = (kept < 0.5) | (sig > 3.0 * med_sig) | ~np.isfinite(mode)
+    # Far below the typical noise: a blank (unscanned, filled) region.
+    bad = (kept < 0.5) | (sig > 3.0 * med_sig) | (sig < 0.2 * med_sig) | ~np.isfinite(mode)
     n_bad = int(bad.sum())
     if bad.any() and not bad.all():
         _, (ii, jj) = ndimage.distance_transform_edt(bad, return_indices=True)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -590,13 +591,15 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     pilots = _pilot_tiles(tiles, (n_rows, n_cols))
     results = [None] * len(tiles)
     done = [0]
+    lock = threading.Lock()
 
     def run(indices, fwhm_k, pool):
         def one(i):
             res = _process_tile(ctx, tiles[i], fwhm_k)
-            done[0] += 1
-            if progress is not None:
-                progress(done[0], len(tiles))
+            with lock:
+                done[0] += 1
+                if progress is not None:
+                    progress(done[0], len(tiles))
             return res
         return list(pool.map(one, indices)) if pool is not None else [one(i) for i in indices]
 
@@ -604,7 +607,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     try:
         fwhm_k = float(fwhm_px) if fwhm_px is not None else DEFAULT_FWHM_PX
         for attempt in range(3):
-            done[0] = 0
+            done[0] = 0          # a rerun of the pilots starts the count again
             pilot_res = run(pilots, fwhm_k, pool)
             est = _estimate_fwhm(_concat(pilot_res)) if fwhm_px is None else None
             if say:
