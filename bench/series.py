@@ -6,7 +6,7 @@
 Prints:
 
 * accuracy: a simulated series of ``--plates`` plates (bc4-demo camera at
-  mag_limit 8.3, about 1,000 stars, 1.5 um noise, the demo's degree-7
+  mag_limit 8.7 (blue emulsion), about 1,000 stars, 1.5 um noise, the demo's degree-7
   systematic distortion with its small plate-to-plate variations), each
   adjusted with Palman's degree selection and pooled at the common degree:
   the largest |pooled - true systematic curve| over the radii carrying stars,
@@ -218,7 +218,7 @@ def curve_error(result, truth_A, R_cm, rho_lo, rho_hi):
 def measure_accuracy(n_plates, noise_um=1.5, seed=1):
     t0 = time.perf_counter()
     cfg = series_config(n_plates, seed=20260100 + seed)
-    sols, data, truths, cam = simulate_direct(cfg, noise_um, mag_limit=8.3, seed=seed)
+    sols, data, truths, cam = simulate_direct(cfg, noise_um, mag_limit=8.7, seed=seed)
     t_sim = time.perf_counter() - t0
     r = series.pool_series(sols)
     lo, hi = r["rho_range_cm"]

@@ -382,7 +382,7 @@ def with_degree(params, layout: "model.Layout", degree: int) -> np.ndarray:
 
 
 def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_degree: int = 9,
-                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True, terms=(), A0=None):
+                  limit_um: float = INFLUENCE_LIMIT_UM, robust=True, terms=(), A0=None, all_trials=True):
     """Palman's degree selection (plate-model.md).
 
     Fit degree 3, 5, 7, ...; the first degree 2n+1 whose top coefficient's
@@ -393,6 +393,9 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
 
     ``base0``: the six base unknowns (a longer vector's A and terms are ignored);
     ``A0``: starting values of A1, A3, ... (a certificate), used where a degree has them.
+    ``all_trials``: after the search has stopped, fit the remaining degrees up to
+    ``max_degree`` too (marked ``"after_stop": true``; they do not change the
+    choice), so that a series can pool every plate at one common degree.
     Returns (chosen Fit, list of trial records, dict of every Fit by degree).
     """
     terms = model.normalise_terms(terms)
@@ -408,11 +411,13 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
         fit = fit_plate(obs, params, parity, R_cm, used=used, robust=robust, terms=terms)
         fits[degree] = fit
         rec = trial_record(obs, fit)
+        rec["after_stop"] = chosen is not None
         trials.append(rec)
         params, used = fit.params, fit.used
-        if rec["top_influence_um"] < limit_um:
+        if chosen is None and rec["top_influence_um"] < limit_um:
             chosen = degree - 2
-            break
+            if not all_trials:
+                break
     if chosen is None:
         chosen = max_degree
     if chosen == 1:

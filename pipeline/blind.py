@@ -59,6 +59,7 @@ from scipy.stats import binom
 
 from catalogs.query import unit_vectors
 from pipeline import adjust, identify, model, places
+from pipeline.emulsion import BLUE, Emulsion, emulsion_magnitude  # noqa: F401  (re-exported)
 from pipeline.identify import Identification, IdentificationError, mutual_matches
 
 INDEX_VERSION = 1
@@ -66,41 +67,6 @@ CACHE_DIR = Path(__file__).resolve().parent.parent / "catalogs" / "data"
 _PAIRS = np.array(list(combinations(range(4), 2)))          # the 6 edges of a quad
 _PERMS = np.array(list(permutations(range(4))))             # 24 star orders
 MIN_ALTITUDE_DEG = 5.0                                      # as in pipeline.reduce: refraction untrusted below
-
-
-# --------------------------------------------------------------------------------------------
-# Photometry: what a blue-sensitive emulsion shows
-# --------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Emulsion:
-    """Linear colour transformation from catalogue Hp and B-V to the plate's magnitude.
-
-    ``m = Hp + colour_coeff (B - V) + zero_mag``; stars without B-V get ``bv_default``.
-
-    The default is a blue (unfiltered, "photographic") emulsion:
-    ``Hp - V ~= 0.2 (B - V)`` over ``0 < B-V < 1.2`` (Bessell 2000, PASP 112,
-    961, Table 2, within 0.03 mag) and the international photographic
-    magnitude ``m_pg ~= B - 0.11``, hence ``m_pg ~= Hp + 0.8 (B - V) - 0.11``.
-    ``colour_coeff=0, zero_mag=0`` selects on Hp itself; ``colour_coeff=-0.2``
-    gives ~V (a yellow-filtered, orthochromatic plate).
-    """
-
-    colour_coeff: float = 0.8
-    zero_mag: float = -0.11
-    bv_default: float = 0.6
-
-    def key(self) -> str:
-        return f"k{self.colour_coeff:g}z{self.zero_mag:g}b{self.bv_default:g}"
-
-
-BLUE = Emulsion()
-
-
-def emulsion_magnitude(hp_mag, bv_mag, emulsion: Emulsion = BLUE) -> np.ndarray:
-    """Magnitude on the plate's emulsion of catalogue stars, mag (see :class:`Emulsion`)."""
-    bv = np.where(np.isfinite(bv_mag), bv_mag, emulsion.bv_default)
-    return np.asarray(hp_mag, float) + emulsion.colour_coeff * bv + emulsion.zero_mag
 
 
 # --------------------------------------------------------------------------------------------

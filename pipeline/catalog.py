@@ -70,6 +70,25 @@ def open_catalog(path=None) -> tuple[Catalog, ConeIndex]:
     return _CACHE[key]
 
 
+def field_stars(index: ConeIndex, ra_deg: float, dec_deg: float, radius_deg: float, camera,
+                epoch_jyear=None) -> Catalog:
+    """The catalogue stars a plate of ``camera`` shows in a cone, brightest first.
+
+    Their ``mag`` is the emulsion's magnitude (``camera.emulsion_model``, see
+    pipeline/emulsion.py) and the cut is ``mag <= camera.mag_limit``: the B-V
+    colour enters the selection.
+    """
+    from pipeline.emulsion import emulsion_magnitude
+
+    cone = index.cone(ra_deg, dec_deg, radius_deg, epoch_jyear=epoch_jyear)
+    m = emulsion_magnitude(cone.mag, cone.bv, camera.emulsion_model)
+    keep = np.flatnonzero(m <= camera.mag_limit)
+    keep = keep[np.argsort(m[keep], kind="stable")]
+    sub = cone.subset(keep)
+    sub.mag = m[keep]
+    return sub
+
+
 def cmd_build(out=None, source=None, user=None, epoch=None) -> Path:
     """Build a catalogue and save it.
 

@@ -23,13 +23,16 @@ CAMERA_KEYS = {
     "R_cm": (float, REQUIRED, "zero radius of the decorrelated distortion, cm (fixed for the camera)"),
     "max_degree": (int, 9, "highest odd degree of the distortion polynomial tried"),
     "wavelength_um": (float, 0.45, "effective wavelength for refraction, um (blue emulsion)"),
-    "mag_limit": (float, 9.0, "faintest catalogue stars used, mag"),
+    "mag_limit": (float, 9.0, "faintest catalogue stars used, in the emulsion's magnitude (see emulsion), mag"),
+    "emulsion": (dict, None, "colour transformation m = Hp + colour_coeff (B-V) + zero_mag; stars without B-V "
+                             "get bv_default; default a blue emulsion (0.8, -0.11, 0.6)"),
     "polarity": (str, "auto", "star images dark on bright ('negative'), bright on dark ('positive') or 'auto'"),
     "position_sigma_um": (float, 2.0, "a-priori std of a measured coordinate when the star list gives none, um"),
     "axis_uncertainty_deg": (float, 3.0, "how far the approximate axis may be off, degrees"),
     "terms": (dict, None, "extra plate terms, off unless switched on"),
     "certificate": (dict, None, "laboratory certificate: r_mm, dr_um lists, use start|prior|fixed, sigma_um, degree"),
 }
+EMULSION_KEYS = {"colour_coeff": 0.8, "zero_mag": -0.11, "bv_default": 0.6}
 TERM_KEYS = {
     "decentering": False,
     "affinity": False,
@@ -51,7 +54,13 @@ class Camera:
     axis_uncertainty_deg: float = 3.0
     terms: dict = field(default_factory=lambda: dict(TERM_KEYS))
     certificate: dict | None = None
+    emulsion: dict = field(default_factory=lambda: dict(EMULSION_KEYS))
     source: str = ""
+
+    @property
+    def emulsion_model(self):
+        from pipeline.emulsion import Emulsion
+        return Emulsion(**self.emulsion)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -102,6 +111,14 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
         if not isinstance(v, bool):
             raise ConfigError(source, f"plate term '{k}' must be true or false")
         terms[k] = v
+    emulsion = dict(EMULSION_KEYS)
+    for k, v in (values.pop("emulsion", None) or {}).items():
+        if k not in EMULSION_KEYS:
+            raise ConfigError(source, f"unknown emulsion key '{k}'; known: {', '.join(EMULSION_KEYS)}")
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            raise ConfigError(source, f"emulsion key '{k}' must be a number")
+        emulsion[k] = float(v)
+    values["emulsion"] = emulsion
     if values.get("certificate") is not None:
         from pipeline.certificate import validate_certificate
         values["certificate"] = validate_certificate(values["certificate"], str(source), values.get("max_degree", 9))

@@ -13,7 +13,7 @@ import numpy as np
 from astropy.table import Table
 
 from pipeline import adjust, certificate, classical, identify, model, places
-from pipeline.catalog import open_catalog
+from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
 from pipeline.errors import ConfigError, PipelineError, PlateError
 from pipeline.files import atomic_folder, dump_json
@@ -106,6 +106,31 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
     return t
 
 
+def _approximate_axis(meta, site, weather):
+    """(az, alt, ra, dec) degrees of the approximate axis from OBJCTAZ/OBJCTALT or RA/DEC, or None."""
+    if meta.axis_az_deg is not None:
+        az0, alt0 = meta.axis_az_deg, meta.axis_alt_deg
+        ra0, dec0 = places.observed_to_icrs(az0, alt0, meta.epoch, site, weather)
+    elif meta.ra_deg is not None:
+        ra0, dec0 = meta.ra_deg, meta.dec_deg
+        az0, alt0 = places.icrs_to_observed(ra0, dec0, meta.epoch, site, weather)
+    else:
+        return None
+    return tuple(float(np.squeeze(v)) for v in (az0, alt0, ra0, dec0))
+
+
+def _identify_blind(meta, cam, cat, index, xy, flux, site, weather):
+    """No axis: the asterism index over the whole sky (pipeline/blind.py); (catalogue, places, identification)."""
+    from pipeline import blind
+
+    try:
+        ident = blind.identify_blind(xy, flux, catalog=cat, cone_index=index, epoch_utc=meta.epoch, site=site,
+                                     weather=weather, camera=cam, emulsion=cam.emulsion_model)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"blind identification failed: {exc}") from None
+    return ident.catalog, ident.places, ident
+
+
 def _usable(t: Table) -> np.ndarray:
     """Detections that may be stars (artefacts and edge images left out of the identification)."""
     ok = np.ones(len(t), bool)
@@ -128,36 +153,30 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     site = places.Site(meta.lat_deg, meta.lon_deg, meta.height_m)
     weather = weather_for(meta, cam)
 
-    # the approximate axis, as observed az/alt and as an ICRS cone centre
-    if meta.axis_az_deg is not None:
-        az0, alt0 = meta.axis_az_deg, meta.axis_alt_deg
-        ra0, dec0 = places.observed_to_icrs(az0, alt0, meta.epoch, site, weather)
-    elif meta.ra_deg is not None:
-        ra0, dec0 = meta.ra_deg, meta.dec_deg
-        az0, alt0 = places.icrs_to_observed(ra0, dec0, meta.epoch, site, weather)
-    else:
-        raise PlateError(meta.source, "no approximate axis (OBJCTAZ/OBJCTALT or RA/DEC); "
-                                      "blind identification is not available yet")
-    az0, alt0, ra0, dec0 = (float(np.squeeze(v)) for v in (az0, alt0, ra0, dec0))
-    half = np.asarray(cam.plate_size_mm) / 2
-    radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
-    cat, index = open_catalog(catalog_path)
-    sub = index.cone(ra0, dec0, radius, mag_max=cam.mag_limit)
-    obs_places = places.observed_places(sub, meta.epoch, site, weather)
-    keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
-    sub, obs_places = sub.subset(keep), obs_places.subset(keep)
-    if len(sub) < 6:
-        raise PlateError(meta.source, f"only {len(sub)} catalogue stars above {MIN_ALTITUDE_DEG} deg in the field")
-
     usable = np.flatnonzero(_usable(stars))
     xy = np.c_[np.asarray(stars["x_mm"])[usable], np.asarray(stars["y_mm"])[usable]]
     flux = np.asarray(stars["flux"])[usable] if "flux" in stars.colnames else None
-    try:
-        ident = identify.identify(xy, obs_places.enu, obs_places.mag, c_mm=cam.c_mm, half_plate_mm=half,
-                                  axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux,
-                                  axis_uncertainty_deg=cam.axis_uncertainty_deg, R_cm=cam.R_cm)
-    except identify.IdentificationError as exc:
-        raise PlateError(meta.source, f"identification failed: {exc}") from None
+    cat, index = open_catalog(catalog_path)
+    half = np.asarray(cam.plate_size_mm) / 2
+    axis = _approximate_axis(meta, site, weather)
+    if axis is None:
+        sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather)
+    else:
+        az0, alt0, ra0, dec0 = axis
+        radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
+        sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
+        obs_places = places.observed_places(sub, meta.epoch, site, weather)
+        keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
+        sub, obs_places = sub.subset(keep), obs_places.subset(keep)
+        if len(sub) < 6:
+            raise PlateError(meta.source, f"only {len(sub)} catalogue stars above {MIN_ALTITUDE_DEG} deg in the "
+                                          f"field")
+        try:
+            ident = identify.identify(xy, obs_places.enu, obs_places.mag, c_mm=cam.c_mm, half_plate_mm=half,
+                                      axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux,
+                                      axis_uncertainty_deg=cam.axis_uncertainty_deg, R_cm=cam.R_cm)
+        except identify.IdentificationError as exc:
+            raise PlateError(meta.source, f"identification failed: {exc}") from None
     det = usable[ident.det_index]
     obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
                               np.asarray(stars["sigma_x_um"], float)[det],

@@ -140,7 +140,8 @@ def plate_report(red) -> str:
     names = s["correlation"]["names"]
     body.append("<h2>Correlations</h2>" + table([[n, *[f"{c:+.3f}" for c in row]] for n, row in zip(names, corr)],
                                                 ["", *names]))
-    trials = [(t["degree"], t["top_influence_um"], t["rms_um"], t.get("top_t"), t.get("top_p"), t.get("n_used"))
+    trials = [(t["degree"], t["top_influence_um"], t["rms_um"], t.get("top_t"), t.get("top_p"), t.get("n_used"),
+               "after the stop (for the series)" if t.get("after_stop") else "")
               for t in d["trials"]]
     fixed = f" (fixed, from {html.escape(str(d['fixed_source']))})" if d["fixed"] else ""
     body.append(f"<h2>Distortion: degree {d['degree']}{fixed}, R = {d['R_cm']} cm</h2>")
@@ -149,7 +150,7 @@ def plate_report(red) -> str:
     body.append("<p>Degree selection (plate-model.md): the first degree whose top coefficient influences the "
                 "image coordinates by less than 0.1 um stops the search; the optimal degree is the one before."
                 "</p>" + table(trials, ["degree", "top influence [um]", "rms [um]", "t of top", "p of top",
-                                        "stars used"]))
+                                        "stars used", ""]))
     rho = np.linspace(0, max(d["rho_max_cm"], 1e-3), 200)
     curves = [("dr", rho, model.radial_distortion_um(rho, d["R_cm"], d["A"]),
                distortion_band_um(rho, d["R_cm"], red.fit.A_cov) if not d["fixed"] else None, "-")]

@@ -50,7 +50,7 @@ def simulated(tmp_path_factory):
     from pipeline.simulate.config import series_from_dict
 
     tmp = tmp_path_factory.mktemp("design-plate")
-    cam = dict(SMALL, name="ts8", mag_limit=8.0)  # ~600 stars on the 60 mm plate
+    cam = dict(SMALL, name="ts8", mag_limit=8.5)  # ~600 stars on the 60 mm plate (blue emulsion)
     (tmp / "ts8.yaml").write_text(yaml.safe_dump(cam))
     series = series_from_dict({
         "name": "dp", "seed": 7, "camera": str(tmp / "ts8.yaml"), "site": SITE,

@@ -80,7 +80,7 @@ def test_joint_recovers_the_common_distortion_and_each_plate():
 @pytest.fixture(scope="module")
 def simulated20():
     cfg = series_config(20, seed=20260101)
-    sols, data, truths, cam = simulate_direct(cfg, 1.5, mag_limit=8.3, seed=1)
+    sols, data, truths, cam = simulate_direct(cfg, 1.5, mag_limit=8.7, seed=1)
     return cfg, sols, data, truths, cam, series.pool_series(sols)
 
 

@@ -10,6 +10,7 @@ import pytest
 import yaml
 
 import pipeline  # noqa: F401  (IERS downloads off)
+from pipeline.config import load_camera
 from pipeline.errors import ConfigError
 from pipeline.simulate import (
     add_simulate_parser, cmd_simulate, expanded_coefficients, ideal_coordinates, load_series,
@@ -199,7 +200,7 @@ def test_starlist_files_and_counts(small):
         k = np.array([by_id[int(i)] for i in tru["list_id"]])
         assert np.array_equal(np.asarray(lst["x_mm"])[k], np.asarray(tru["x_mm"]))
         assert np.all(np.abs(lst["x_mm"]) < 30.0) and np.all(np.abs(lst["y_mm"]) < 30.0)
-        assert np.all(tru["mag"][~tru["spurious"]] <= 7.0)
+        assert np.all(tru["mag"][~tru["spurious"]] <= load_camera("test-small").mag_limit)
 
 
 def test_starlist_noise_statistics_match_configured_std(small):

@@ -23,6 +23,7 @@ import csv
 import datetime
 import io
 import math
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -236,7 +237,7 @@ def catalogue_stars(cfg: dict, camera, params, mag_max: float) -> DesignStars:
     from astropy.time import Time
 
     from pipeline import places
-    from pipeline.catalog import default_catalog_path, open_catalog
+    from pipeline.catalog import default_catalog_path, field_stars, open_catalog
     from pipeline.reduce import MIN_ALTITUDE_DEG
 
     site, weather, epoch = cfg["_site"], cfg["_weather"], Time(cfg["epoch"], scale="utc")
@@ -246,8 +247,8 @@ def catalogue_stars(cfg: dict, camera, params, mag_max: float) -> DesignStars:
     radius = math.degrees(math.atan2(half_diag, params[3])) + CONE_MARGIN_DEG
     path = cfg["catalog"] or default_catalog_path()
     _, index = open_catalog(path)
-    sub = index.cone(float(np.squeeze(ra0)), float(np.squeeze(dec0)), radius, mag_max=mag_max,
-                     epoch_jyear=epoch.jyear)
+    sub = field_stars(index, float(np.squeeze(ra0)), float(np.squeeze(dec0)), radius,
+                      dataclasses.replace(camera, mag_limit=mag_max), epoch_jyear=epoch.jyear)
     obs = places.observed_places(sub, epoch, site, weather)
     front = obs.enu @ model.camera_frame(*params[:3])[2] > 0
     x, y = model.project(params, obs.enu, cfg["parity"], camera.R_cm)

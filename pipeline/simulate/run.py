@@ -147,7 +147,7 @@ def plate_stars(truth: dict, catalog_spec: str, camera: Camera) -> dict:
     half_diag = 0.5 * math.hypot(*camera.plate_size_mm)
     radius = min(math.degrees(math.atan2(half_diag, truth["c_mm"])) + FIELD_MARGIN_DEG, 180.0)
     epoch_jyear = Time(truth["epoch_utc"], scale="utc").jyear
-    cat = sky.field_catalog(catalog_spec, ra, dec, radius, camera.mag_limit, epoch_jyear)
+    cat = sky.field_catalog(catalog_spec, ra, dec, radius, camera, epoch_jyear)
     az, alt = sky.observed_az_alt(cat, truth["epoch_utc"], site, wx, camera.wavelength_um)
     e = geometry.enu_vectors(az, alt)
     x, y, tau = geometry.project(

@@ -135,7 +135,13 @@ def observed_az_alt(cat, epoch, site, weather, wavelength_um):
 
 
 def field_catalog(catalog_spec: str, ra_deg: float, dec_deg: float, radius_deg: float,
-                  mag_max: float, epoch_jyear: float):
-    """Catalogue stars in a cone (widened for proper motion to the plate epoch), mag <= mag_max."""
+                  camera, epoch_jyear: float):
+    """Catalogue stars in a cone (widened for proper motion to the plate epoch) that the camera's emulsion shows.
+
+    ``mag`` is the emulsion magnitude and the cut the camera's ``mag_limit``
+    (pipeline.catalog.field_stars: the reduction chooses its stars the same way).
+    """
+    from pipeline.catalog import field_stars
+
     _, index = _load_catalog(catalog_spec)
-    return index.cone(ra_deg, dec_deg, radius_deg, mag_max=mag_max, epoch_jyear=epoch_jyear)
+    return field_stars(index, ra_deg, dec_deg, radius_deg, camera, epoch_jyear=epoch_jyear)
