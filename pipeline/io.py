@@ -67,7 +67,7 @@ class Plate:
 
     meta: PlateMeta
     kind: str                      # "image" or "starlist"
-    image: np.ndarray | None = None
+    image: "np.ndarray | ScaledImage | None" = None  # img[row, col]; FITS scans memory-mapped
     stars: Table | None = None
 
 
@@ -153,32 +153,86 @@ def _sidecar(path: Path, required: bool) -> dict:
     return data
 
 
-def _read_fits_image(path: Path):
-    """The first 2-D image of a FITS file, as uint8/uint16 where the data allow it, else float32."""
+class ScaledImage:
+    """A read-only 2-D array view of raw FITS data with BZERO/BSCALE applied per slice.
+
+    Parameters
+    ----------
+    raw : ndarray or numpy.memmap
+        The stored integers (any byte order).
+    bzero, bscale : float
+        FITS scaling: ``physical = bzero + bscale * raw``.
+
+    Attributes
+    ----------
+    shape : tuple of int
+    dtype : numpy.dtype
+        Of the scaled values: uint16 (or uint8 / int16 unscaled) when the
+        scaling is the unsigned-16-bit convention or absent, else float32.
+    """
+
+    def __init__(self, raw, bzero=0.0, bscale=1.0):
+        self.raw = raw
+        self.bzero, self.bscale = float(bzero), float(bscale)
+        kind, size = raw.dtype.kind, raw.dtype.itemsize
+        self._u16 = kind == "i" and size == 2 and self.bscale == 1.0 and self.bzero == 32768.0
+        self._plain = self.bscale == 1.0 and self.bzero == 0.0
+        if self._u16:
+            self.dtype = np.dtype(np.uint16)
+        elif self._plain:
+            self.dtype = raw.dtype.newbyteorder("=")
+        else:
+            self.dtype = np.dtype(np.float32)
+        self.shape = tuple(raw.shape)
+        self.ndim = len(self.shape)
+
+    def __len__(self):
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        a = np.asarray(self.raw[key])
+        if self._u16:
+            # int16 + 32768 is the uint16 with the sign bit flipped.
+            return np.bitwise_xor(a.view(a.dtype.str.replace("i", "u")), np.uint16(0x8000), dtype=np.uint16)
+        if self._plain:
+            return a.astype(self.dtype, copy=False)
+        out = a.astype(np.float32)
+        out *= np.float32(self.bscale)
+        out += np.float32(self.bzero)
+        return out
+
+    def __array__(self, dtype=None, copy=None):
+        out = self[...]
+        return out if dtype is None else out.astype(dtype)
+
+
+def open_fits_memmap(path):
+    """The first 2-D image of a FITS file, memory-mapped and scaled per slice, and its keywords.
+
+    The keywords of an image extension are merged over the primary header's.
+    The FITS file stays open as long as the returned image is referenced.
+
+    Returns
+    -------
+    image : ScaledImage
+    header : dict
+    """
+    path = Path(path)
     try:
-        with fits.open(path, memmap=True, do_not_scale_image_data=True) as hdul:
-            hdu = next((h for h in hdul if h.is_image and h.data is not None and h.data.ndim == 2), None)
-            if hdu is None:
-                raise PlateError(path, "no 2-D image in the primary or any image HDU")
-            header = dict(hdu.header)
-            if hdu is not hdul[0]:
-                header = {**dict(hdul[0].header), **header}
-            data = _scaled(hdu.data, float(hdu.header.get("BZERO", 0)), float(hdu.header.get("BSCALE", 1)))
-    except PlateError:
-        raise
+        hdul = fits.open(path, memmap=True, do_not_scale_image_data=True)
+        hdu = next((h for h in hdul if h.is_image and h.header.get("NAXIS", 0) == 2 and h.data is not None
+                    and h.data.ndim == 2), None)
     except (OSError, ValueError, TypeError) as exc:
         raise PlateError(path, f"cannot read FITS ({exc})") from None
-    return data, header
-
-
-def _scaled(raw, bzero: float, bscale: float) -> np.ndarray:
-    """Apply BZERO/BSCALE, keeping 16-bit unsigned scans (int16 with BZERO = 32768) as uint16."""
-    if bscale == 1 and raw.dtype.kind == "i" and raw.dtype.itemsize == 2 and bzero == 32768:
-        # adding 32768 to a signed 16-bit value is flipping its sign bit
-        return np.bitwise_xor(raw.view(raw.dtype.str.replace("i", "u")), np.uint16(0x8000)).astype(np.uint16)
-    if bscale == 1 and bzero == 0 and raw.dtype.kind == "u" and raw.dtype.itemsize == 1:
-        return np.array(raw, dtype=np.uint8)
-    return (raw.astype(np.float32) * np.float32(bscale) + np.float32(bzero)).astype(np.float32)
+    if hdu is None:
+        hdul.close()
+        raise PlateError(path, "no 2-D image in the primary or any image HDU")
+    header = dict(hdu.header)
+    if hdu is not hdul[0]:
+        header = {**dict(hdul[0].header), **header}
+    img = ScaledImage(hdu.data, hdu.header.get("BZERO", 0.0), hdu.header.get("BSCALE", 1.0))
+    img._hdul = hdul
+    return img, header
 
 
 def read_plate(path) -> Plate:
@@ -188,7 +242,7 @@ def read_plate(path) -> Plate:
         raise PlateError(path, "file not found")
     suffix = path.suffix.lower()
     if suffix in (".fits", ".fit", ".fts"):
-        data, header = _read_fits_image(path)
+        data, header = open_fits_memmap(path)  # memory-mapped: detection reads it tile by tile
         keys = {**{k: header[k] for k in KEYWORDS if k in header}, **_sidecar(path, required=False)}
         return Plate(meta=parse_keywords(keys, path, image=True), kind="image", image=data)
     if suffix in (".tif", ".tiff"):

@@ -11,7 +11,7 @@ from pipeline.detect.artefacts import (
     ARTEFACT, BLENDED, EDGE, FLAG_BITS, LINEAR, NOFIT, SATURATED, SHARP)
 from pipeline.detect.command import add_detect_parser, cmd_detect, detect_plate, read_scan
 from pipeline.detect.core import decide_polarity, detect_stars, tile_grid
-from pipeline.detect.reader import ScaledImage, open_fits_memmap
+from pipeline.io import ScaledImage, open_fits_memmap
 
 __all__ = [
     "detect_stars", "detect_plate", "read_scan", "add_detect_parser", "cmd_detect",

@@ -108,7 +108,7 @@ def read_scan(path):
 def detect_plate(plate_image_path, **kwargs):
     """Detect the stars of a scanned plate file (see :func:`detect_stars` for ``kwargs``).
 
-    FITS scans are memory-mapped (:func:`pipeline.detect.reader.open_fits_memmap`)
+    FITS scans are memory-mapped (:func:`pipeline.io.open_fits_memmap`)
     and read tile by tile, so peak memory stays a few tiles whatever the scan
     size; TIFF scans go through :func:`read_scan`. ``pixsize_um`` defaults
     to the plate's own keywords.
@@ -118,7 +118,7 @@ def detect_plate(plate_image_path, **kwargs):
     path = Path(plate_image_path)
     if path.suffix.lower() in (".fits", ".fit", ".fts") and path.exists():
         # Memory-mapped, scaled tile by tile: the scan is never copied whole.
-        from pipeline.detect.reader import open_fits_memmap
+        from pipeline.io import open_fits_memmap
 
         image, keys = open_fits_memmap(path)
         px = None

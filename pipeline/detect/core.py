@@ -437,7 +437,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     image : array-like, shape (NAXIS2, NAXIS1)
         The scan ``img[row, col]``; uint8, uint16 or float; an ndarray, a
         memory map, or any object with ``shape``, ``dtype`` and numpy-style
-        slicing (:class:`pipeline.detect.reader.ScaledImage`). It is read
+        slicing (:class:`pipeline.io.ScaledImage`). It is read
         tile by tile, never copied whole.
     pixsize_um : float or (float, float)
         Pixel size ``(PIXSIZE1, PIXSIZE2)`` along columns and rows, um.
