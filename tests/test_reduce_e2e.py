@@ -140,3 +140,25 @@ def test_missing_camera_is_refused(reduced, tmp_path, capsys):
     (tmp_path / "p.yaml").write_text(yaml.safe_dump(side))
     assert main(["reduce", str(tmp_path / "p.csv"), "--out", str(tmp_path / "o")]) == 1
     assert "TELESCOP" in capsys.readouterr().err
+
+
+def test_plate_without_axis_is_identified_blind(reduced, tmp_path):
+    src = reduced / "data" / "plates" / "ts-002"
+    (tmp_path / "blind.csv").write_text(src.with_suffix(".csv").read_text())
+    side = yaml.safe_load(src.with_suffix(".yaml").read_text())
+    del side["objctaz"], side["objctalt"]
+    (tmp_path / "blind.yaml").write_text(yaml.safe_dump(side))
+    assert main(["reduce", str(tmp_path / "blind.csv"), "--out", str(tmp_path / "o")]) == 0
+    sol = json.loads((tmp_path / "o" / "blind" / "solution.json").read_text())
+    with_axis, truth = _load(reduced, "ts-002")
+    ident = sol["identification"]
+    assert ident["method"] == "blind" and ident["log_odds"] > 50
+    assert sol["axis"]["parity"] == truth["parity"]
+    stars = Table.read(tmp_path / "o" / "blind" / "stars.ecsv")
+    tstars = Table.read(reduced / "data" / "truth" / "ts-002_stars.ecsv")
+    true_cat = dict(zip(np.asarray(tstars["list_id"]), np.asarray(tstars["catalog_id"])))
+    m = np.asarray(stars["catalog_id"]) >= 0
+    assert all(true_cat[i] == c for i, c in zip(np.asarray(stars["id"])[m], np.asarray(stars["catalog_id"])[m]))
+    assert sol["n_matched"] >= 0.95 * with_axis["n_matched"]
+    c = sol["camera_constant_mm"]
+    assert abs(c["value"] - truth["c_mm"]) < 3.5 * c["std"]
