@@ -93,7 +93,16 @@ design: $(STAMP) $(CATALOG)
 	$(PY) -m pipeline design configs/design/efendic-umk1318.yaml --out out/design/efendic-umk1318
 	$(PY) -m pipeline design configs/design/plate-bc4-demo.yaml --out out/design/plate-bc4-demo
 
-bench: $(STAMP) $(CATALOG)
+# Benchmark peers: sep in the project's venv (the bench extra); tetra3 (cedar-solve) and astroalign
+# in their own venv, whose pins clash with ours (bench/peers/README.md).
+PEERS := bench/.venv-peers/.installed
+$(PEERS): bench/peers/requirements.txt
+	rm -rf bench/.venv-peers && $(PYTHON_BASE) -m venv bench/.venv-peers
+	bench/.venv-peers/bin/pip install -q --only-binary :all: -r bench/peers/requirements.txt
+	bench/.venv-peers/bin/pip install -q --only-binary :all: --no-deps cedar-solve==0.5.1
+	@touch $@
+
+bench: $(STAMP) $(CATALOG) $(PEERS)
 	$(PY) -m pip install -q -c constraints.txt -e '.[bench]'
 	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
