@@ -21,6 +21,7 @@ astroalign in that environment, side by side with the time ratio.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import subprocess
@@ -28,12 +29,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import pipeline  # noqa: E402,F401  (IERS settings)
+import pipeline  # noqa: E402,F401  (before numpy: IERS settings, one BLAS thread)
+import numpy as np  # noqa: E402
 from astropy.time import Time  # noqa: E402
 
 from pipeline import blind, places  # noqa: E402
@@ -81,10 +81,10 @@ def make_plate(rng, fov_deg, parity, *, missing=0.3, spurious=0.3, stretch=None)
     radius = math.degrees(math.atan(math.hypot(*cam.plate_size_mm) / 2 / c)) + 1.0
     if stretch:
         radius *= stretch
-    field = sky.field_catalog("hipparcos", ra, dec, radius, MAG_LIMIT[fov_deg] + 0.5, epoch.jyear)
-    m = blind.emulsion_magnitude(field.mag, field.bv)
-    field = field.subset(m <= MAG_LIMIT[fov_deg])
-    m = m[m <= MAG_LIMIT[fov_deg]]
+    # the stars the (blue) emulsion shows, as the reduction chooses them; their mag is the emulsion's
+    field = sky.field_catalog("hipparcos", ra, dec, radius, dataclasses.replace(cam, mag_limit=MAG_LIMIT[fov_deg]),
+                              epoch.jyear)
+    m = field.mag
     if stretch:  # a foreign sky: squeeze the real one along one direction in the tangent plane
         from catalogs.query import unit_vectors
         v = unit_vectors(field.ra_deg, field.dec_deg)
