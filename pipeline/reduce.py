@@ -181,39 +181,12 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
                               np.asarray(stars["sigma_x_um"], float)[det],
                               np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
-    terms = model.normalise_terms(cam.terms)
-    start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
     cert = _certificate(cam)
     if fixed is None and cert is not None and cert["use"] == "fixed":
         fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
                  "degree": cert["degree"], "camera": cam.name}
     try:
-        if fixed is not None:
-            fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms)
-            trials = []
-        elif cert is not None and cert["use"] == "prior":
-            # the prior speaks of the coefficients of its own degree: that degree is fitted
-            if degree is not None and degree != cert["degree"]:
-                raise PipelineError(f"--degree {degree} differs from the certificate's degree {cert['degree']} "
-                                    f"used as a prior")
-            layout = model.Layout(cert["degree"], terms)
-            p0 = adjust.with_degree(start, model.Layout(1, terms), cert["degree"])
-            p0[layout.a_slice] = cert["A"]
-            idx = np.arange(layout.a_slice.start, layout.a_slice.stop)
-            prior = (idx, cert["A"], np.linalg.inv(np.asarray(cert["A_cov"])))
-            fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
-            trials = [adjust.trial_record(obs, fit)]
-        elif degree is not None:
-            layout = model.Layout(degree, terms)
-            p0 = adjust.with_degree(start, model.Layout(1, terms), degree)
-            if cert is not None:
-                p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
-                                                        degree)[6:]
-            fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
-            trials = [adjust.trial_record(obs, fit)]
-        else:
-            fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
-                                                  terms=terms, A0=cert["A"] if cert else None)
+        fit, trials = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
@@ -221,6 +194,43 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["certificate"] = cert
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
+
+
+def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
+    """The adjustment the options ask for: (Fit, trial records).
+
+    A fixed distortion (``--distortion`` or a certificate used as fixed), a
+    certificate as a weighted prior (at its own degree), a fixed ``--degree``,
+    or Palman's degree selection; a certificate is the starting value otherwise.
+    """
+    terms = model.normalise_terms(cam.terms)
+    start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
+    base = model.Layout(1, terms)
+    if fixed is not None:
+        return adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms), []
+    if cert is not None and cert["use"] == "prior":
+        # the prior speaks of the coefficients of its own degree: that degree is fitted
+        if degree is not None and degree != cert["degree"]:
+            raise PipelineError(f"--degree {degree} differs from the certificate's degree {cert['degree']} "
+                                f"used as a prior")
+        layout = model.Layout(cert["degree"], terms)
+        p0 = adjust.with_degree(start, base, cert["degree"])
+        p0[layout.a_slice] = cert["A"]
+        prior = (np.arange(layout.a_slice.start, layout.a_slice.stop), cert["A"],
+                 np.linalg.inv(np.asarray(cert["A_cov"])))
+        fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
+        return fit, [adjust.trial_record(obs, fit)]
+    if degree is not None:
+        layout = model.Layout(degree, terms)
+        p0 = adjust.with_degree(start, base, degree)
+        if cert is not None:
+            p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
+                                                    degree)[6:]
+        fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
+        return fit, [adjust.trial_record(obs, fit)]
+    fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
+                                          terms=terms, A0=cert["A"] if cert else None)
+    return fit, trials
 
 
 def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:
