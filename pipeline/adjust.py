@@ -206,7 +206,7 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
     sub = Observations(obs.x_mm[used], obs.y_mm[used], obs.sigma_x_um[used], obs.sigma_y_um[used], obs.e[used])
     params = np.array(params0, float)
     if prior is not None:
-        Jp, yp, pidx = _prior_rows(prior, len(params))
+        Jp, yp, _ = _prior_rows(prior, len(params))
         p = np.r_[p, np.ones(len(yp))]
 
     def residuals(par):
@@ -238,6 +238,9 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
             dx = np.linalg.lstsq(N + lam * np.diag(np.diag(N)), J.T @ (p * v), rcond=None)[0]
             trial = params + dx
             new = cost(trial)
+        if new > current * (1 + 1e-12):  # no step lowers the cost: this is the minimum to our precision
+            _, Ninv = _normal_solve(design(params), p, np.zeros(len(p)))
+            return params, Ninv, it, True
         params, previous, current = trial, current, new
         lam = lam / 10 if lam > 1e-3 else 0.0
         if abs(previous - current) <= tol * max(current, 1.0) or np.all(np.abs(dx) < 1e-13):
