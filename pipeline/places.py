@@ -187,29 +187,47 @@ def _as_time(epoch_utc) -> Time:
     return t
 
 
+def eop_table_for(epoch_utc):
+    """The IERS table to take Earth orientation from at an epoch.
+
+    astropy's default (IERS-A, ``finals2000A``) starts on 1973-01-02; before it
+    astropy holds UT1-UTC at the table's first value (0.8 s too large in 1966:
+    12" of sky rotation) and the pole at a mean. The IERS-B series of
+    astropy-iers-data reaches back to 1962, the era of the ballistic cameras'
+    world network, so it serves there; elsewhere the default table, so that the
+    chain agrees with astropy where astropy has data.
+    """
+    t = _as_time(epoch_utc)
+    table = iers.earth_orientation_table.get()
+    if t.utc.mjd < float(table["MJD"][0].value):
+        b = iers.IERS_B.open()
+        if t.utc.mjd >= float(b["MJD"][0].value):
+            return b
+    return table
+
+
 def earth_orientation(epoch_utc) -> tuple[float, float, float]:
     """UT1-UTC (s) and the pole coordinates xp, yp (radians) at an epoch.
 
-    From astropy's IERS table, with astropy's fallbacks (so that the chain
-    matches astropy everywhere): outside the table UT1-UTC is the table's
-    edge value (0 if astropy raises) and the pole is the 50-year mean
-    (0.035", 0.29"), each with a warning.
+    From the IERS table of :func:`eop_table_for` (IERS-B before 1973, else
+    astropy's), with astropy's fallbacks outside every table: UT1-UTC the
+    table's edge value and the pole the 50-year mean (0.035", 0.29"), each
+    with a warning.
     """
     t = _as_time(epoch_utc)
-    try:
-        dut1 = float(t.delta_ut1_utc)
-    except iers.IERSRangeError as exc:
-        warnings.warn(f"{exc.args[0]} Assuming UT1-UTC = 0.", stacklevel=2)
-        dut1 = 0.0
-    table = iers.earth_orientation_table.get()
+    table = eop_table_for(t)
+    dut1, status_u = table.ut1_utc(t, return_status=True)
     xp, yp, status = table.pm_xy(t, return_status=True)
-    if status in (iers.TIME_BEFORE_IERS_RANGE, iers.TIME_BEYOND_IERS_RANGE):
+    outside = (iers.TIME_BEFORE_IERS_RANGE, iers.TIME_BEYOND_IERS_RANGE)
+    if status_u in outside:
+        warnings.warn(f"no IERS UT1-UTC for {t.isot}; using the table's edge value", stacklevel=2)
+    if status in outside:
         warnings.warn(f"no IERS polar motion for {t.isot}; using the 50-year mean pole",
                       stacklevel=2)
         xp_rad, yp_rad = (np.radians(v / 3600.0) for v in _DEFAULT_PM_ARCSEC)
     else:
         xp_rad, yp_rad = xp.to_value("rad"), yp.to_value("rad")
-    return dut1, float(xp_rad), float(yp_rad)
+    return float(dut1.to_value("s")), float(xp_rad), float(yp_rad)
 
 
 def astrometry_context(epoch_utc, site: Site, weather: Weather):

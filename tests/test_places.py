@@ -187,3 +187,29 @@ def test_weather_validation():
         Weather(1000.0, 10.0, 150.0)
     with pytest.raises(ValueError):
         Site(95.0, 0.0, 0.0)
+
+
+def test_plates_before_1973_take_earth_orientation_from_iers_b(stars):
+    """astropy's default table starts 1973-01-02 and holds UT1-UTC at its edge before that (0.8 s in 1966);
+    the chain takes IERS-B there, and agrees with astropy's own path given the same table."""
+    import warnings
+
+    from astropy.utils import iers
+
+    from pipeline import places
+
+    t = Time("1966-10-19T23:19:21", scale="utc")
+    b = iers.IERS_B.open()
+    dut1, xp, yp = places.earth_orientation(t)
+    assert dut1 == pytest.approx(b.ut1_utc(t).to_value("s"), abs=1e-9)
+    assert abs(dut1 - 0.0115) < 1e-3                           # the IERS-B value, not the 1973 edge's 0.81 s
+    assert xp == pytest.approx(b.pm_xy(t)[0].to_value("rad"))
+    weather = Weather(1005.0, 5.0, 60.0, 0.45)
+    cat = stars.subset(stars.plx_mas > 0)
+    obs = observed_places(cat, t, ZAGREB, weather)
+    with warnings.catch_warnings(), iers.earth_orientation_table.set(b):
+        warnings.simplefilter("ignore")
+        az, alt = _astropy_altaz(cat, t, ZAGREB, weather)
+    up = obs.alt_deg > 20
+    sep = angular_separation_deg(obs.az_deg, obs.alt_deg, az, alt)
+    assert up.sum() > 20 and np.max(sep[up]) * 3.6e6 < 1.0   # mas

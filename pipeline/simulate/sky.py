@@ -105,6 +105,9 @@ def observed_az_alt(cat, epoch, site, weather, wavelength_um):
     import astropy.units as u
     from astropy.coordinates import Distance, SkyCoord
     from astropy.time import Time
+    from astropy.utils import iers
+
+    from pipeline.places import eop_table_for
 
     if len(cat) == 0:
         return np.zeros(0), np.zeros(0)
@@ -124,9 +127,10 @@ def observed_az_alt(cat, epoch, site, weather, wavelength_um):
                          pm_dec=np.nan_to_num(cat.pmdec_masyr[sel]) * u.mas / u.yr,
                          radial_velocity=rv[sel] * u.km / u.s,
                          obstime=Time(ep, format="jyear", scale="tt"))
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), iers.earth_orientation_table.set(eop_table_for(new_time)):
             # ERFA caps the space velocity of the far-away stand-ins for parallax <= 0 (its Note 6);
-            # their directions are unaffected
+            # their directions are unaffected. Earth orientation: IERS-B before 1973, where astropy's
+            # default table has none (pipeline.places.eop_table_for).
             warnings.simplefilter("ignore", ErfaWarning)
             aa = coord.apply_space_motion(new_obstime=new_time).transform_to(frame)
         az[sel] = aa.az.deg
