@@ -143,5 +143,6 @@ def load_yaml(path, what: str = "file") -> dict:
     except yaml.YAMLError as exc:
         raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
-        raise ConfigError(path, f"a {what} must be a mapping of keys")
+        raise ConfigError(path, f"a {what} must be a YAML mapping of keys" if what != "file" else
+                          "expected a YAML mapping of keys")
     return data
