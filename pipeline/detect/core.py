@@ -317,8 +317,9 @@ def _measure(ctx, src, comps, own, raw_win, R0, C0, fwhm_px, gain, level_b, rms_
         m = sel
         out["dx"][m] = np.where(ok, p[:, 0], wx)
         out["dy"][m] = np.where(ok, p[:, 1], wy)
-        out["sx"][m] = np.where(ok, np.sqrt(cov[:, 0, 0]), wsx)
-        out["sy"][m] = np.where(ok, np.sqrt(cov[:, 1, 1]), wsy)
+        # failed fits may carry negative variances: take the root only where the fit is used
+        out["sx"][m] = np.where(ok, np.sqrt(np.where(ok, cov[:, 0, 0], 1.0)), wsx)
+        out["sy"][m] = np.where(ok, np.sqrt(np.where(ok, cov[:, 1, 1], 1.0)), wsy)
         ap = np.where(inside, st - b0[:, None, None], 0.0).sum(axis=(1, 2))
         out["flux"][m] = np.where(ok, flux, ap)
         out["flux_err"][m] = np.where(ok, flux_err, np.sqrt(inside.sum(axis=(1, 2))) * noise[m])
