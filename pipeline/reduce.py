@@ -334,9 +334,9 @@ def write_reduction(red: Reduction, out_dir) -> Path:
     """Write solution.json, stars.ecsv and report.html into OUT/<plate>/, all or nothing."""
     from pipeline.report import plate_report
 
-    final = PlateDir(out_dir, plate_stem(red.solution["source"])).root
-    with atomic_folder(final) as tmp:
-        (tmp / "solution.json").write_text(dump_json(red.solution))
-        red.stars.write(tmp / "stars.ecsv", format="ascii.ecsv", overwrite=True)
-        (tmp / "report.html").write_text(plate_report(red))
-    return final
+    d = PlateDir(out_dir, plate_stem(red.solution["source"]))
+    with atomic_folder(d.root) as tmp:
+        (tmp / d.solution.name).write_text(dump_json(red.solution))
+        red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)
+        (tmp / d.report.name).write_text(plate_report(red))
+    return d.root

@@ -15,7 +15,6 @@ Checks (thresholds as named constants):
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +121,3 @@ def add_truth_parser(subparsers):
     p.add_argument("--series", help="series folder to check the pooled curve too")
     p.set_defaults(func=cmd_truth)
 
-
-if __name__ == "__main__":
-    sys.exit(0)
