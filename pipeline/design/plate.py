@@ -32,6 +32,7 @@ import numpy as np
 from pipeline import model
 from pipeline.config import REPO, load_camera
 from pipeline.design import core
+from pipeline.design.schema import REQUIRED, check_keys as _keys, fill_keys, number as _num
 from pipeline.errors import ConfigError
 
 #: The adjustment refuses normal equations (column-scaled) whose condition exceeds 1e14
@@ -45,7 +46,6 @@ VARIANT_KEYS = {"name", "description", "mag_limit", "usable_radius_mm", "sigma_u
 SIGMA_LAW_KEYS = {"ref_um", "ref_mag", "slope_um_per_mag", "min_um"}
 LENGTH_UNITS = {"mm": 1.0, "um": 1.0e3}
 
-REQUIRED = object()
 # key: (accepted types, default or REQUIRED, meaning)
 PLATE_DESIGN_KEYS = {
     "kind": ((str,), REQUIRED, "'plate'"),
@@ -316,27 +316,6 @@ def base_sigmas_um(stars: DesignStars, cfg: dict) -> tuple[np.ndarray, np.ndarra
 # Config
 # --------------------------------------------------------------------------------------------
 
-def _num(src, where, value, lo=-math.inf, hi=math.inf, open_lo=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(src, f"{where} must be a number, got {value!r}")
-    value = float(value)
-    if value < lo or value > hi or (open_lo and value == lo):
-        rng = f"{'(' if open_lo else '['}{lo:g}, {hi:g}]"
-        raise ConfigError(src, f"{where} must be in {rng}, got {value:g}")
-    return value
-
-
-def _keys(src, where, data, allowed, required=()):
-    if not isinstance(data, dict):
-        raise ConfigError(src, f"{where} must be a mapping, got {data!r}")
-    unknown = sorted(set(map(str, data)) - set(allowed))
-    if unknown:
-        raise ConfigError(src, f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(allowed))}")
-    for k in required:
-        if data.get(k) is None:
-            raise ConfigError(src, f"{where}: missing key '{k}'")
-
-
 def _resolve(base: Path | None, spec: str) -> str:
     """A relative path against the config's folder, then the repository."""
     p = Path(spec)
@@ -371,23 +350,7 @@ def validate_plate_design(data: dict, source: str = "<dict>") -> dict:
     src = str(source)
     base = Path(src).resolve().parent if Path(src).is_file() else None
     _keys(src, "plate design", data, PLATE_DESIGN_KEYS)
-    cfg = {}
-    for key, (types, default, _) in PLATE_DESIGN_KEYS.items():
-        v = data.get(key)
-        if v is None:
-            if default is REQUIRED:
-                raise ConfigError(src, f"missing required key '{key}'")
-            cfg[key] = default
-        elif float in types and not isinstance(v, dict):
-            cfg[key] = _num(src, key, v)
-        elif int in types:
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ConfigError(src, f"key '{key}' must be an integer, got {v!r}")
-            cfg[key] = v
-        elif not isinstance(v, types):
-            raise ConfigError(src, f"key '{key}' must be {' or '.join(t.__name__ for t in types)}, got {v!r}")
-        else:
-            cfg[key] = v
+    cfg = fill_keys(src, data, PLATE_DESIGN_KEYS)
     if cfg["kind"] != "plate":
         raise ConfigError(src, f"kind must be 'plate' here, got {cfg['kind']!r}")
     try:

@@ -27,9 +27,9 @@ import numpy as np
 
 from pipeline.config import load_yaml
 from pipeline.design import core, stereo
+from pipeline.design.schema import REQUIRED, check_keys as _check_keys, fill_keys, number as _num
 from pipeline.errors import ConfigError, PipelineError
 
-REQUIRED = object()
 
 # key: (accepted types, default or REQUIRED, meaning)
 DESIGN_KEYS = {
@@ -61,21 +61,6 @@ VARIANT_KEYS = {"name", "distances", "points", "expected_equations", "descriptio
 UNKNOWN_VOCAB = {"db": "db", "dck": "dck", "dphi1": "dphi1", "dphi2": "dphi2",
                  "domega": "domega", "dchi": "dchi"}
 ROTATIONS = {"dphi", "dphi1", "dphi2", "domega", "dchi"}
-
-
-def _num(src, where, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-        raise ConfigError(src, f"{where} must be a number, got {value!r}")
-    return float(value)
-
-
-def _check_keys(src, where, data, allowed):
-    if not isinstance(data, dict):
-        raise ConfigError(src, f"{where} must be a mapping, got {data!r}")
-    unknown = sorted(set(data) - set(allowed))
-    if unknown:
-        raise ConfigError(src, f"{where}: unknown key(s) {', '.join(map(str, unknown))}; "
-                               f"known: {', '.join(sorted(allowed))}")
 
 
 def _distance(src, i, d):
@@ -168,24 +153,7 @@ def validate_design(data: dict, source: str = "<dict>") -> dict:
     if isinstance(data, dict):
         data = {k: v for k, v in data.items() if k != "kind"}
     _check_keys(src, "design", data, DESIGN_KEYS)
-    cfg = {}
-    for key, (types, default, _) in DESIGN_KEYS.items():
-        if key not in data or data[key] is None:
-            if default is REQUIRED:
-                raise ConfigError(src, f"missing required key '{key}'")
-            cfg[key] = default
-            continue
-        v = data[key]
-        if float in types:
-            cfg[key] = _num(src, key, v)
-        elif int in types:
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ConfigError(src, f"key '{key}' must be an integer, got {v!r}")
-            cfg[key] = v
-        elif not isinstance(v, types):
-            raise ConfigError(src, f"key '{key}' must be {' or '.join(t.__name__ for t in types)}, got {v!r}")
-        else:
-            cfg[key] = v
+    cfg = fill_keys(src, data, DESIGN_KEYS)
     for key in ("b_m", "c_k_mm", "m_px_um", "weight_k"):
         if cfg[key] <= 0:
             raise ConfigError(src, f"{key} must be positive")
