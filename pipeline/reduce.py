@@ -277,6 +277,7 @@ def _param_block(fit):
 
 def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict:
     chi2, dof, p_global = fit.global_test()
+    rho = adjust.star_radii_cm(obs, fit)
     t_top, p_top = fit.top_significance()
     corr = fit.correlation()
     if fixed is not None:
@@ -311,8 +312,8 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
             "fixed": fixed is not None, "fixed_source": fixed["source"] if fixed else None,
             "top_t": t_top, "top_p": p_top,
             "degree_significant": adjust.significant_degree(trials),
-            "rho_max_cm": float(adjust.star_radii_cm(obs, fit).max()),
-            "rho_min_cm": float(adjust.star_radii_cm(obs, fit).min()),
+            "rho_max_cm": float(rho.max()),
+            "rho_min_cm": float(rho.min()),
             "trials": trials,
         },
         "parameters": _param_block(fit),

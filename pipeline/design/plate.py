@@ -32,7 +32,7 @@ import numpy as np
 from pipeline import model
 from pipeline.config import REPO, load_camera
 from pipeline.design import core
-from pipeline.design.schema import REQUIRED, check_keys as _keys, fill_keys, number as _num
+from pipeline.design.schema import REQUIRED, check_keys as _keys, fill_keys, number as _num, undetermined_markdown
 from pipeline.errors import ConfigError
 
 #: The adjustment refuses normal equations (column-scaled) whose condition exceeds 1e14
@@ -670,10 +670,7 @@ def plate_markdown(result: dict) -> str:
                   "| variant | " + " | ".join(f"c-{a}" for a in dnames) + " |", "|" + "---|" * (1 + len(dnames))]
         for v in result["variants"]:
             lines.append(f"| {v['variant']} | " + " | ".join(_fmt(v["corr_c_A"][a], 3) for a in dnames) + " |")
-    und = [(v["variant"], n, v["reasons"][n]) for v in result["variants"] for n in v["undetermined"]]
-    if und:
-        lines += ["", "## Undetermined (\"-\")", ""]
-        lines += [f"- {var}: {n}: {why}" for var, n, why in und]
+    lines += undetermined_markdown(result)
     lines.append("")
     return "\n".join(lines)
 

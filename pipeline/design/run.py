@@ -27,7 +27,7 @@ import numpy as np
 
 from pipeline.config import load_yaml
 from pipeline.design import core, stereo
-from pipeline.design.schema import REQUIRED, check_keys as _check_keys, fill_keys, number as _num
+from pipeline.design.schema import REQUIRED, check_keys as _check_keys, fill_keys, number as _num, undetermined_markdown
 from pipeline.errors import ConfigError, PipelineError
 
 
@@ -393,10 +393,7 @@ def design_markdown(result: dict) -> str:
     for v in result["variants"]:
         lines.append(f"| {v['variant']} | " + " | ".join(_fmt(v["ratio_to_reference"][n], 3)
                                                         for n in names) + " |")
-    und = [(v["variant"], n, v["reasons"][n]) for v in result["variants"] for n in v["undetermined"]]
-    if und:
-        lines += ["", "## Undetermined (\"-\")", ""]
-        lines += [f"- {var}: {n}: {why}" for var, n, why in und]
+    lines += undetermined_markdown(result)
     lines.append("")
     return "\n".join(lines)
 
