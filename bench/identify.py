@@ -12,6 +12,16 @@ catalogue stars on the plate missing and 30% of the detections spurious
 noise and 25 of a sky not in the catalogue (a real field stretched 1.6 times
 in one direction: star density and brightness real, patterns foreign).
 
+``--kind small`` (the default runs both): frames of a small CMOS camera
+(``configs/cameras/cmos-35mm.yaml``: 35 mm lens, 1024 x 768 px of 6.9 um,
+11.4 x 8.6 deg, no ``mag_limit``) rendered by ``pipeline.simulate.smallcam``
+(undersampled Moffat images, FWHM 1.2-2 px, beta 2.5-4, coma toward the
+corners, sky and read noise, 30 hot pixels), image depth drawn from 6.5 to 8.5
+mag (15 to 150 stars) independently of any catalogue depth, detected by
+``pipeline.detect.detect_stars``; both solvers get the same detections
+(hot pixels dropped by their width, ``pipeline.detect.hotpixels``), tetra3
+its own database for 7-18 degree fields in the camera's magnitude.
+
 Printed: index build time and size; success, wrong and median/95% solve time
 of ``pipeline.blind.identify_blind`` (everything after the index is loaded);
 the null fields accepted; and, when ``bench/.venv-peers`` exists (see
@@ -145,16 +155,142 @@ def solve_ours(cat, cone, indexes, xy, flux, truth):
     return res, time.perf_counter() - t0, ""
 
 
+SMALL_CAMERA = "cmos-35mm"
+SMALL_FOV_RANGE = (7.0, 18.0)
+SMALL_DEPTHS = (6.5, 8.5)      # image depth (S/N 5), mag: drawn uniformly
+
+
+def make_frame(rng, cam, parity):
+    """One small-camera frame through detection: (det_xy_mm, det_flux, truth dict with per-detection cat_id)."""
+    from scipy.spatial import cKDTree
+
+    from pipeline.detect import detect_stars
+    from pipeline.detect.hotpixels import single_pixel_sources
+    from pipeline.simulate import smallcam
+    from pipeline.simulate.image import mm_to_pixel
+
+    depth = float(rng.uniform(*SMALL_DEPTHS))
+    frame = {"depth_mag": depth, "fwhm_px": float(rng.uniform(1.2, 2.0)), "beta": float(rng.uniform(2.5, 4.0)),
+             "coma_corner": float(rng.uniform(0.1, 0.35)), "sky_e": float(rng.uniform(100, 800))}
+    A = [float(rng.normal(0, 200.0))]   # a cubic of a 35 mm lens, um / cm^3: ~0.4 % (1-3 px) at the corner
+    t = smallcam.draw_field(rng, cam, depth_mag=depth, parity=parity, A=A, min_alt_deg=30.0)
+    counts, info = smallcam.render_frame(t["x_mm"], t["y_mm"], t["mag"], cam.plate_size_mm, rng, **frame)
+    det = detect_stars(counts, pixsize_um=frame.get("pixel_um", 6.9), polarity="positive")
+    keep = ~np.asarray(det["artefact"], bool) & ~np.asarray(det["edge"], bool) & ~single_pixel_sources(det["fwhm_px"])
+    det = det[keep]
+    col, row = np.asarray(det["col"], float), np.asarray(det["row"], float)
+    c, r = mm_to_pixel(t["x_mm"], t["y_mm"], info["shape"], 6.9)
+    # the true star of a detection: the brightest within 1.5 px (stars are brightest first; a blend is its
+    # brighter star's image)
+    near = cKDTree(np.c_[c, r]).query_ball_point(np.c_[col, row], 1.5)
+    cat_id = np.array([t["catalog_id"][min(n)] if n else -1 for n in near], dtype=np.int64)
+    truth = {**t, "fov_deg": 2 * math.degrees(math.atan(cam.plate_size_mm[0] / 2 / cam.c_mm)), "camera": cam,
+             "cat_id": cat_id, "n_on_plate": int(np.sum(t["mag"] <= depth)), "frame": frame,
+             "n_stars_detected": int(np.sum(cat_id >= 0))}
+    return np.c_[det["x_mm"], det["y_mm"]], np.asarray(det["flux"], float), truth
+
+
+def solve_small(cat, cone, xy, flux, truth):
+    cam = truth["camera"]
+    s = truth["site"]
+    site = places.Site(s["lat_deg"], s["lon_deg"], s["elevation_m"])
+    weather = places.Weather(pressure_hpa=truth["weather"]["pressure_hpa"], wavelength_um=cam.wavelength_um)
+    t0 = time.perf_counter()
+    try:
+        res = blind.identify_blind(xy, flux, catalog=cat, cone_index=cone, epoch_utc=Time(truth["epoch_utc"]),
+                                   site=site, weather=weather, camera=cam, emulsion=cam.emulsion_model)
+    except IdentificationError as exc:
+        return None, time.perf_counter() - t0, str(exc)
+    return res, time.perf_counter() - t0, ""
+
+
+def main_small(args, out: Path, cat, cone) -> dict:
+    """Small-camera frames, no magnitude setting: our blind identification beside tetra3 on the same detections."""
+    from pipeline.config import load_camera
+
+    cam = load_camera(SMALL_CAMERA)
+    rng = np.random.default_rng(args.seed + 1000)
+    t0 = time.perf_counter()
+    frames = [make_frame(rng, cam, -1 if k % 2 else 1) for k in range(args.frames)]
+    print(f"\n== small camera ({cam.name}, {cam.plate_size_mm[0]:.2f} x {cam.plate_size_mm[1]:.2f} mm, "
+          f"c {cam.c_mm} mm, no mag_limit): {len(frames)} frames rendered and detected in "
+          f"{time.perf_counter() - t0:.0f} s; detections {min(len(f[0]) for f in frames)}-"
+          f"{max(len(f[0]) for f in frames)}, of them stars {min(f[2]['n_stars_detected'] for f in frames)}-"
+          f"{max(f[2]['n_stars_detected'] for f in frames)}")
+    rows = []
+    for k, (xy, flux, truth) in enumerate(frames):
+        res, sec, why = solve_small(cat, cone, xy, flux, truth)
+        ok = wrong = False
+        n_bad = n_match = 0
+        depth = None
+        if res is not None:
+            # the plate centre's direction from the blind rotation, against the truth (tetra3's criterion);
+            # the adjusted axis of a narrow field trades off against the principal point
+            from catalogs.query import unit_vectors
+            axis = math.degrees(math.acos(min(1.0, float(unit_vectors(res.axis_ra_deg, res.axis_dec_deg)
+                                                         @ unit_vectors(truth["ra_deg"], truth["dec_deg"])))))
+            got = res.catalog.id[res.cat_index]
+            want = truth["cat_id"][res.det_index]
+            n_match = len(got)
+            n_bad = int(np.sum((got != want) & (want >= 0)))
+            ok = axis < 0.5 and res.parity == truth["parity"]
+            wrong = not ok
+            depth = res.search.get("depth_mag")
+        rows.append({"frame": k, "depth_mag": truth["depth_mag"], "n_det": len(xy), "ok": ok, "wrong": wrong,
+                     "seconds": sec, "n_matched": n_match, "n_wrong_ids": n_bad, "why": why,
+                     "index_depth_mag": depth, **truth["frame"]})
+    ok = np.array([r["ok"] for r in rows])
+    sec = np.array([r["seconds"] for r in rows])
+    print(f"pipeline.blind: {ok.sum()}/{len(rows)} identified, {sum(r['wrong'] for r in rows)} wrongly; "
+          f"median {1000 * np.median(sec):.0f} ms, max {1000 * sec.max():.0f} ms; wrong pairs in solved frames "
+          f"{sum(r['n_wrong_ids'] for r in rows)} of {sum(r['n_matched'] for r in rows)}")
+    for lo, hi in ((6.0, 6.8), (6.8, 7.6), (7.6, 8.6)):
+        sel = np.array([lo <= r["depth_mag"] < hi for r in rows])
+        if sel.any():
+            depths = sorted({r["index_depth_mag"] for r, s in zip(rows, sel) if s and r["ok"]})
+            print(f"  image depth {lo:.1f}-{hi:.1f} mag: {ok[sel].sum()}/{sel.sum()}, index depths that matched "
+                  f"{depths}")
+    for r in rows:
+        if not r["ok"]:
+            print(f"  failed: frame {r['frame']} depth {r['depth_mag']:.2f} n_det {r['n_det']}: {r['why'] or 'wrong'}")
+    result = {"frames": rows}
+    if not args.no_peers and PEER_PY.is_file():
+        peers = run_peers(out, [(xy, flux, {**t, "ra_deg": t["ra_deg"], "dec_deg": t["dec_deg"]})
+                                for xy, flux, t in frames], [], small=cam)
+        result["peers"] = peers
+        print(f"  {'solver':12s} {'identified':>10s} {'wrong':>6s} {'median ms':>10s}")
+        print(f"  {'pipeline':12s} {ok.sum():>7d}/{len(rows):<2d} {sum(r['wrong'] for r in rows):>6d} "
+              f"{1000 * np.median(sec):>10.1f}")
+        for name, p in peers.items():
+            if "error" in p:
+                print(f"  {name:12s} not run: {p['error']}")
+                continue
+            pok, psec = np.array(p["ok"]), np.array(p["seconds"])
+            print(f"  {name:12s} {pok.sum():>7d}/{len(pok):<2d} {int(np.sum(p['wrong'])):>6d} "
+                  f"{1000 * np.median(psec):>10.1f}   time ratio peer/pipeline {np.median(psec) / np.median(sec):.2f}")
+    elif not args.no_peers:
+        print(f"peers: {PEER_PY} missing: see bench/peers/README.md; skipped")
+    return result
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--plates", type=int, default=50)
     ap.add_argument("--nulls", type=int, default=50)
+    ap.add_argument("--frames", type=int, default=40, help="small-camera frames")
+    ap.add_argument("--kind", choices=("plates", "small", "both"), default="both")
     ap.add_argument("--seed", type=int, default=4)
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "bench" / "out"))
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.kind in ("small", "both"):
+        cat, cone = open_catalog()
+        small = main_small(args, out, cat, cone)
+        (out / "identify_small.json").write_text(json.dumps(small, indent=1, default=str))
+        if args.kind == "small":
+            return 0
     rng = np.random.default_rng(args.seed)
     cat, cone = open_catalog()
 
@@ -259,12 +395,16 @@ def main(argv=None) -> int:
     return 0
 
 
-def run_peers(out: Path, plates, nulls) -> dict:
-    """Write the plates for the peers' script, run it in the peers' venv, read back its results."""
+def run_peers(out: Path, plates, nulls, small=None) -> dict:
+    """Write the plates for the peers' script, run it in the peers' venv, read back its results.
+
+    ``small``: the small camera of the frames (sensor size in pixels, its own magnitude, 7-18 deg database)."""
     cat, _ = open_catalog()
     from catalogs.query import unit_vectors
 
     data = {"plates": [], "nulls": []}
+    if small is not None:
+        data["fov_range_deg"] = list(SMALL_FOV_RANGE)
     rng = np.random.default_rng(99)
     for group, items in (("plates", plates), ("nulls", nulls)):
         for xy, flux, truth in items:
@@ -277,24 +417,26 @@ def run_peers(out: Path, plates, nulls) -> dict:
             east = np.cross([0, 0, 1.0], w)
             east /= np.linalg.norm(east)
             north = np.cross(w, east)
-            m = blind.emulsion_magnitude(cat.mag, cat.bv)
-            sel = np.flatnonzero(m <= MAG_LIMIT[truth["fov_deg"]])
+            m = blind.emulsion_magnitude(cat.mag, cat.bv, small.emulsion_model if small else blind.BLUE)
+            sel = np.flatnonzero(m <= (8.5 if small else MAG_LIMIT[truth["fov_deg"]]))
             e = unit_vectors(cat.ra_deg[sel], cat.dec_deg[sel])
             z = e @ w
             front = z > 0.3
             sel, e, z = sel[front], e[front], z[front]
             xi, eta = cam.c_mm * (e @ east) / z, cam.c_mm * (e @ north) / z
-            inside = np.hypot(xi, eta) < PLATE_MM / 2
+            inside = np.hypot(xi, eta) < (max(cam.plate_size_mm) if small else PLATE_MM) / 2
             order = np.argsort(m[sel][inside])[:60]
-            data[group].append({"xy_mm": xy.tolist(), "flux": flux.tolist(), "c_mm": cam.c_mm,
-                                "plate_mm": PLATE_MM, "fov_deg": truth["fov_deg"],
+            extra = {} if small is None else {"pixel_mm": 0.0069, "size_px": [1024, 768]}
+            data[group].append({"xy_mm": xy.tolist(), "flux": flux.tolist(), "c_mm": cam.c_mm, **extra,
+                                "plate_mm": max(cam.plate_size_mm) if small else PLATE_MM, "fov_deg": truth["fov_deg"],
                                 "ra_deg": truth.get("ra_deg"), "dec_deg": truth.get("dec_deg"),
                                 "parity": truth.get("parity"),
                                 "cat_xy_mm": np.c_[xi[inside][order], eta[inside][order]].tolist()})
     (out / "peer_plates.json").write_text(json.dumps(data))
-    hip = out / "hip_main.dat"
+    hip = (out / "hp" / "hip_main.dat") if small else (out / "hip_main.dat")   # tetra3 wants this name
+    hip.parent.mkdir(exist_ok=True)
     if not hip.is_file():
-        write_hip_main(cat, hip)
+        write_hip_main(cat, hip, small.emulsion_model if small else blind.BLUE)
     script = ROOT / "bench" / "peers" / "run_peers.py"
     proc = subprocess.run([str(PEER_PY), str(script), str(out / "peer_plates.json"), str(hip),
                            str(out / "peer_results.json")], capture_output=True, text=True)
@@ -304,13 +446,13 @@ def run_peers(out: Path, plates, nulls) -> dict:
     return json.loads((out / "peer_results.json").read_text())
 
 
-def write_hip_main(cat, path: Path) -> None:
+def write_hip_main(cat, path: Path, emulsion=blind.BLUE) -> None:
     """The Hipparcos-2 catalogue in the pipe-separated hip_main.dat layout that tetra3's builder reads.
 
     tetra3 reads field 1 (HIP), 5 (Vmag), 8, 9 (RA, Dec in degrees), 12, 13 (pmRA, pmDE mas/yr); the
-    epoch is J1991.25 as in hip_main. The magnitude written is the blue emulsion's (what the plates show).
+    epoch is J1991.25 as in hip_main. The magnitude written is the emulsion's (what the plates show).
     """
-    m = blind.emulsion_magnitude(cat.mag, cat.bv)
+    m = blind.emulsion_magnitude(cat.mag, cat.bv, emulsion)
     lines = []
     for i in range(len(cat)):
         f = [""] * 78

@@ -292,9 +292,40 @@ def open_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_d
                             emulsion=emulsion, **kw)
         index.save(path)
     index.meta["path"] = str(path)
-    _LOADED.clear()
+    while len(_LOADED) >= MAX_LOADED:          # a few depths of the ladder stay in memory
+        _LOADED.pop(next(iter(_LOADED)))
     _LOADED[key] = index
     return index
+
+
+MAX_LOADED = 4
+LADDER_COUNTS = (20, 50, 125)   # catalogue stars expected in the field at each rung of the depth ladder
+LADDER_STEP_MAG = 0.5           # rungs rounded to this (shared caches for neighbouring fields)
+LADDER_RANGE_MAG = (4.0, 9.5)   # Hipparcos is complete to ~8-9 mag
+
+
+def depth_for_count(catalog, emulsion: Emulsion, field_deg2: float, count: float) -> float:
+    """The emulsion magnitude at which a field of ``field_deg2`` holds ``count`` catalogue stars on average
+    (all-sky mean density: the Milky Way holds more, the poles of the Galaxy fewer), mag."""
+    m = np.sort(emulsion_magnitude(catalog.mag, catalog.bv, emulsion)[np.isfinite(catalog.mag)])
+    n_sky = int(round(count * 41253.0 / field_deg2))
+    return float(m[min(max(n_sky, 1), len(m)) - 1])
+
+
+def depth_ladder(catalog, emulsion: Emulsion, field_deg2: float, hint=None, counts=LADDER_COUNTS) -> list[float]:
+    """The index depths (emulsion magnitude) tried by :func:`identify_blind`, in order.
+
+    Rungs are the depths at which the field holds ``counts`` stars on average,
+    rounded to ``LADDER_STEP_MAG`` and kept in ``LADDER_RANGE_MAG``. A hint
+    (the camera's ``mag_limit``) is tried first, then the rungs nearest it.
+    """
+    lo, hi = LADDER_RANGE_MAG
+    rungs = sorted({float(np.clip(round(depth_for_count(catalog, emulsion, field_deg2, c) / LADDER_STEP_MAG)
+                                  * LADDER_STEP_MAG, lo, hi)) for c in counts})
+    if hint is None:
+        return rungs
+    h = float(np.clip(round(hint / LADDER_STEP_MAG) * LADDER_STEP_MAG, lo, hi))
+    return [h] + sorted((r for r in rungs if r != h), key=lambda r: (abs(r - h), r))
 
 
 # --------------------------------------------------------------------------------------------
@@ -582,14 +613,14 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     cone_index : catalogs.query.ConeIndex of ``catalog``.
     epoch_utc : astropy Time of the plate.
     site : pipeline.places.Site;  weather : pipeline.places.Weather.
-    camera : pipeline.config.Camera (``c_mm``, ``plate_size_mm``, ``R_cm``, ``mag_limit`` read as the
-        emulsion magnitude limit).
-    index : the asterism index; default :func:`open_index` of ``catalog`` for ``fov_range_deg`` and the
-        magnitude limit (built and cached on first use).
+    camera : pipeline.config.Camera (``c_mm``, ``plate_size_mm``, ``R_cm``; ``mag_limit``, if set, is the
+        depth tried first).
+    index : one asterism index to use; default the ladder of :func:`depth_ladder`: an index per depth
+        (:func:`open_index`, built and cached on first use), tried until one passes the whole-field test.
     fov_range_deg : (min, max) field sizes (plate side, degrees) of that index; default
         :func:`camera_fov_range_deg` of the camera.
     emulsion : colour transformation for the magnitude cut.
-    mag_limit : emulsion magnitude limit; default ``camera.mag_limit``.
+    mag_limit : emulsion magnitude tried first (a hint); default ``camera.mag_limit``; None: the ladder alone.
     alpha : accepted bound on the probability that the solution is wrong.
 
     Returns
@@ -609,15 +640,35 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     if len(xy) < 8:
         raise IdentificationError(f"only {len(xy)} star images: too few to identify blind")
     half = np.asarray(camera.plate_size_mm, float) / 2.0
-    mag_limit = camera.mag_limit if mag_limit is None else mag_limit
-    if index is None:
+    hint = camera.mag_limit if mag_limit is None else mag_limit
+    field_deg2 = 4.0 * math.degrees(math.atan(half[0] / camera.c_mm)) * math.degrees(math.atan(half[1] / camera.c_mm))
+    if index is not None:
+        depths = [float(index.meta["mag_limit"])]
+    else:
         fov_range_deg = fov_range_deg or camera_fov_range_deg(camera)
-        index = open_index(catalog, mag_limit=mag_limit, fov_min_deg=fov_range_deg[0],
-                           fov_max_deg=fov_range_deg[1], emulsion=emulsion)
-    sol, stats = solve_icrs(xy, det_flux, index, c_mm=camera.c_mm, half_plate_mm=half, alpha=alpha)
+        depths = depth_ladder(catalog, emulsion, field_deg2, hint)
+    tried = []
+    # each rung's false-alarm bound is alpha / (number of rungs): alpha holds for the whole ladder
+    for depth in depths:
+        if len(depths) > 1 or index is None:
+            index = open_index(catalog, mag_limit=depth, fov_min_deg=fov_range_deg[0],
+                               fov_max_deg=fov_range_deg[1], emulsion=emulsion)
+        sol, stats = solve_icrs(xy, det_flux, index, c_mm=camera.c_mm, half_plate_mm=half,
+                                alpha=alpha / len(depths))
+        tried.append({"depth_mag": depth, "hypotheses_tested": stats["hypotheses_tested"],
+                      "quads_looked_up": stats["quads_looked_up"], "passed": sol is not None})
+        if sol is not None:
+            break
     if sol is None:
-        raise IdentificationError(f"no blind solution passed the test ({stats['hypotheses_tested']} hypotheses "
-                                  f"from {stats['quads_looked_up']} quads)")
+        raise IdentificationError(f"no blind solution passed the test at index depths "
+                                  f"{', '.join(f'{d:g}' for d in depths)} mag "
+                                  f"({sum(t['hypotheses_tested'] for t in tried)} hypotheses)")
+    stats["depth_mag"] = depth
+    stats["depths_tried"] = tried
+    # the hand-over matches the field to the depth that holds ~1.5 stars per detection (never shallower
+    # than the depth that matched): as many pairs as the image can give
+    mag_limit = max(depth, min(LADDER_RANGE_MAG[1], depth_for_count(catalog, emulsion, field_deg2, 1.5 * len(xy))))
+    stats["handover_depth_mag"] = round(mag_limit, 2)
     az0, alt0, swing, ra0, dec0 = _observed_axis(sol.rotation, sol.parity, epoch_utc, site, weather)
     radius = math.degrees(math.atan(float(np.hypot(*half)) / sol.c_mm)) + 1.0
     bright = float(np.nanmin(emulsion.colour_coeff * np.nan_to_num(catalog.bv, nan=emulsion.bv_default))) \

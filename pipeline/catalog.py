@@ -82,7 +82,8 @@ def field_stars(index: ConeIndex, ra_deg: float, dec_deg: float, radius_deg: flo
 
     cone = index.cone(ra_deg, dec_deg, radius_deg, epoch_jyear=epoch_jyear)
     m = emulsion_magnitude(cone.mag, cone.bv, camera.emulsion_model)
-    keep = np.flatnonzero(m <= camera.mag_limit)
+    keep = np.flatnonzero(m <= camera.mag_limit) if camera.mag_limit is not None else \
+        np.flatnonzero(np.isfinite(m))   # no limit: the whole catalogue, brightest first (cut by the caller)
     keep = keep[np.argsort(m[keep], kind="stable")]
     sub = cone.subset(keep)
     sub.mag = m[keep]

@@ -23,7 +23,9 @@ CAMERA_KEYS = {
     "R_cm": (float, REQUIRED, "zero radius of the decorrelated distortion, cm (fixed for the camera)"),
     "max_degree": (int, 9, "highest odd degree of the distortion polynomial tried"),
     "wavelength_um": (float, 0.45, "effective wavelength for refraction, um (blue emulsion)"),
-    "mag_limit": (float, 9.0, "faintest catalogue stars used, in the emulsion's magnitude (see emulsion), mag"),
+    "mag_limit": (float, None, "faintest catalogue stars used, in the emulsion's magnitude (see emulsion), mag; "
+                               "optional: without it blind identification finds the depth (docs/identify.md), "
+                               "and with it the value is a hint tried first"),
     "emulsion": (dict, None, "colour transformation m = Hp + colour_coeff (B-V) + zero_mag; stars without B-V "
                              "get bv_default; default a blue emulsion (0.8, -0.11, 0.6)"),
     "polarity": (str, "auto", "star images dark on bright ('negative'), bright on dark ('positive') or 'auto'"),
@@ -48,7 +50,7 @@ class Camera:
     R_cm: float
     max_degree: int = 9
     wavelength_um: float = 0.45
-    mag_limit: float = 9.0
+    mag_limit: float | None = None   # a hint; None: found by the blind identification
     polarity: str = "auto"
     position_sigma_um: float = 2.0
     axis_uncertainty_deg: float = 3.0

@@ -137,6 +137,9 @@ def _usable(t: Table) -> np.ndarray:
     for col in ("artefact", "edge"):
         if col in t.colnames:
             ok &= ~np.asarray(t[col], bool)
+    if "fwhm_px" in t.colnames:  # single bright pixels of a digital sensor (issue 16)
+        from pipeline.detect.hotpixels import single_pixel_sources
+        ok &= ~single_pixel_sources(t["fwhm_px"])
     return ok
 
 
@@ -165,6 +168,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         az0, alt0, ra0, dec0 = axis
         radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
+        if cam.mag_limit is None:  # no depth given: the brightest stars, three per detection (docs/identify.md)
+            sub = sub.subset(np.arange(min(len(sub), 3 * len(xy))))
         obs_places = places.observed_places(sub, meta.epoch, site, weather)
         keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
         sub, obs_places = sub.subset(keep), obs_places.subset(keep)

@@ -34,15 +34,15 @@ def sep_deg(ra1, dec1, ra2, dec2):
     return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
 
 
-def tetra3_db(hip_main: Path, out: Path):
+def tetra3_db(hip_main: Path, out: Path, fov_range=(10.0, 50.0)):
     import tetra3
 
-    db = out / "tetra3_hip_10_50"
+    db = hip_main.parent / f"tetra3_hip_{fov_range[0]:g}_{fov_range[1]:g}"
     t = tetra3.Tetra3(load_database=None)
     t0 = time.perf_counter()
     if not db.with_suffix(".npz").is_file():
-        t.generate_database(max_fov=50.0, min_fov=10.0, star_catalog=str(hip_main), save_as=str(db),
-                            epoch_proper_motion=None)
+        t.generate_database(max_fov=float(fov_range[1]), min_fov=float(fov_range[0]), star_catalog=str(hip_main),
+                            save_as=str(db), epoch_proper_motion=None)
         built = time.perf_counter() - t0
     else:
         built = None
@@ -53,12 +53,14 @@ def tetra3_db(hip_main: Path, out: Path):
 def run_tetra3(t3, plate):
     xy = np.asarray(plate["xy_mm"])
     order = np.argsort(-np.asarray(plate["flux"]))
-    n_px = plate["plate_mm"] / PIXEL_MM
+    pix = plate.get("pixel_mm", PIXEL_MM)
+    # a square plate of plate_mm, or a sensor of size_px (columns, rows) of pixel_mm
+    nx, ny = plate.get("size_px") or (plate["plate_mm"] / pix, plate["plate_mm"] / pix)
     t0 = time.perf_counter()
     for flip in (1, -1):
         # tetra3 centroids are (y, x) pixels from the top-left corner
-        cen = np.c_[n_px / 2 + flip * xy[order, 1] / PIXEL_MM, n_px / 2 + xy[order, 0] / PIXEL_MM]
-        res = t3.solve_from_centroids(cen, (n_px, n_px), fov_estimate=plate["fov_deg"], fov_max_error=plate["fov_deg"] * 0.1,
+        cen = np.c_[ny / 2 + flip * xy[order, 1] / pix, nx / 2 + xy[order, 0] / pix]
+        res = t3.solve_from_centroids(cen, (ny, nx), fov_estimate=plate["fov_deg"], fov_max_error=plate["fov_deg"] * 0.1,
                                       distortion=(-0.05, 0.05), solve_timeout=2000)
         if res.get("RA") is not None:
             return res["RA"], res["Dec"], flip, time.perf_counter() - t0
@@ -88,8 +90,9 @@ def main(argv):
     out = results_json.parent
     results = {}
     try:
-        t3, built, mb = tetra3_db(hip_main, out)
-        print(f"tetra3 database (cedar-solve) for 10-50 deg fields: "
+        fov_range = data.get("fov_range_deg", (10.0, 50.0))
+        t3, built, mb = tetra3_db(hip_main, out, fov_range)
+        print(f"tetra3 database (cedar-solve) for {fov_range[0]:g}-{fov_range[1]:g} deg fields: "
               f"{'built in %.1f s, ' % built if built else 'cached, '}{mb:.1f} MB")
         r = {"ok": [], "wrong": [], "seconds": [], "null_accepted": []}
         for p in data["plates"]:

@@ -233,3 +233,87 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     info = {"fwhm_px": fwhm, "peak_density": peak, "saturated": saturated, "fog": fog,
             "dust": specks, "hairs": hairs, "shape": shape}
     return counts, info
+
+
+# --------------------------------------------------------------------------------------------
+# Small digital cameras: undersampled Moffat images with coma, hot pixels (issue 16)
+# --------------------------------------------------------------------------------------------
+
+def moffat_alpha_px(fwhm_px, beta):
+    """Core width ``alpha`` (px) of a Moffat profile ``(1 + r^2/alpha^2)^-beta`` of the given FWHM."""
+    return np.asarray(fwhm_px, float) / (2.0 * np.sqrt(2.0 ** (1.0 / np.asarray(beta, float)) - 1.0))
+
+
+def add_moffats(image, col, row, flux, fwhm_px, beta, half: int, *, coma=None, n_sub: int = 11) -> np.ndarray:
+    """Add pixel-integrated circular Moffat profiles to ``image`` in place (vectorised stamps).
+
+    Each pixel receives the integral of the profile over its area (midpoint
+    rule on ``n_sub x n_sub`` sub-pixels: at FWHM 1.2 px and the default 11,
+    within 0.12 % of the peak; 0.33 % with 7). The profile is normalised to ``flux`` over the
+    plane; the stamp of ``2 half + 1`` pixels keeps most of it (Moffat wings
+    beyond it are dropped, as on a real sky background they are lost).
+
+    Parameters
+    ----------
+    image : 2-D float array, modified in place.
+    col, row : (N,) profile centres, px (the true positions).
+    flux : (N,) integral of the profile, image units.
+    fwhm_px, beta : scalars or (N,): FWHM (px) and Moffat exponent (2.5-4 for real optics).
+    half : stamp half-size, px.
+    coma : optional (N, 3) ``(fraction, dx_px, dy_px)``: a second, 1.6 times wider
+        profile carrying that fraction of the flux, centred at the offset (the
+        comatic tail pointing away from the axis). The true position stays at
+        ``(col, row)``: a centroid is pulled by ``fraction * offset``.
+
+    Returns
+    -------
+    ndarray (N,)
+        Each profile's value in the pixel nearest its centre (image units).
+    """
+    col = np.asarray(col, float)
+    row = np.asarray(row, float)
+    n = col.size
+    if n == 0:
+        return np.zeros(0)
+    flux = np.broadcast_to(np.asarray(flux, float), (n,))
+    fwhm = np.broadcast_to(np.asarray(fwhm_px, float), (n,))
+    beta = np.broadcast_to(np.asarray(beta, float), (n,))
+    nrow, ncol = image.shape
+    offs = np.arange(-half, half + 1)
+    c0 = np.rint(col).astype(np.int64)
+    r0 = np.rint(row).astype(np.int64)
+    sub = (np.arange(n_sub) + 0.5) / n_sub - 0.5
+
+    def stamp(dx, dy, width, frac):
+        alpha = moffat_alpha_px(width, beta)[:, None, None, None, None]
+        b = beta[:, None, None, None, None]
+        # dx, dy: (N,) offsets of the profile centre from the stamp's central pixel
+        xs = (offs[None, None, :, None, None] + sub[None, None, None, None, :] - dx[:, None, None, None, None])
+        ys = (offs[None, :, None, None, None] + sub[None, None, None, :, None] - dy[:, None, None, None, None])
+        norm = (b - 1.0) / (np.pi * alpha**2)                     # unit integral over the plane
+        prof = norm * (1.0 + (xs**2 + ys**2) / alpha**2) ** (-b)
+        return (frac * flux)[:, None, None] * prof.mean(axis=(3, 4))
+
+    dxc, dyc = col - c0, row - r0
+    if coma is None:
+        vals = stamp(dxc, dyc, fwhm, np.ones(n))
+    else:
+        coma = np.asarray(coma, float).reshape(n, 3)
+        f = np.clip(coma[:, 0], 0.0, 1.0)
+        vals = stamp(dxc, dyc, fwhm, 1.0 - f) + stamp(dxc + coma[:, 1], dyc + coma[:, 2], 1.6 * fwhm, f)
+    rr = np.broadcast_to((r0[:, None] + offs)[:, :, None], vals.shape)
+    cc = np.broadcast_to((c0[:, None] + offs)[:, None, :], vals.shape)
+    inside = (rr >= 0) & (rr < nrow) & (cc >= 0) & (cc < ncol)
+    np.add.at(image.reshape(-1), rr[inside] * ncol + cc[inside], vals[inside].astype(image.dtype))
+    return vals[:, half, half]
+
+
+def add_hot_pixels(image, n: int, rng, *, level=(0.2, 1.0)) -> np.ndarray:
+    """Set ``n`` random single pixels to between ``level[0]`` and ``level[1]`` of the image's maximum value
+    (hot pixels of a CMOS sensor: one pixel wide, so sharper than any star). Returns (n, 2) (col, row)."""
+    nrow, ncol = image.shape
+    cols = rng.integers(0, ncol, n)
+    rows = rng.integers(0, nrow, n)
+    top = float(np.iinfo(image.dtype).max) if np.issubdtype(image.dtype, np.integer) else float(image.max())
+    image[rows, cols] = np.maximum(image[rows, cols], (rng.uniform(*level, n) * top).astype(image.dtype))
+    return np.c_[cols, rows]

@@ -24,8 +24,14 @@ def resolve_camera(cfg: dict) -> Camera:
     spec = str(cfg["camera"])
     base = cfg.get("base_dir")
     if base and Path(spec).suffix and not Path(spec).is_absolute() and (Path(base) / spec).is_file():
-        return load_camera(Path(base) / spec)
-    return load_camera(spec)
+        cam = load_camera(Path(base) / spec)
+    else:
+        cam = load_camera(spec)
+    if cam.mag_limit is None:  # the photographic simulator sets its density scale by the camera's depth
+        from pipeline.errors import ConfigError
+        raise ConfigError(cam.source, "the plate simulator needs the camera's mag_limit (the plates' depth); "
+                                      "small-camera frames: pipeline.simulate.smallcam")
+    return cam
 
 
 def _round_epoch(mjd_utc: float) -> str:
