@@ -33,6 +33,9 @@ CAMERA_KEYS = {
     "axis_uncertainty_deg": (float, 3.0, "how far the approximate axis may be off, degrees"),
     "terms": (dict, None, "extra plate terms, off unless switched on"),
     "certificate": (dict, None, "laboratory certificate: r_mm, dr_um lists, use start|prior|fixed, sigma_um, degree"),
+    "error_model": (dict, None, "centroid error model of a scan, pooled over a series: {s_floor_um, k} in "
+                                "sigma^2 = s_floor^2 + k^2 sigma_formal^2; default estimated per plate "
+                                "(docs/errormodel.md)"),
 }
 EMULSION_KEYS = {"colour_coeff": 0.8, "zero_mag": -0.11, "bv_default": 0.6}
 TERM_KEYS = {
@@ -57,6 +60,7 @@ class Camera:
     terms: dict = field(default_factory=lambda: dict(TERM_KEYS))
     certificate: dict | None = None
     emulsion: dict = field(default_factory=lambda: dict(EMULSION_KEYS))
+    error_model: dict | None = None
     source: str = ""
 
     @property
@@ -121,6 +125,13 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
             raise ConfigError(source, f"emulsion key '{k}' must be a number")
         emulsion[k] = float(v)
     values["emulsion"] = emulsion
+    em = values.get("error_model")
+    if em is not None:
+        bad = sorted(set(em) - {"s_floor_um", "k", "source"})
+        if bad or not all(isinstance(em.get(k), (int, float)) and not isinstance(em.get(k), bool)
+                          and em.get(k) >= 0 for k in ("s_floor_um", "k")):
+            raise ConfigError(source, "error_model needs numbers s_floor_um >= 0 and k >= 0 (and optionally "
+                                      "a source string)")
     if values.get("certificate") is not None:
         from pipeline.certificate import validate_certificate
         values["certificate"] = validate_certificate(values["certificate"], str(source), values.get("max_degree", 9))

@@ -195,9 +195,23 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
+    emodel = {"source": "none", "model": None}
+    if meta.pixsize_um:  # centroids of a scan: their formal errors -> the error model (pipeline/errormodel.py)
+        from pipeline import errormodel
+        try:
+            fit, trials, obs, emodel = errormodel.refit_with_model(
+                obs, fit, trials, lambda o: _adjust(o, ident, cam, degree=degree, fixed=fixed, cert=cert),
+                camera_model=errormodel.from_config(cam.error_model))
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            emodel = {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]}
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
+    for col, s in (("sigma_model_x_um", obs.sigma_x_um), ("sigma_model_y_um", obs.sigma_y_um)):
+        table[col] = np.full(len(table), np.nan)   # the errors the adjustment used (sigma_x_um: formal)
+        table[col][det] = s
+        table[col].unit = "um"
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["certificate"] = cert
+    solution["error_model"] = emodel
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
 

@@ -11,7 +11,13 @@ like, and the simulated plates of photographic cameras do not show:
 * undersampled star images, FWHM 1-2 px, with Moffat wings (beta 2.5-4) and
   a comatic tail growing toward the corners;
 * a linear sensor: sky background, Poisson and read noise, a full well, and
-  hot pixels (single bright pixels, sharper than any star).
+  hot pixels (single bright pixels, sharper than any star);
+* image motion: through a 25 mm aperture in a short exposure the atmosphere
+  moves each star's image by an arcsecond or two, differently for stars
+  degrees apart (anisoplanatism). At 40"/px that is a flux-independent
+  scatter of ~0.05 px, the floor of the error model (docs/errormodel.md);
+  ``jitter_px`` is its rms per coordinate. The truth stays the undisturbed
+  position.
 
 :func:`draw_field` gives the truth (pointing, site, epoch, star positions)
 with the simulator's own geometry (``pipeline.simulate.geometry``, shared
@@ -45,6 +51,7 @@ FRAME_DEFAULTS = {
     "full_well_e": 60000.0,
     "bias_adu": 500.0,
     "n_hot": 30,
+    "jitter_px": 0.05,         # image motion, rms per coordinate, px (flux-independent)
     "fainter_mag": 1.5,        # stars rendered this far below the depth (sub-threshold, as on the sky)
 }
 
@@ -87,14 +94,15 @@ def render_frame(x_mm, y_mm, mag, size_mm, rng, **frame):
     col, row = mm_to_pixel(x_mm, y_mm, shape, f["pixel_um"])
     flux = star_flux_e(mag, f["depth_mag"], f["fwhm_px"], f["sky_e"], f["read_e"])
     coma = coma_of(x_mm, y_mm, size_mm, f["coma_corner"], f["coma_offset_px"]) if f["coma_corner"] > 0 else None
+    jitter = rng.normal(0.0, f["jitter_px"], (2, len(col))) if f["jitter_px"] > 0 else np.zeros((2, len(col)))
     electrons = np.full(shape, f["sky_e"], np.float64)
-    peak = add_moffats(electrons, col, row, flux, f["fwhm_px"], f["beta"], half=7, coma=coma)
+    peak = add_moffats(electrons, col + jitter[0], row + jitter[1], flux, f["fwhm_px"], f["beta"], half=7, coma=coma)
     electrons = rng.poisson(np.clip(electrons, 0, None)).astype(np.float64)
     electrons += rng.normal(0.0, f["read_e"], shape)
     electrons = np.minimum(electrons, f["full_well_e"])
     counts = np.clip(np.rint(electrons / f["gain_e_per_adu"] + f["bias_adu"]), 0, 65535).astype(np.uint16)
     hot = add_hot_pixels(counts, int(f["n_hot"]), rng, level=(0.05, 0.9))
-    info = {"flux_e": flux, "peak_e": peak, "saturated": peak + f["sky_e"] >= f["full_well_e"],
+    info = {"flux_e": flux, "peak_e": peak, "jitter_px": jitter.T, "saturated": peak + f["sky_e"] >= f["full_well_e"],
             "coma": coma, "hot": hot, "shape": shape, "frame": f}
     return counts, info
 

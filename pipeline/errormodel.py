@@ -1,0 +1,260 @@
+"""The error model of measured star positions: variance components per plate, pooled per camera.
+
+The formal error of a centroid (from the covariance of the PSF fit) knows the
+photon and background noise only. On real, undersampled star images the
+scatter is larger and has a floor: the pixel-phase bias of the centroid,
+the PSF's departure from the fitted profile (Moffat wings, coma), sensor
+response, seeing. The model (docs/errormodel.md)
+
+    sigma_i^2 = s_floor^2 + k^2 sigma_formal,i^2        (each coordinate)
+
+has two variance components, ``theta = (s_floor^2, k^2)``. They are
+estimated from the residuals of the adjustment over the used stars by
+Förstner's iterative estimator (the REML/MINQUE fixed point for a diagonal
+covariance): with weights ``w_i = 1/sigma_i^2`` of the current components,
+residuals ``v`` of the linearised adjustment at those weights and their
+redundancy numbers ``r_i = w_i (Q_vv)_ii``,
+
+    theta_k <- theta_k * sum_i w_i^2 T_k,i v_i^2 / sum_i w_i T_k,i r_i,
+
+``T_1 = 1``, ``T_2 = sigma_formal^2``. At the fixed point the expected
+value of each quadratic form equals its observed value (``E[v_i^2] =
+sigma_i^2 r_i``). The standard errors of the components come from the
+inverse of the REML information ``S_kl = 1/2 sum_i w_i^2 T_k,i T_l,i r_i^2``
+(the diagonal part of ``tr(W T_k W Q_vv W T_l W Q_vv)``).
+
+The formal errors stay beside the model (``sigma_x_um`` of the star table);
+the adjustment is repeated with the model's errors. A per-plate estimate
+makes the plate's variance factor ~1 by construction: what it then tests is
+the *shape* of the model (floor versus flux dependence). A pooled camera
+model (:func:`pool`, over the plates of a series) written into the camera
+config (``error_model``) is applied unchanged, and the global test then
+tests it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MODEL = "sigma^2 = s_floor^2 + k^2 sigma_formal^2"
+
+
+@dataclass
+class ErrorModel:
+    """Variance components of the measured coordinates (um, dimensionless)."""
+
+    s_floor_um: float
+    k: float
+    s_floor_std_um: float = float("nan")
+    k_std: float = float("nan")
+    n_obs: int = 0
+    redundancy: float = 0.0
+    iterations: int = 0
+    converged: bool = True
+    source: str = "plate"           # "plate" (estimated here), "camera" (pooled, given), "none"
+    notes: list = field(default_factory=list)
+
+    def sigma_um(self, sigma_formal_um) -> np.ndarray:
+        """Modelled standard errors of coordinates of the given formal errors, um."""
+        s = np.asarray(sigma_formal_um, float)
+        return np.sqrt(self.s_floor_um**2 + self.k**2 * s**2)
+
+    def to_dict(self) -> dict:
+        return {"model": MODEL, "source": self.source, "s_floor_um": self.s_floor_um,
+                "s_floor_std_um": self.s_floor_std_um, "k": self.k, "k_std": self.k_std,
+                "n_obs": self.n_obs, "redundancy": self.redundancy, "iterations": self.iterations,
+                "converged": self.converged, "notes": list(self.notes)}
+
+
+def estimate_components(v_um, sigma_formal_um, design_um, *, max_iter: int = 200, tol: float = 1e-8,
+                        min_spread: float = 0.15) -> ErrorModel:
+    """Estimate ``s_floor`` and ``k`` from residuals of a least-squares adjustment.
+
+    Parameters
+    ----------
+    v_um : (n,) residuals observed - computed at the solution, um (x and y stacked).
+    sigma_formal_um : (n,) formal standard errors of the same observations, um.
+    design_um : (n, u) partial derivatives of the computed observations by the unknowns, um per unit.
+    max_iter, tol : iterations of the fixed point at most, and the relative change that stops it.
+    min_spread : below this coefficient of variation of ``sigma_formal^2`` the two components cannot be
+        told apart (all stars alike): ``k`` alone is estimated, the floor set to 0 (noted).
+
+    Returns
+    -------
+    ErrorModel (``source = "plate"``).
+    """
+    l = np.asarray(v_um, float)
+    s2 = np.asarray(sigma_formal_um, float) ** 2
+    A = np.asarray(design_um, float)
+    n, u = A.shape
+    if n - u < 3:
+        raise ValueError(f"too few observations ({n}) for {u} unknowns and two variance components")
+    # the linearised problem about the solution: any weights give v = l - A dx(W)
+    T = np.c_[np.ones(n), s2]
+    notes = []
+    two = float(np.std(s2) / np.mean(s2)) >= min_spread
+    if not two:
+        notes.append(f"formal errors nearly equal (spread {np.std(s2) / np.mean(s2):.2f}): floor not "
+                     f"separable from k; k alone estimated")
+        T = T[:, 1:]
+    theta = np.full(T.shape[1], 1.0)
+    theta[0] = np.mean(s2) if two else 1.0
+    if two:
+        theta = np.array([0.5 * np.mean(s2), 0.5])
+    converged = False
+    for it in range(1, max_iter + 1):
+        var = T @ theta
+        w = 1.0 / var
+        Aw = A * w[:, None]
+        N = A.T @ Aw
+        Ninv = np.linalg.inv(N)
+        v = l - A @ (Ninv @ (Aw.T @ l))
+        h = np.einsum("ij,jk,ik->i", A, Ninv, A) * w           # hat-matrix diagonal
+        r = 1.0 - h                                             # redundancy numbers
+        num = (w**2 * v**2) @ T
+        den = (w * r) @ T
+        new = theta * num / den
+        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * np.max(np.abs(theta))))
+        theta = new
+        if done:
+            converged = True
+            break
+    var = T @ theta
+    w = 1.0 / var
+    A_w = A * w[:, None]
+    h = np.einsum("ij,jk,ik->i", A, np.linalg.inv(A.T @ A_w), A) * w
+    r = 1.0 - h
+    S = 0.5 * np.einsum("ik,il->kl", (w * r)[:, None] * T, (w * r)[:, None] * T)
+    try:
+        cov = np.linalg.inv(S)
+    except np.linalg.LinAlgError:
+        cov = np.full((len(theta), len(theta)), np.nan)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    if two:
+        floor2, k2 = theta
+        sf2, sk2 = std
+    else:
+        floor2, k2, sf2, sk2 = 0.0, theta[0], float("nan"), std[0]
+    s_floor = math.sqrt(max(floor2, 0.0))
+    k = math.sqrt(max(k2, 0.0))
+    # standard errors of the square roots by the delta method
+    # (near a floor of zero the delta method fails: the std of the floor's square root is then sqrt(std^2))
+    s_floor_std = (sf2 / (2 * s_floor) if s_floor > math.sqrt(sf2) else math.sqrt(sf2)) if np.isfinite(sf2) \
+        else float("nan")
+    k_std = sk2 / (2 * k) if k > 0 else float("nan")
+    if two and s_floor < 2.0 * (s_floor_std if np.isfinite(s_floor_std) else 0.0):
+        notes.append("floor not significant (< 2 std)")
+    return ErrorModel(s_floor_um=s_floor, k=k, s_floor_std_um=float(s_floor_std), k_std=float(k_std), n_obs=n,
+                      redundancy=float(r.sum()), iterations=it, converged=converged, source="plate", notes=notes)
+
+
+def plate_design(obs, fit):
+    """Residuals (um), formal errors (um) and design matrix (um per unit) of a fit's used stars, x then y."""
+    from pipeline import adjust
+
+    _, _, Jx, Jy = adjust._stack(obs, fit.params, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
+    u = fit.used
+    v = np.r_[fit.vx_um[u], fit.vy_um[u]]
+    s = np.r_[obs.sigma_x_um[u], obs.sigma_y_um[u]]
+    A = np.r_[Jx[u], Jy[u]] * 1000.0
+    return v, s, A
+
+
+def with_sigmas(obs, sigma_x_um, sigma_y_um):
+    """A copy of the observations with other standard errors."""
+    import dataclasses
+
+    return dataclasses.replace(obs, sigma_x_um=np.asarray(sigma_x_um, float), sigma_y_um=np.asarray(sigma_y_um, float))
+
+
+def from_config(d: dict | None) -> ErrorModel | None:
+    """A camera's pooled model (camera config ``error_model: {s_floor_um, k}``), or None."""
+    if not d:
+        return None
+    return ErrorModel(s_floor_um=float(d["s_floor_um"]), k=float(d["k"]), s_floor_std_um=float("nan"),
+                      k_std=float("nan"), source="camera", notes=[str(d.get("source", "camera config"))])
+
+
+def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | None = None, rounds: int = 2):
+    """Estimate (or apply) the error model and repeat the adjustment with its errors.
+
+    Parameters
+    ----------
+    obs : adjust.Observations with the formal errors.
+    fit, trials : the adjustment with the formal errors.
+    adjust_fn : ``obs -> (fit, trials)``, the same adjustment the plate had (degree selection included).
+    camera_model : a pooled model to apply unchanged (then the global test tests it); default: estimate.
+    rounds : estimates at most (each after a repeated adjustment, whose data snooping may change the used
+        stars).
+
+    Returns
+    -------
+    (fit, trials, obs with the modelled errors, block for solution.json ``error_model``)
+    """
+    chi2, dof, p = fit.global_test()
+    formal = {"variance_factor": fit.variance_factor, "global_test": {"chi2": chi2, "dof": dof, "p": p},
+              "rms_standardised": _rms_std(fit), "n_used": fit.n_used}
+    em = camera_model
+    obs_m = obs
+    if em is not None:
+        obs_m = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
+        fit, trials = adjust_fn(obs_m)
+    else:
+        for _ in range(rounds):
+            prev = em
+            # residuals of the fit at any weights determine those at others (the linearised problem);
+            # the components are of the formal errors
+            em = estimate_components(*plate_design(obs, fit))
+            if prev is not None:
+                em.iterations += prev.iterations
+            obs_m = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
+            fit, trials = adjust_fn(obs_m)
+            if prev is not None and abs(em.k - prev.k) < 0.02 * max(em.k, 1e-9) and \
+                    abs(em.s_floor_um - prev.s_floor_um) < 0.02 * max(em.s_floor_um, 1e-3):
+                break
+    chi2, dof, p = fit.global_test()
+    block = em.to_dict()
+    block.update({"formal": formal,
+                  "modelled": {"variance_factor": fit.variance_factor,
+                               "global_test": {"chi2": chi2, "dof": dof, "p": p},
+                               "rms_standardised": _rms_std(fit), "n_used": fit.n_used},
+                  "sigma_um_median": float(np.median(np.r_[obs_m.sigma_x_um, obs_m.sigma_y_um])),
+                  "sigma_formal_um_median": float(np.median(np.r_[obs.sigma_x_um, obs.sigma_y_um]))})
+    return fit, trials, obs_m, block
+
+
+def _rms_std(fit) -> float:
+    """RMS of the standardised residuals of the used stars, with the a-priori errors (not rescaled by the
+    variance factor): ~1 when the errors are honest."""
+    u = fit.used
+    s = math.sqrt(fit.variance_factor)
+    w = np.r_[fit.wx[u], fit.wy[u]] * s
+    return float(np.sqrt(np.mean(w**2)))
+
+
+def pool(models: list[dict]) -> dict:
+    """Pool per-plate models of one camera (the ``error_model`` blocks of its plates) into one.
+
+    Each component is averaged with weights from its standard error (plates
+    without one get the median weight); the spread between plates is
+    reported beside the pooled standard error: a spread much larger than the
+    standard errors says the camera's error model changes from night to
+    night (seeing, focus) and a pooled model should not be applied.
+    """
+    rows = [m for m in models if m and m.get("source") == "plate" and np.isfinite(m.get("k", np.nan))]
+    if not rows:
+        return {}
+    out = {"model": MODEL, "source": "pooled", "n_plates": len(rows)}
+    for key, skey in (("s_floor_um", "s_floor_std_um"), ("k", "k_std")):
+        val = np.array([r[key] for r in rows], float)
+        std = np.array([r.get(skey, np.nan) for r in rows], float)
+        ok = np.isfinite(std) & (std > 0)
+        w = np.where(ok, 1.0 / np.where(ok, std, 1.0) ** 2, np.nan)
+        w = np.where(np.isfinite(w), w, np.nanmedian(w) if ok.any() else 1.0)
+        mean = float(np.sum(w * val) / np.sum(w))
+        out[key] = mean
+        out[skey] = float(1.0 / math.sqrt(np.sum(w))) if ok.any() else float("nan")
+        out[key + "_spread"] = float(np.std(val, ddof=1)) if len(val) > 1 else float("nan")
+    return out

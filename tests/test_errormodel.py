@@ -1,0 +1,98 @@
+"""Variance components of the centroid errors: Monte Carlo against the truth and the reported errors; pooling;
+a small-camera frame through the whole reduction."""
+import numpy as np
+import pytest
+
+from pipeline import errormodel
+
+
+def _problem(rng, n=300, u=8):
+    A = rng.normal(0, 1, (n, u))
+    s_formal = rng.uniform(0.1, 1.5, n)          # faint and bright stars: the two components separate
+    return A, s_formal
+
+
+def test_components_recovered_and_their_errors_honest():
+    rng = np.random.default_rng(5)
+    A, s = _problem(rng)
+    floor, k = 0.4, 1.6
+    sig = np.sqrt(floor**2 + k**2 * s**2)
+    est = []
+    for _ in range(150):
+        y = A @ rng.normal(0, 1, A.shape[1]) + rng.normal(0, sig)
+        x, *_ = np.linalg.lstsq(A / s[:, None], y / s, rcond=None)
+        em = errormodel.estimate_components(y - A @ x, s, A)
+        assert em.converged
+        est.append((em.s_floor_um, em.k, em.s_floor_std_um, em.k_std))
+    est = np.array(est)
+    n = len(est)
+    # unbiased within the Monte Carlo's own error, and the reported standard errors match the scatter
+    assert abs(est[:, 0].mean() - floor) < 3 * est[:, 0].std() / np.sqrt(n) + 0.01
+    assert abs(est[:, 1].mean() - k) < 3 * est[:, 1].std() / np.sqrt(n) + 0.005
+    assert np.median(est[:, 2]) == pytest.approx(est[:, 0].std(), rel=0.25)
+    assert np.median(est[:, 3]) == pytest.approx(est[:, 1].std(), rel=0.25)
+
+
+def test_equal_formal_errors_give_k_alone():
+    rng = np.random.default_rng(1)
+    A = rng.normal(0, 1, (200, 6))
+    s = np.full(200, 0.5)
+    y = rng.normal(0, 1.5, 200)
+    x, *_ = np.linalg.lstsq(A, y, rcond=None)
+    em = errormodel.estimate_components(y - A @ x, s, A)
+    assert em.s_floor_um == 0.0 and em.notes
+    # one component: k^2 is the variance factor v'Pv / (n - u) exactly
+    v = y - A @ x
+    assert em.k**2 == pytest.approx(np.sum((v / s) ** 2) / (200 - 6), rel=1e-6)
+
+
+def test_pool_weights_by_standard_error():
+    m = [{"source": "plate", "s_floor_um": 0.3, "s_floor_std_um": 0.1, "k": 1.0, "k_std": 0.1},
+         {"source": "plate", "s_floor_um": 0.6, "s_floor_std_um": 0.2, "k": 2.0, "k_std": 0.2},
+         {"source": "none"}]
+    p = errormodel.pool(m)
+    assert p["n_plates"] == 2
+    assert p["s_floor_um"] == pytest.approx((0.3 / 0.01 + 0.6 / 0.04) / (1 / 0.01 + 1 / 0.04))
+    assert p["k_std"] == pytest.approx(1 / np.sqrt(1 / 0.01 + 1 / 0.04))
+    assert p["k_spread"] == pytest.approx(np.std([1.0, 2.0], ddof=1))
+    em = errormodel.from_config({"s_floor_um": 0.3, "k": 2.0})
+    assert em.sigma_um([0.4]) == pytest.approx([np.hypot(0.3, 0.8)])
+
+
+def _frame(tmp_path, seed, jitter_px=0.06):
+    from pipeline.config import load_camera
+    from pipeline.simulate import smallcam
+
+    cam = load_camera("cmos-35mm")
+    rng = np.random.default_rng(seed)
+    fr = {"depth_mag": 8.5, "fwhm_px": 1.4, "beta": 3.0, "coma_corner": 0.2, "sky_e": 30.0, "read_e": 3.0,
+          "jitter_px": jitter_px}
+    t = smallcam.draw_field(rng, cam, depth_mag=8.5, parity=1, A=[150.0])
+    counts, _ = smallcam.render_frame(t["x_mm"], t["y_mm"], t["mag"], cam.plate_size_mm, rng, **fr)
+    path = tmp_path / f"frame{seed}.fits"
+    smallcam.write_fits(path, counts, t, 6.9, plate=f"frame{seed}")
+    return path, cam
+
+
+@pytest.mark.skipif(not __import__("pipeline.catalog", fromlist=["x"]).default_catalog_path().is_file(),
+                    reason="catalogue not built")
+def test_undersampled_moffat_frames_floor_found_and_model_holds_on_another_frame(tmp_path):
+    """Frames with FWHM 1.4 px Moffat images and 0.06 px image motion: the formal errors fail the global test,
+    the estimated floor is the image motion, and that model applied to another frame gives standardised
+    residuals of RMS 0.9-1.1."""
+    import dataclasses
+
+    from pipeline.reduce import reduce_plate
+
+    path, cam = _frame(tmp_path, 0)
+    red = reduce_plate(path, camera=cam)
+    em = red.solution["error_model"]
+    assert em["source"] == "plate" and em["formal"]["variance_factor"] > 1.5 and em["formal"]["global_test"]["p"] < 1e-3
+    assert abs(em["s_floor_um"] - 0.06 * 6.9) < 3 * em["s_floor_std_um"]
+    assert 0.9 < em["modelled"]["rms_standardised"] < 1.1
+    assert "sigma_model_x_um" in red.stars.colnames
+    path2, _ = _frame(tmp_path, 1)
+    cam2 = dataclasses.replace(cam, error_model={"s_floor_um": em["s_floor_um"], "k": em["k"]})
+    em2 = reduce_plate(path2, camera=cam2).solution["error_model"]
+    assert em2["source"] == "camera" and em2["formal"]["variance_factor"] > 1.5
+    assert 0.9 < em2["modelled"]["rms_standardised"] < 1.1 and em2["modelled"]["global_test"]["p"] > 0.01
