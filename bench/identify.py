@@ -16,8 +16,9 @@ in one direction: star density and brightness real, patterns foreign).
 (``configs/cameras/cmos-35mm.yaml``: 35 mm lens, 1024 x 768 px of 6.9 um,
 11.4 x 8.6 deg, no ``mag_limit``) rendered by ``pipeline.simulate.smallcam``
 (undersampled Moffat images, FWHM 1.2-2 px, beta 2.5-4, coma toward the
-corners, sky and read noise, 30 hot pixels), image depth drawn from 6.5 to 8.5
-mag (15 to 150 stars) independently of any catalogue depth, detected by
+corners, sky and read noise, 30 hot pixels, image motion), lenses of 28, 35
+and 50 mm (fields 14.3, 11.4, 8.1 deg), image depth drawn from 6.5 to 8.5
+mag and frames kept with 15-120 stars detected independently of any catalogue depth, detected by
 ``pipeline.detect.detect_stars``; both solvers get the same detections
 (hot pixels dropped by their width, ``pipeline.detect.hotpixels``), tetra3
 its own database for 7-18 degree fields in the camera's magnitude.
@@ -158,6 +159,8 @@ def solve_ours(cat, cone, indexes, xy, flux, truth):
 SMALL_CAMERA = "cmos-35mm"
 SMALL_FOV_RANGE = (7.0, 18.0)
 SMALL_DEPTHS = (6.5, 8.5)      # image depth (S/N 5), mag: drawn uniformly
+SMALL_LENSES_MM = (28.0, 35.3, 50.0)
+SMALL_STARS = (15, 120)         # stars detected on a frame (issue 16's real frames: 14-115)
 
 
 def make_frame(rng, cam, parity):
@@ -198,7 +201,8 @@ def solve_small(cat, cone, xy, flux, truth):
     t0 = time.perf_counter()
     try:
         res = blind.identify_blind(xy, flux, catalog=cat, cone_index=cone, epoch_utc=Time(truth["epoch_utc"]),
-                                   site=site, weather=weather, camera=cam, emulsion=cam.emulsion_model)
+                                   site=site, weather=weather, camera=cam, emulsion=cam.emulsion_model,
+                                   fov_range_deg=SMALL_FOV_RANGE)
     except IdentificationError as exc:
         return None, time.perf_counter() - t0, str(exc)
     return res, time.perf_counter() - t0, ""
@@ -208,12 +212,23 @@ def main_small(args, out: Path, cat, cone) -> dict:
     """Small-camera frames, no magnitude setting: our blind identification beside tetra3 on the same detections."""
     from pipeline.config import load_camera
 
-    cam = load_camera(SMALL_CAMERA)
+    base = load_camera(SMALL_CAMERA)
     rng = np.random.default_rng(args.seed + 1000)
     t0 = time.perf_counter()
-    frames = [make_frame(rng, cam, -1 if k % 2 else 1) for k in range(args.frames)]
+    frames, redrawn = [], 0
+    while len(frames) < args.frames:
+        # lenses of 28, 35 and 50 mm on the same sensor: fields of 14.3, 11.4 and 8.1 degrees
+        k = len(frames)
+        cam = dataclasses.replace(base, c_mm=SMALL_LENSES_MM[k % len(SMALL_LENSES_MM)])
+        f = make_frame(rng, cam, -1 if (k // len(SMALL_LENSES_MM)) % 2 else 1)
+        if SMALL_STARS[0] <= f[2]["n_stars_detected"] <= SMALL_STARS[1]:
+            frames.append(f)
+        else:
+            redrawn += 1
+    cam = base
     print(f"\n== small camera ({cam.name}, {cam.plate_size_mm[0]:.2f} x {cam.plate_size_mm[1]:.2f} mm, "
-          f"c {cam.c_mm} mm, no mag_limit): {len(frames)} frames rendered and detected in "
+          f"lenses {', '.join(f'{c:g}' for c in SMALL_LENSES_MM)} mm, no mag_limit): {len(frames)} frames with "
+          f"{SMALL_STARS[0]}-{SMALL_STARS[1]} stars detected ({redrawn} others redrawn), rendered and detected in "
           f"{time.perf_counter() - t0:.0f} s; detections {min(len(f[0]) for f in frames)}-"
           f"{max(len(f[0]) for f in frames)}, of them stars {min(f[2]['n_stars_detected'] for f in frames)}-"
           f"{max(f[2]['n_stars_detected'] for f in frames)}")
@@ -237,6 +252,7 @@ def main_small(args, out: Path, cat, cone) -> dict:
             wrong = not ok
             depth = res.search.get("depth_mag")
         rows.append({"frame": k, "depth_mag": truth["depth_mag"], "n_det": len(xy), "ok": ok, "wrong": wrong,
+                     "c_mm": truth["camera"].c_mm, "fov_deg": truth["fov_deg"],
                      "seconds": sec, "n_matched": n_match, "n_wrong_ids": n_bad, "why": why,
                      "index_depth_mag": depth, **truth["frame"]})
     ok = np.array([r["ok"] for r in rows])
@@ -252,7 +268,8 @@ def main_small(args, out: Path, cat, cone) -> dict:
                   f"{depths}")
     for r in rows:
         if not r["ok"]:
-            print(f"  failed: frame {r['frame']} depth {r['depth_mag']:.2f} n_det {r['n_det']}: {r['why'] or 'wrong'}")
+            print(f"  failed: frame {r['frame']} field {r['fov_deg']:.1f} deg depth {r['depth_mag']:.2f} "
+                  f"n_det {r['n_det']}: {r['why'] or 'wrong'}")
     result = {"frames": rows}
     if not args.no_peers and PEER_PY.is_file():
         peers = run_peers(out, [(xy, flux, {**t, "ra_deg": t["ra_deg"], "dec_deg": t["dec_deg"]})

@@ -177,7 +177,27 @@ def from_config(d: dict | None) -> ErrorModel | None:
                       k_std=float("nan"), source="camera", notes=[str(d.get("source", "camera config"))])
 
 
-def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | None = None, rounds: int = 2):
+def phase_bias(v_um, sigma_um, phase):
+    """Amplitude (um) of a pixel-phase bias ``a sin(2 pi phase)`` in residuals, its standard error (um,
+    scaled by the residuals' own variance factor) and t = a / std.
+
+    ``phase``: measured position minus the nearest pixel centre, px (-0.5..0.5), stacked like ``v_um``.
+    On undersampled images a Gaussian centroid is pulled toward or away from the pixel centre
+    (bench/pixel_phase.py); the sine is the first Fourier term of that periodic error, odd in the phase."""
+    v = np.asarray(v_um, float)
+    w = 1.0 / np.asarray(sigma_um, float) ** 2
+    sn = np.sin(2.0 * np.pi * np.asarray(phase, float))
+    ssw = float(np.sum(w * sn * sn))
+    if ssw <= 0 or len(v) < 4:
+        return 0.0, float("inf"), 0.0
+    a = float(np.sum(w * v * sn) / ssw)
+    vf = float(np.sum(w * (v - a * sn) ** 2) / (len(v) - 1))
+    std = math.sqrt(vf / ssw)
+    return a, std, a / std
+
+
+def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | None = None, rounds: int = 2,
+                     phase=None, pixel_um=None, t_phase: float = 3.0):
     """Estimate (or apply) the error model and repeat the adjustment with its errors.
 
     Parameters
@@ -188,6 +208,10 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
     camera_model : a pooled model to apply unchanged (then the global test tests it); default: estimate.
     rounds : estimates at most (each after a repeated adjustment, whose data snooping may change the used
         stars).
+    phase : optional (phase_x, phase_y) of the stars (px, measured minus nearest pixel centre): the
+        pixel-phase bias is estimated from the formal fit's residuals and, where ``|t| > t_phase``, removed
+        from the positions (``a sin(2 pi phase)``) before the error model is estimated.
+    pixel_um : pixel size, um (for the report in px).
 
     Returns
     -------
@@ -196,6 +220,21 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
     chi2, dof, p = fit.global_test()
     formal = {"variance_factor": fit.variance_factor, "global_test": {"chi2": chi2, "dof": dof, "p": p},
               "rms_standardised": _rms_std(fit), "n_used": fit.n_used}
+    phase_block = None
+    if phase is not None:
+        px, py = (np.asarray(p, float) for p in phase)
+        u = fit.used
+        a, a_std, t = phase_bias(np.r_[fit.vx_um[u], fit.vy_um[u]], np.r_[obs.sigma_x_um[u], obs.sigma_y_um[u]],
+                                 np.r_[px[u], py[u]])
+        corrected = bool(abs(t) > t_phase)
+        phase_block = {"amplitude_um": a, "std_um": a_std, "t": t, "corrected": corrected,
+                       "amplitude_px": a / pixel_um if pixel_um else None, "t_limit": t_phase}
+        if corrected:
+            import dataclasses
+
+            obs = dataclasses.replace(obs, x_mm=obs.x_mm - a * np.sin(2 * np.pi * px) / 1000.0,
+                                      y_mm=obs.y_mm - a * np.sin(2 * np.pi * py) / 1000.0)
+            fit, trials = adjust_fn(obs)
     em = camera_model
     obs_m = obs
     if em is not None:
@@ -220,6 +259,7 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
                   "modelled": {"variance_factor": fit.variance_factor,
                                "global_test": {"chi2": chi2, "dof": dof, "p": p},
                                "rms_standardised": _rms_std(fit), "n_used": fit.n_used},
+                  "pixel_phase": phase_block,
                   "sigma_um_median": float(np.median(np.r_[obs_m.sigma_x_um, obs_m.sigma_y_um])),
                   "sigma_formal_um_median": float(np.median(np.r_[obs.sigma_x_um, obs.sigma_y_um]))})
     return fit, trials, obs_m, block

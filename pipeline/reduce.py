@@ -201,7 +201,9 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         try:
             fit, trials, obs, emodel = errormodel.refit_with_model(
                 obs, fit, trials, lambda o: _adjust(o, ident, cam, degree=degree, fixed=fixed, cert=cert),
-                camera_model=errormodel.from_config(cam.error_model))
+                camera_model=errormodel.from_config(cam.error_model), pixel_um=float(meta.pixsize_um[0]),
+                phase=[np.asarray(stars[c], float)[det] - np.rint(np.asarray(stars[c], float)[det])
+                       for c in ("col", "row")] if "col" in stars.colnames else None)
         except (np.linalg.LinAlgError, ValueError) as exc:
             emodel = {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]}
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)

@@ -96,3 +96,18 @@ def test_undersampled_moffat_frames_floor_found_and_model_holds_on_another_frame
     em2 = reduce_plate(path2, camera=cam2).solution["error_model"]
     assert em2["source"] == "camera" and em2["formal"]["variance_factor"] > 1.5
     assert 0.9 < em2["modelled"]["rms_standardised"] < 1.1 and em2["modelled"]["global_test"]["p"] > 0.01
+
+
+def test_pixel_phase_amplitude_and_its_error():
+    rng = np.random.default_rng(8)
+    est = []
+    for _ in range(200):
+        ph = rng.uniform(-0.5, 0.5, 300)
+        s = rng.uniform(0.2, 0.6, 300)
+        v = 0.1 * np.sin(2 * np.pi * ph) + rng.normal(0, s)
+        est.append(errormodel.phase_bias(v, s, ph))
+    a, std, t = np.array(est).T
+    assert a.mean() == pytest.approx(0.1, abs=3 * a.std() / np.sqrt(len(a)))
+    assert np.median(std) == pytest.approx(a.std(), rel=0.15)
+    a0, _, t0 = errormodel.phase_bias(np.zeros(10) + 1e-9, np.ones(10), np.zeros(10))
+    assert a0 == 0.0 and t0 == 0.0

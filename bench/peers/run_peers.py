@@ -72,8 +72,10 @@ def run_astroalign(plate):
 
     xy = np.asarray(plate["xy_mm"])
     order = np.argsort(-np.asarray(plate["flux"]))
-    src = xy[order][:60]
-    dst = np.asarray(plate["cat_xy_mm"])[:60]
+    # astroalign's tolerances are in the units it is given (2 units): pixels for a small camera's frame
+    unit = plate.get("pixel_mm", 1.0)
+    src = xy[order][:60] / unit
+    dst = np.asarray(plate["cat_xy_mm"])[:60] / unit
     t0 = time.perf_counter()
     for flip in (1, -1):
         try:
@@ -114,7 +116,7 @@ def main(argv):
             tf, flip, sec = run_astroalign(p)
             good = False
             if tf is not None:
-                centre = tf(np.array([[0.0, 0.0]]))[0]
+                centre = tf(np.array([[0.0, 0.0]]))[0] * p.get("pixel_mm", 1.0)
                 good = bool(np.hypot(*centre) < 0.01 * p["plate_mm"])
             r["ok"].append(good)
             r["wrong"].append(bool(tf is not None and not good))
