@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 from scipy import stats
 
-from pipeline import model
+from pipeline import errormodel, model
 from pipeline.errors import PipelineError
 from pipeline.files import atomic_folder, dump_json
 
@@ -374,6 +374,8 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
         "trends": series_trends(used_sols, D),
         "rho_range_cm": [rho_min, rho_max],
         "plates": plates,
+        # the centroid error model of the camera's scans (pipeline/errormodel.py; {} for star lists)
+        "error_model": errormodel.pool([s.get("error_model") for s in solutions if s["camera"] == camera]),
         "method": {"pooling": "full-covariance weighted mean", "homogeneity": "chi-square, p < 0.05 rejects",
                    "extra_variance": "diag(tau^2) by REML where the vector test rejects",
                    "outlier_bound": f"Mahalanobis^2 > chi2.ppf({OUTLIER_QUANTILE}, {m})"},
