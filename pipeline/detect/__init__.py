@@ -8,7 +8,7 @@ mesh), ``segment`` (matched filter, components, peaks), ``centroid`` (batched
 Gaussian fits, windowed centroids), ``artefacts`` (shape flags and bits).
 """
 from pipeline.detect.artefacts import (
-    ARTEFACT, BLENDED, EDGE, FLAG_BITS, LINEAR, NOFIT, SATURATED, SHARP)
+    ARTEFACT, BLENDED, EDGE, FLAG_BITS, LINEAR, NOFIT, NOISE, SATURATED, SHARP)
 from pipeline.detect.command import add_detect_parser, cmd_detect, detect_plate, read_scan
 from pipeline.detect.core import decide_polarity, detect_stars, tile_grid
 from pipeline.io import ScaledImage, open_fits_memmap
@@ -16,5 +16,5 @@ from pipeline.io import ScaledImage, open_fits_memmap
 __all__ = [
     "detect_stars", "detect_plate", "read_scan", "add_detect_parser", "cmd_detect",
     "decide_polarity", "FLAG_BITS", "SATURATED", "BLENDED", "EDGE", "ARTEFACT", "NOFIT",
-    "SHARP", "LINEAR", "tile_grid", "ScaledImage", "open_fits_memmap",
+    "SHARP", "LINEAR", "NOISE", "tile_grid", "ScaledImage", "open_fits_memmap",
 ]

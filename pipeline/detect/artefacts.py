@@ -14,10 +14,12 @@ ARTEFACT = 8      # not a star image (set with SHARP or LINEAR)
 NOFIT = 16        # Gaussian fit failed; windowed centroid instead
 SHARP = 32        # far sharper than stars of its flux: dust, a hot pixel
 LINEAR = 64       # elongated: hair, scratch, fibre
+NOISE = 128       # fitted S/N below half the detection threshold: a noise peak where the
+                  # noise map fell short of the local noise (e.g. skewed grain at a clipped sky)
 
 FLAG_BITS = {
     "saturated": SATURATED, "blended": BLENDED, "edge": EDGE, "artefact": ARTEFACT,
-    "nofit": NOFIT, "sharp": SHARP, "linear": LINEAR,
+    "nofit": NOFIT, "sharp": SHARP, "linear": LINEAR, "noise": NOISE,
 }
 
 

@@ -22,6 +22,9 @@ _CLIP_K = 3.0
 _TRUNC_QWIDTH = 0.99600
 # Std of a unit Gaussian truncated at +-3 sigma.
 _TRUNC_STD = 0.98654
+# One side of the clipped distribution is this much wider than the std: the
+# noise of the sky is skewed (clipped on the other side), the wide side counts.
+SIDE_RATIO = 1.1
 
 
 @dataclass
@@ -229,7 +232,10 @@ def clipped_stats(samples, n_iter=5, presorted=False):
         med = 0.5 * (s[rows, lo + (m - 1) // 2] + s[rows, lo + m // 2])
         qa = s[rows, lo + np.minimum((0.1587 * m).astype(np.intp), m - 1)]
         qb = s[rows, lo + np.minimum((0.8413 * m).astype(np.intp), m - 1)]
-        return med.astype(np.float64), np.maximum(0.5 * (qb - qa).astype(np.float64), 1e-12) / _TRUNC_QWIDTH
+        # The wider half-width: a sky clipped on one side (a spike at the
+        # clip) must not narrow the clipping of the other, where the noise peaks lie.
+        half = np.maximum(qb - med, med - qa).astype(np.float64)
+        return med.astype(np.float64), np.maximum(half, 1e-12) / _TRUNC_QWIDTH
 
     lo = np.zeros(nb, dtype=np.intp)
     hi = np.full(nb, n, dtype=np.intp)
@@ -250,10 +256,24 @@ def clipped_stats(samples, n_iter=5, presorted=False):
     # The final noise is the std of the clipped values (smooth even for
     # integer data, where quantiles step by half a count), unbiased for the
     # truncation at +-3 sigma.
+    pos = d > 0
     np.square(d, out=d)
     msq = d.sum(axis=1, where=keep, dtype=np.float64) / m - mean_d ** 2
     sig = np.sqrt(np.maximum(msq, 1e-24)) / _TRUNC_STD
     skew = (mean - med) / sig
+    # Each side's RMS about the median: equal for Gaussian noise, but where
+    # the sky is clipped on one side (a thin vignetted corner at the base
+    # density or the scanner's full scale) the other side, where sources
+    # lie, is wider, and a 5-sigma threshold on the symmetric std finds noise
+    # peaks there. The wider side serves when it is beyond the sampling
+    # noise of the two (~3 sigma at 484 samples).
+    hi_side = keep & pos
+    lo_side = keep & ~pos
+    with np.errstate(all="ignore"):
+        s_hi = np.sqrt(d.sum(axis=1, where=hi_side, dtype=np.float64) / hi_side.sum(axis=1)) / _TRUNC_STD
+        s_lo = np.sqrt(d.sum(axis=1, where=lo_side, dtype=np.float64) / lo_side.sum(axis=1)) / _TRUNC_STD
+    wide = np.fmax(s_hi, s_lo)
+    sig = np.where(wide > SIDE_RATIO * sig, wide, sig)
     # A clean box (no skew beyond ~3x its sampling noise) takes the clipped
     # mean, half as noisy as the mode estimate, which only pays where faint
     # sources skew the pixels.
@@ -379,6 +399,39 @@ def survey(image, box_px=64, max_samples=1024, transform=None, k_sigma=5.0, chun
                   n_samples=rs.size * per_row)
 
 
+TREND_BOXES = 7      # the noise trend is a median over this many boxes square
+
+
+def local_noise_trend(sig, kept=None, size=TREND_BOXES):
+    """The typical noise around each box: a median over ``size`` x ``size`` boxes of the good ones.
+
+    Boxes mostly clipped away (``kept < 0.5``) and non-finite values are
+    left out of the medians; where a window holds no good box, the plate
+    median of the good boxes. A halo (a few boxes) does not move this median;
+    a smooth trend (vignetting, fog) over more than ``size / 2`` boxes is
+    followed. For a mesh smaller than the window, the plate median.
+    """
+    sig = np.asarray(sig, dtype=np.float64)
+    good = np.isfinite(sig) & (sig > 0)
+    if kept is not None:
+        good &= np.asarray(kept) >= 0.5
+    if not good.any():
+        return np.full(sig.shape, np.nan)
+    glob = float(np.median(sig[good]))
+    if min(sig.shape) < size:
+        return np.full(sig.shape, glob)
+    # nan-aware median filter: bad boxes as NaN, windows of NaN only -> global.
+    pad = size // 2
+    m = np.pad(np.where(good, sig, np.nan), pad, mode="edge")
+    win = np.lib.stride_tricks.sliding_window_view(m, (size, size))
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            out = np.nanmedian(win.reshape(*sig.shape, -1), axis=-1)
+    return np.where(np.isfinite(out), out, glob)
+
+
 def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
     """Clean the box statistics into a :class:`BackgroundMesh`.
 
@@ -403,9 +456,15 @@ def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
     """
     mode, sig, kept, skew = (np.array(v, dtype=np.float64) for v in stats)
     rs, bh, cs, bw = geometry
-    med_sig = np.median(sig)
+    # The typical noise around each box, not over the plate: grain noise
+    # follows the density, so a vignetted corner (thinner sky) or a fog
+    # gradient changes it smoothly by several times, while a halo or a
+    # saturated core raises it in a few boxes only. Against the plate median,
+    # a corner whose noise is 3x the centre's took its neighbours' lower
+    # noise (spurious detections there).
+    typ_sig = local_noise_trend(sig, kept)
     # Far below the typical noise: a blank (unscanned, filled) region.
-    bad = (kept < 0.5) | (sig > 3.0 * med_sig) | (sig < 0.2 * med_sig) | ~np.isfinite(mode)
+    bad = (kept < 0.5) | (sig > 3.0 * typ_sig) | (sig < 0.2 * typ_sig) | ~np.isfinite(mode)
     n_bad = int(bad.sum())
     if bad.any() and not bad.all():
         _, (ii, jj) = ndimage.distance_transform_edt(bad, return_indices=True)

@@ -56,6 +56,7 @@ DEFAULT_TILE_PX = 2048
 N_PILOT = 4          # tiles that fix the kernel FWHM on a large scan
 FAINT_SNR = 25.0     # below this matched-filter S/N the shape is fixed to the tile's PSF
 SHAPE_SNR = 8.0      # from this S/N on, a free fit measures the source's own shape (for flags)
+NOISE_SNR_FRACTION = 0.5  # fitted S/N below this fraction of the threshold: NOISE | ARTEFACT
 FREE_POSITION = np.array([True, True, True, True, False, False, False])   # x0, y0, A, B
 # Deblending of close pairs (merged into one component, no dip between them):
 DEBLEND_SNR = 30.0   # only sources at least this bright are tried
@@ -927,6 +928,12 @@ def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, m
     linear &= (snr >= 10) | very_long
     flags[sharp] |= af.SHARP | af.ARTEFACT
     flags[linear] |= af.LINEAR | af.ARTEFACT
+    # The fit's S/N uses the stamp's own residuals, the detection the noise
+    # map: a source found at k sigma whose fit says below k/2 is a noise
+    # peak where the map under-states the local noise (a real star at the
+    # threshold measures k +- 1). Saturated images are fitted to their wings.
+    noise_peak = (snr < NOISE_SNR_FRACTION * ctx.threshold_sigma) & ~meas["saturated"]
+    flags[noise_peak] |= af.NOISE | af.ARTEFACT
 
     x_mm = (col - (n_cols - 1) / 2.0) * px_um[0] / 1000.0
     y_mm = (row - (n_rows - 1) / 2.0) * px_um[1] / 1000.0

@@ -52,6 +52,10 @@ plates are drawn. Every key below may be omitted (the default serves) except
       max_counts: 60000           # scan value of density 0
       dust: 12                    # number of dust specks
       hairs: 1                    # number of hairs
+      vignetting_focal_mm: 0.0    # cos^4(atan(r/f)) vignetting of the sky; 0: off
+      grain_exponent: 0.0         # grain std ~ (sky density / fog centre)^p; 0: uniform grain
+      pinholes: 0                 # clear pinholes (bright on a negative)
+      scratches: 0                # clear straight scratches
     plates:                       # one entry per plate; any of the overrides may be given
       - {kind: starlist}
       - {kind: image, name: demo-008, alt_deg: 72.5}
@@ -93,7 +97,8 @@ DEFAULTS = {
                  "outlier_um": [15.0, 60.0]},
     "image": {"pixel_size_um": 25.0, "polarity": "negative", "fwhm_px": [2.0, 4.0], "bright_mag": 2.0,
               "faint_density": 0.3, "fog_density": [0.35, 0.12], "density_limit": 2.2,
-              "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1},
+              "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1,
+              "vignetting_focal_mm": 0.0, "grain_exponent": 0.0, "pinholes": 0, "scratches": 0},
     "plates": None,
 }
 

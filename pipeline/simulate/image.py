@@ -13,6 +13,16 @@ a bright background), ``max_counts * (1 - 10**(-D))`` for a positive.
 * saturation: the total density clips at ``density_limit`` (flat cores);
 * dust: specks much narrower than stars (sigma ~0.5 px) or irregular clusters
   of them; a hair: a long thin curved line. Both are dark on a negative.
+* vignetting (``vignetting_focal_mm`` > 0; off by default): the sky's
+  exposure falls as ``cos^4`` of the field angle ``atan(r / f)``, ``r`` the
+  distance from the plate centre, so the fog (sky) density is multiplied by
+  ``cos^4``: the corners of a negative are thinner, brighter in transmission;
+* grain that follows the density (``grain_exponent`` p > 0; 0 by default):
+  ``sigma_D = grain_density (D_sky / fog_centre)^p`` (Selwyn's granularity
+  grows as ``sqrt(D)``: p = 0.5), so the noise changes wherever the sky does;
+* pinholes and scratches (``pinholes``, ``scratches``; 0 by default): holes in
+  the emulsion, clear (density ~0, bright on a negative), compact discs of
+  0.5-1.5 px radius and long straight lines 1-2 px wide.
 
 Pixel frame (plate-model.md): ``x = (col - (NAXIS1-1)/2) PIXSIZE1/1000``,
 ``y = (row - (NAXIS2-1)/2) PIXSIZE2/1000``, ``img[row, col]``.
@@ -92,8 +102,17 @@ def add_gaussians(density, col, row, sigma_px, peak, half: int) -> np.ndarray:
     return vals[:, half, half]
 
 
+def vignetting_factor(x_px, y_px, pixel_um, focal_mm):
+    """``cos^4(atan(r / f))`` of the plate position (x, y px from the centre): the sky's relative exposure."""
+    if not focal_mm or focal_mm <= 0:
+        return np.ones(np.broadcast(x_px, y_px).shape, np.float32)
+    r2 = ((np.asarray(x_px, np.float64) ** 2 + np.asarray(y_px, np.float64) ** 2)
+          * (pixel_um / 1000.0 / focal_mm) ** 2)
+    return (1.0 / (1.0 + r2) ** 2).astype(np.float32)      # cos^2 = 1 / (1 + tan^2)
+
+
 def fog_and_grain(shape, cfg, rng, block_rows: int = 512) -> tuple[np.ndarray, dict]:
-    """Fog (smooth gradient + curvature) plus emulsion grain, as float32 density."""
+    """Fog (smooth gradient + curvature, vignetted if asked) plus emulsion grain, as float32 density."""
     nrow, ncol = shape
     f0, f1 = cfg["fog_density"]
     ang = rng.uniform(0.0, 2.0 * np.pi)
@@ -104,22 +123,46 @@ def fog_and_grain(shape, cfg, rng, block_rows: int = 512) -> tuple[np.ndarray, d
     fx = (gx * xn + curv * xn * xn).astype(np.float32)
     density = np.empty(shape, np.float32)
     grain = np.float32(cfg["grain_density"])
+    focal = float(cfg.get("vignetting_focal_mm", 0.0) or 0.0)
+    p_grain = float(cfg.get("grain_exponent", 0.0) or 0.0)
+    xc = np.arange(ncol) - (ncol - 1) / 2.0
     for r0 in range(0, nrow, block_rows):
         r1 = min(r0 + block_rows, nrow)
         fy = (f0 + gy * yn[r0:r1] + curv * yn[r0:r1] ** 2).astype(np.float32)
         block = density[r0:r1]
         block[...] = rng.standard_normal((r1 - r0, ncol), dtype=np.float32)
-        block *= grain
-        block += fy[:, None]
-        block += fx[None, :]
+        if focal > 0 or p_grain != 0:
+            sky = (fy[:, None] + fx[None, :])
+            if focal > 0:
+                yc = np.arange(r0, r1) - (nrow - 1) / 2.0
+                sky = sky * vignetting_factor(xc[None, :], yc[:, None], cfg["pixel_size_um"], focal)
+            scale = grain * (np.maximum(sky, 1e-3) / f0) ** p_grain if p_grain else grain
+            block *= scale
+            block += sky
+        else:
+            block *= grain
+            block += fy[:, None]
+            block += fx[None, :]
     fog = {"centre": f0, "gradient_x": gx, "gradient_y": gy, "curvature": curv}
+    if focal > 0 or p_grain != 0:
+        fog.update({"vignetting_focal_mm": focal, "grain_exponent": p_grain})
     return density, fog
 
 
-def fog_at(x_norm, y_norm, fog: dict) -> np.ndarray:
-    """Fog density at normalised plate coordinates (-1..1 across the scan)."""
-    return (fog["centre"] + fog["gradient_x"] * x_norm + fog["gradient_y"] * y_norm
-            + fog["curvature"] * (x_norm ** 2 + y_norm ** 2))
+def fog_at(x_norm, y_norm, fog: dict, shape=None, pixel_um=None) -> np.ndarray:
+    """Fog density at normalised plate coordinates (-1..1 across the scan).
+
+    With vignetting (``fog["vignetting_focal_mm"] > 0``) ``shape`` (nrow, ncol)
+    and ``pixel_um`` are needed to turn the coordinates into a field angle.
+    """
+    f = (fog["centre"] + fog["gradient_x"] * x_norm + fog["gradient_y"] * y_norm
+         + fog["curvature"] * (x_norm ** 2 + y_norm ** 2))
+    focal = fog.get("vignetting_focal_mm", 0.0)
+    if focal and shape is not None:
+        nrow, ncol = shape
+        f = f * vignetting_factor(np.asarray(x_norm) * max((ncol - 1) / 2.0, 1.0),
+                                  np.asarray(y_norm) * max((nrow - 1) / 2.0, 1.0), pixel_um, focal)
+    return f
 
 
 def _dust(shape, pixel_um, n, rng):
@@ -174,6 +217,52 @@ def _hair(shape, pixel_um, rng, step_px: float = 0.25):
     return pts[:, 0], pts[:, 1], sigma, peak, info
 
 
+def _clear(density, x0, y0, x1, y1, width_px, depth):
+    """Remove emulsion (scale density by ``1 - depth m``) along the segment (x0, y0)-(x1, y1), in place.
+
+    ``m`` is 1 within ``width_px / 2`` of the segment, falling linearly to 0
+    over one pixel (an anti-aliased edge). A point (x1 = x0, y1 = y0) is a disc.
+    """
+    nrow, ncol = density.shape
+    pad = width_px / 2.0 + 2.0
+    ca, cb = int(max(np.floor(min(x0, x1) - pad), 0)), int(min(np.ceil(max(x0, x1) + pad) + 1, ncol))
+    ra, rb = int(max(np.floor(min(y0, y1) - pad), 0)), int(min(np.ceil(max(y0, y1) + pad) + 1, nrow))
+    if ca >= cb or ra >= rb:
+        return
+    xx = np.arange(ca, cb, dtype=np.float64)[None, :]
+    yy = np.arange(ra, rb, dtype=np.float64)[:, None]
+    dx, dy = x1 - x0, y1 - y0
+    L2 = dx * dx + dy * dy
+    t = np.clip(((xx - x0) * dx + (yy - y0) * dy) / L2, 0.0, 1.0) if L2 > 0 else 0.0
+    d = np.hypot(xx - (x0 + t * dx), yy - (y0 + t * dy))
+    m = np.clip(width_px / 2.0 + 0.5 - d, 0.0, 1.0)
+    density[ra:rb, ca:cb] *= (1.0 - depth * m).astype(density.dtype)
+
+
+def _pinholes_and_scratches(density, shape, pixel_um, n_pin, n_scratch, rng):
+    """Clear pinholes (discs of radius 0.5-1.5 px) and straight scratches (5-30 mm, 1-2 px wide), in place."""
+    nrow, ncol = shape
+    pins, scratches = [], []
+    for _ in range(n_pin):
+        c, r = rng.uniform(10, ncol - 10), rng.uniform(10, nrow - 10)
+        rad = rng.uniform(0.5, 1.5)
+        _clear(density, c, r, c, r, 2.0 * rad, 1.0)
+        x, y = pixel_to_mm(c, r, shape, pixel_um)
+        pins.append({"x_mm": float(x), "y_mm": float(y), "radius_px": float(rad)})
+    for _ in range(n_scratch):
+        length = min(rng.uniform(5.0, 30.0) * 1000.0 / pixel_um, 0.8 * min(nrow, ncol))
+        ang = rng.uniform(0.0, np.pi)
+        mid = np.array([rng.uniform(0.2, 0.8) * ncol, rng.uniform(0.2, 0.8) * nrow])
+        d = 0.5 * length * np.array([np.cos(ang), np.sin(ang)])
+        (c0, r0), (c1, r1) = mid - d, mid + d
+        width, depth = rng.uniform(1.0, 2.0), rng.uniform(0.6, 1.0)
+        _clear(density, c0, r0, c1, r1, width, depth)
+        xs, ys = pixel_to_mm(np.array([c0, c1]), np.array([r0, r1]), shape, pixel_um)
+        scratches.append({"x_mm": [float(v) for v in xs], "y_mm": [float(v) for v in ys],
+                          "width_px": float(width), "depth": float(depth)})
+    return pins, scratches
+
+
 def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     """Render the scan of one plate.
 
@@ -196,7 +285,8 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     counts : ndarray of uint16, shape (nrow, ncol)
     info : dict
         ``fwhm_px``, ``peak_density``, ``saturated`` (per star), ``fog``,
-        ``dust`` (list of specks), ``hairs`` (list of polylines), ``shape``.
+        ``dust`` (list of specks), ``hairs`` (list of polylines), ``shape``;
+        ``pinholes``, ``scratches`` when there are any.
     """
     pixel_um = cfg["pixel_size_um"]
     shape = image_shape(size_mm, pixel_um)
@@ -213,7 +303,7 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     # saturated: the noise-free density of the star's central pixel reaches the limit
     xn = (np.rint(col) - (ncol - 1) / 2.0) / max((ncol - 1) / 2.0, 1.0)
     yn = (np.rint(row) - (nrow - 1) / 2.0) / max((nrow - 1) / 2.0, 1.0)
-    saturated = fog_at(xn, yn, fog) + central >= cfg["density_limit"]
+    saturated = fog_at(xn, yn, fog, shape, pixel_um) + central >= cfg["density_limit"]
 
     dc, dr, ds, dp, specks = _dust(shape, pixel_um, cfg["dust"], rng)
     add_gaussians(density, dc, dr, ds, dp, 3)
@@ -222,6 +312,8 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
         hc, hr, hs, hp, info = _hair(shape, pixel_um, rng)
         add_gaussians(density, hc, hr, hs, hp, 3)
         hairs.append(info)
+    pins, scratches = _pinholes_and_scratches(density, shape, pixel_um, int(cfg.get("pinholes", 0)),
+                                              int(cfg.get("scratches", 0)), rng)
 
     counts = np.empty(shape, np.uint16)
     top = np.float32(cfg["max_counts"])
@@ -232,4 +324,6 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
         counts[r0:r0 + 512] = np.clip(np.rint(value), 0, 65535).astype(np.uint16)
     info = {"fwhm_px": fwhm, "peak_density": peak, "saturated": saturated, "fog": fog,
             "dust": specks, "hairs": hairs, "shape": shape}
+    if pins or scratches:
+        info.update({"pinholes": pins, "scratches": scratches})
     return counts, info

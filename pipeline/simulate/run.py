@@ -280,7 +280,8 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
         "noise_um": None, "pixel_size_um": im["pixel_size_um"], "polarity": im["polarity"],
         "image_shape": [int(s) for s in info["shape"]],
         "n_on_plate": n, "n_saturated": int(np.sum(info["saturated"])),
-        "fog": info["fog"], "artefacts": {"dust": info["dust"], "hairs": info["hairs"]},
+        "fog": info["fog"], "artefacts": {"dust": info["dust"], "hairs": info["hairs"],
+                                      **{k: info[k] for k in ("pinholes", "scratches") if k in info}},
         "density_limit": im["density_limit"],
     })
     _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "image"})
