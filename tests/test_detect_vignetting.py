@@ -19,7 +19,8 @@ from pipeline.simulate.config import DEFAULTS
 PIX_UM = 20.0
 
 
-def vignetted_plate(n_px=3000, focal_mm=25.0, grain_exponent=-1.0, n_stars=600, seed=1, **extra):
+def vignetted_plate(n_px=3000, focal_mm=25.0, grain_exponent=-1.0, n_stars=600, seed=1, mag_range=(7.0, 13.5),
+                    **extra):
     """A negative of n_px^2 pixels of 20 um, stars of mag 7-13.5 (limit 12), no dust or hair unless asked."""
     cfg = copy.deepcopy(DEFAULTS["image"])
     cfg.update(pixel_size_um=PIX_UM, fog_density=[0.7, 0.05], vignetting_focal_mm=focal_mm,
@@ -29,7 +30,7 @@ def vignetted_plate(n_px=3000, focal_mm=25.0, grain_exponent=-1.0, n_stars=600, 
     size = n_px * PIX_UM / 1000.0
     x = rng.uniform(-size / 2 + 0.3, size / 2 - 0.3, n_stars)
     y = rng.uniform(-size / 2 + 0.3, size / 2 - 0.3, n_stars)
-    mag = rng.uniform(7.0, 13.5, n_stars)
+    mag = rng.uniform(*mag_range, n_stars)
     counts, info = image.render_plate(x, y, mag, (size, size), 12.0, cfg, rng)
     col, row = image.mm_to_pixel(x, y, counts.shape, PIX_UM)
     return counts, col, row, mag, info

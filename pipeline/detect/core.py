@@ -1,10 +1,11 @@
 """Star images on a scan -> star table: the detection stage, array in, table out, in tiles.
 
 1. One sampled pass over the scan (:func:`.background.survey`): sky and
-   noise of every box of the mesh, the polarity from the tails (star images
-   fill one tail, noise both), the clip level from the extremes, and the sky
+   noise of every box of the mesh, the clip level from the extremes, and the sky
    on the working scale (photographic density ``-log10(counts)`` for a
    negative scanned in transmission, else the counts, turned bright-on-dark).
+   The automatic polarity: star-like peaks on both signs of a few windows
+   (:mod:`.polarity`), one vote per image, not tail pixels.
 2. The scan is cut into overlapping tiles (cores on a grid, a halo of
    :data:`HALO_PX` around each) processed by a thread pool; per tile:
    conversion to float32 on the working scale, matched filter, threshold
@@ -40,6 +41,8 @@ from scipy.spatial import cKDTree
 
 from pipeline.detect import artefacts as af
 from pipeline.detect.background import BackgroundMesh, mesh_from_stats, survey
+from pipeline.detect.polarity import decide as decide_from_votes
+from pipeline.detect.polarity import vote as vote_polarity
 from pipeline.detect.centroid import (
     border_stats, extract_stamps, fit_gaussians, fit_psf_pairs, gaussian_shape, shape_errors,
     windowed_centroid)
@@ -72,7 +75,9 @@ def decide_polarity(n_bright, n_dark):
     """``"positive"`` (stars bright on the sky) when the bright tail holds more pixels, else ``"negative"``.
 
     ``n_bright, n_dark``: pixels beyond +-5 noise sigma of their sky; star
-    images fill one tail, noise fills both equally.
+    images fill one tail, noise fills both equally. Only the fallback of the
+    automatic choice now (no star-like image on either side): bright
+    artefacts of a negative fill the bright tail (:mod:`.polarity` decides).
     """
     return "positive" if n_bright >= n_dark else "negative"
 
@@ -788,15 +793,28 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     else:
         sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
     mode_raw, sig_raw = sv.raw[0], sv.raw[1]
+    votes, confidence = None, None
+    n_hi, n_lo = sv.n_bright, sv.n_dark
     if polarity == "auto":
-        pol, n_hi, n_lo = decide_polarity(sv.n_bright, sv.n_dark), sv.n_bright, sv.n_dark
+        # Star-like images vote (one each), not tail pixels: a negative's
+        # clear scratches and pinholes fill the bright tail (issue 15).
+        mesh_raw = mesh_from_stats(sv.raw, sv.geometry, (n_rows, n_cols))
+        votes = vote_polarity(raw, mesh_raw, fwhm_px=float(fwhm_px) if fwhm_px else DEFAULT_FWHM_PX,
+                              k_sigma=float(threshold_sigma))
+        del mesh_raw
+        if votes["n_bright"] + votes["n_dark"] > 0:
+            pol, confidence = decide_from_votes(votes["n_bright"], votes["n_dark"])
+        else:
+            pol, confidence = decide_polarity(sv.n_bright, sv.n_dark), 0.5
     else:
-        pol, n_hi, n_lo = polarity, -1, -1
+        pol = polarity
     sign = 1.0 if pol == "positive" else -1.0
     if scale == "density" and sign > 0:
         raise PlateError("<image>", "the density scale is for negatives (stars dark in transmission)")
     if say:
-        say(f"polarity {pol} (tails: {n_hi} bright, {n_lo} dark of {sv.n_samples} sampled pixels)")
+        how = ("given" if votes is None else
+               f"star-like images {votes['n_bright']} bright, {votes['n_dark']} dark, confidence {confidence:.2f}")
+        say(f"polarity {pol} ({how}; tails: {n_hi} bright, {n_lo} dark of {sv.n_samples} sampled pixels)")
     sky_raw, rms_raw = float(np.median(mode_raw)), float(np.median(sig_raw))
     if saturation is not None:
         sat_level = float(saturation)
@@ -873,6 +891,9 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
                        max_ellipticity)
     tab.meta.update({
         "polarity": pol, "polarity_tail_pixels": [int(n_hi), int(n_lo)],
+        "polarity_source": "given" if votes is None else "star-like images",
+        "polarity_star_images": None if votes is None else [int(votes["n_bright"]), int(votes["n_dark"])],
+        "polarity_confidence": confidence,
         "scale": "density" if density else "linear",
         "pixsize_um": [float(px_um[0]), float(px_um[1])],
         "naxis1": int(n_cols), "naxis2": int(n_rows),
