@@ -4,6 +4,7 @@
     python bench/detect.py --size 12000         # a 12,000^2 speed scan as well
     python bench/detect.py --size 20000         # 20,000^2: peak RSS of the memory-mapped run
     python bench/detect.py --size 4000 --no-precision --no-sep
+    python bench/detect.py --opencv-only        # our filter and labels against OpenCV's, one tile
 
 Scans are written once as FITS (16-bit, BZERO = 32768, as scanners write
 them) under ``bench/out/`` (gitignored) and reused; each is generated strip
@@ -252,6 +253,73 @@ def run_one(kind, size, seed, use_sep, workers):
     print_table(rows)
 
 
+def _best_of(fn, repeat):
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        res = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, res
+
+
+def compare_opencv(side=2176, seed=1, repeat=5):
+    """Our matched filter and sparse labelling against OpenCV's on one tile (2048 + 2 x 64 halo), one thread.
+
+    The filter: :func:`pipeline.detect.segment.matched_filter` (blocks of 64
+    rows converted to float32 inside the filter) against ``cv2.sepFilter2D``
+    after converting the whole tile; the labels: ``label_sparse`` on the
+    above-threshold pixels against ``cv2.connectedComponents`` (and
+    ``connectedComponentsWithStats``) on a full-size mask. Prints the times,
+    the ratios and the largest differences (the labels must be identical).
+    """
+    import cv2
+
+    from pipeline.detect.segment import label_cv, label_sparse, matched_filter, matched_filter_cv
+
+    cv2.setNumThreads(1)
+    rng = np.random.default_rng(seed)
+    n = int(DENSITY_PER_MPX * side * side / 1e6)
+    img = SKY + NOISE * rng.standard_normal((side, side))
+    s = FWHM / 2.3548
+    x, y = rng.uniform(10, side - 10, n), rng.uniform(10, side - 10, n)
+    flux = 10 ** rng.uniform(np.log10(5.0), np.log10(1000.0), n) * NOISE * np.sqrt(4 * np.pi) * s
+    h = int(np.ceil(5 * s)) + 1
+    off = np.arange(-h, h + 1)
+    for xi, yi, fi in zip(x, y, flux):
+        cs, rs = int(xi) + off, int(yi) + off
+        q = np.sqrt(2.0) * s
+        gx = 0.5 * (erf((cs + 0.5 - xi) / q) - erf((cs - 0.5 - xi) / q))
+        gy = 0.5 * (erf((rs + 0.5 - yi) / q) - erf((rs - 0.5 - yi) / q))
+        img[rs[:, None], cs[None, :]] += fi * gy[:, None] * gx[None, :]
+    raw = np.clip(np.rint(img), 0, 65535).astype(np.uint16)
+
+    def convert(win, out):
+        np.multiply(win, np.float32(1.0), out=out, casting="unsafe")
+        return out
+
+    t_own, f_own = _best_of(lambda: matched_filter(raw, FWHM, convert=convert), repeat)
+    t_cv, f_cv = _best_of(lambda: matched_filter_cv(raw, FWHM, convert=convert), repeat)
+    rel = float(np.max(np.abs(f_cv - f_own)) / np.max(np.abs(f_own)))
+    print(f"\nOpenCV on one {side}^2 tile (one thread, best of {repeat}), load average {os.getloadavg()[0]:.2f}:")
+    print(f"  matched filter: ours {1e3 * t_own:.1f} ms, cv2.sepFilter2D {1e3 * t_cv:.1f} ms, "
+          f"ratio ours/cv2 = {t_own / t_cv:.2f}; largest difference {rel:.1e} of the peak")
+    gain = 0.25
+    idx = np.flatnonzero(f_own > SKY + 5.0 * gain * NOISE)
+    t_lab, (lab, n_lab) = _best_of(lambda: label_sparse(idx, side), repeat)
+    t_lcv, (lab_cv, n_cv) = _best_of(lambda: label_cv(idx, (side, side)), repeat)
+
+    def with_stats():
+        mask = np.zeros((side, side), np.uint8)
+        mask.reshape(-1)[idx] = 1
+        return cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+    t_st, _ = _best_of(with_stats, repeat)
+    same = n_lab == n_cv and np.array_equal(lab, lab_cv)
+    print(f"  labels of {idx.size} pixels ({n_lab} components): ours {1e3 * t_lab:.2f} ms, "
+          f"cv2.connectedComponents {1e3 * t_lcv:.2f} ms (ratio ours/cv2 = {t_lab / t_lcv:.2f}), "
+          f"...WithStats {1e3 * t_st:.2f} ms; identical labels: {same}")
+    return {"filter": (t_own, t_cv, rel), "label": (t_lab, t_lcv, t_st, same)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, nargs="+", default=[4000],
@@ -260,7 +328,12 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=None, help="pipeline threads (default 2)")
     ap.add_argument("--no-sep", action="store_true", help="time the pipeline only")
     ap.add_argument("--no-precision", action="store_true", help="skip the 4000^2 precision scan")
+    ap.add_argument("--opencv-only", action="store_true",
+                    help="only the comparison of our filter and labelling with OpenCV's")
     args = ap.parse_args(argv)
+    compare_opencv()
+    if args.opencv_only:
+        return 0
     use_sep = not args.no_sep
     if use_sep:
         try:

@@ -48,9 +48,13 @@ from pipeline.detect.centroid import (
     windowed_centroid)
 from pipeline.detect.segment import (
     FWHM_PER_SIGMA, component_moments, filtered_noise_gain, find_peaks, kernel_noise_gain,
-    label_sparse, matched_filter, split_peaks, threshold_indices)
+    label_sparse, matched_filter_cv, split_peaks, threshold_indices)
 
 POLARITIES = ("auto", "negative", "positive")
+# The matched filter of the tiles: OpenCV's sepFilter2D, 3.1x faster than our
+# numpy one on a 2,176^2 tile and equal to float32 rounding (bench/detect.py);
+# the labelling stays ours (label_sparse, 20x faster than OpenCV's on a full mask).
+FILTER = matched_filter_cv
 SCALES = ("auto", "linear", "density")
 DEFAULT_FWHM_PX = 3.0
 BLOCK = 8            # threshold maps are constant over BLOCK x BLOCK pixels
@@ -394,7 +398,7 @@ def _process_tile(ctx, tile, fwhm_px):
     raw_win = ctx.raw[R0:R1, C0:C1]
     # The working scale exists only block by block inside the filter; stamps
     # are converted from the raw window.
-    filtered = matched_filter(raw_win, fwhm_px, convert=ctx.work)
+    filtered = FILTER(raw_win, fwhm_px, convert=ctx.work)
     level_b, rms_b = _block_maps(ctx.mesh, R0, R1, C0, C1)
     gain = _tile_gain(ctx, raw_win, filtered, level_b, rms_b, fwhm_px)
     n_cols = C1 - C0

@@ -92,6 +92,51 @@ def matched_filter(image, fwhm_px, out=None, block_rows=64, convert=None):
     return out
 
 
+def matched_filter_cv(image, fwhm_px, out=None, convert=None):
+    """:func:`matched_filter` by OpenCV's ``sepFilter2D`` (same kernel, edges replicated = 'nearest').
+
+    The whole window is put on the working scale first (one float32 copy of
+    the tile), then filtered; the sums run in another order, so the result
+    equals :func:`matched_filter`'s to float32 rounding (~1e-7 relative).
+    """
+    import cv2
+
+    k = gaussian_kernel_1d(fwhm_px)
+    if convert is not None:
+        work = np.empty(image.shape, dtype=np.float32)
+        convert(image, work)
+    else:
+        work = np.ascontiguousarray(image, dtype=np.float32)
+    res = cv2.sepFilter2D(work, cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
+    if out is not None:
+        out[...] = res
+        return out
+    return res
+
+
+def label_cv(idx, shape):
+    """:func:`label_sparse` by OpenCV's ``connectedComponentsWithStats`` on a full-size mask (same labels).
+
+    OpenCV labels the whole mask (a uint8 and an int32 image of the tile);
+    the labels are renumbered in raster order of the components' first pixels,
+    as :func:`label_sparse` numbers them.
+    """
+    import cv2
+
+    m = idx.size
+    if m == 0:
+        return np.zeros(0, dtype=np.intp), 0
+    mask = np.zeros(shape, dtype=np.uint8)
+    mask.reshape(-1)[idx] = 1
+    n, lab_img = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+    lab = lab_img.reshape(-1)[idx]
+    # idx is sorted (raster order): the first occurrence of each label is its first pixel.
+    _, first = np.unique(lab, return_index=True)
+    rank = np.zeros(n, dtype=np.intp)
+    rank[lab[np.sort(first)]] = np.arange(1, first.size + 1)
+    return rank[lab], int(first.size)
+
+
 def kernel_noise_gain(fwhm_px):
     """sqrt(sum k^2) of the matched-filter kernel: the filtered/raw noise ratio for white noise.
 
