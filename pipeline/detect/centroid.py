@@ -237,74 +237,121 @@ def _restrict(N, fixed):
     return N
 
 
-def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
-    n, s, _ = stamps.shape
-    half = (s - 1) // 2
-    d1 = np.arange(-half, half + 1, dtype=float)
-    wf = weight.reshape(n, -1).astype(np.float64)
-    data = stamps.reshape(n, -1).astype(np.float64)
-    npix = wf.sum(axis=1)
-    fixed = ~free
-    dof = np.maximum(npix - free.sum(axis=1), 1.0)
+def _take(x, ia, whole):
+    return x if whole else x[ia]
+
+
+def damped_solve(N, g, lam):
+    """Levenberg-Marquardt steps ``(N + lam diag(N)) step = g`` of a stack of normal equations.
+
+    ``N`` (n, k, k), ``g`` (n, k), ``lam`` (n,). One batched solve; if any
+    matrix is singular, each star is solved alone and a singular one gets a
+    zero step (and ``False`` in the returned mask), so one degenerate stamp
+    never zeroes the steps of the others.
+    """
+    k = N.shape[-1]
+    eye = np.eye(k)
+    diag = np.einsum("nkk->nk", N)
+    Nd = N + lam[:, None, None] * diag[:, :, None] * eye[None] + 1e-12 * eye[None]
+    solvable = np.ones(N.shape[0], dtype=bool)
+    try:
+        step = np.linalg.solve(Nd, g[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:
+        step = np.zeros_like(g)
+        for i in range(N.shape[0]):
+            try:
+                step[i] = np.linalg.solve(Nd[i], g[i])
+            except np.linalg.LinAlgError:
+                solvable[i] = False
+    bad = ~np.all(np.isfinite(step), axis=1)
+    step[bad] = 0.0
+    return step, solvable & ~bad
+
+
+def levenberg_marquardt(evaluate, p, valid, dof, *, n_iter, fixed=None, pos_idx=(0, 1), tol_sigma=0.03,
+                        gain_tol=0.03, lam_stop=1e8):
+    """One batched damped least-squares solver for every stamp fit (single Gaussians and PSF pairs).
+
+    Parameters
+    ----------
+    evaluate : callable
+        ``evaluate(q, ia) -> (Jt, r, chi)`` for parameters ``q`` (m, k) of the
+        stars ``ia``: transposed Jacobian (m, k, n_pix) and residuals
+        (m, n_pix), both times the pixel mask, and the chi-square (m,).
+    p : ndarray (n, k)
+        Start; updated in place and returned.
+    valid : callable
+        ``valid(q) -> bool (m,)``: the parameters are admissible.
+    dof : ndarray (n,)
+        Degrees of freedom of each fit (for the residual variance).
+    n_iter : int
+        Iterations at most.
+    fixed : ndarray of bool (n, k), optional
+        Parameters held at their start.
+    pos_idx : tuple of int
+        The position parameters; a star is converged when their proposed
+        steps are below ``tol_sigma`` of their errors (or 1e-4 px) and the
+        chi-square gain (measured, or predicted by the Gauss-Newton model
+        ``2 s.g - s.N.s``) is below ``gain_tol`` residual variances.
+    lam_stop : float
+        A star whose damping exceeds this has no step left that gains: done.
+
+    Each star has its own damping, its own convergence and its own
+    (possibly singular) matrix: a singular star gets a zero step (and thus
+    stops), the others are not touched.
+
+    Returns
+    -------
+    p, Jt, chi
+        Final parameters, the Jacobian at them (from the last accepted
+        evaluation) and their chi-square.
+    """
+    # A degenerate stamp (no pixel, non-finite values) must stay silent: its
+    # NaNs fail the tests below and stop it alone.
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        return _lm_loop(evaluate, p, valid, dof, n_iter, fixed, pos_idx, tol_sigma, gain_tol, lam_stop)
+
+
+def _lm_loop(evaluate, p, valid, dof, n_iter, fixed, pos_idx, tol_sigma, gain_tol, lam_stop):
+    n, k = p.shape
+    fixed = np.zeros((n, k), dtype=bool) if fixed is None else fixed
+    pos = np.asarray(pos_idx)
+    J, r, chi = evaluate(p, np.arange(n))
     lam = np.full(n, 1e-3)
-    # Iterations in float32 (the steps need no more; the pixel values are
-    # integers or density to 1e-4), the final covariance in float64.
-    f32 = np.float32
-    data32, wf32 = data.astype(f32), wf.astype(f32)
-    m, J = _model_and_jacobian(p, d1, d1, wf32, f32)
-    r = (data32 - m) * wf32
-    chi = np.einsum("np,np->n", r, r, dtype=np.float64)
     active = np.ones(n, dtype=bool)
-    eye = np.eye(N_PAR)
-    # The model and Jacobian of an accepted trial serve the next step; the
-    # Jacobian and residuals carry the pixel mask, so J^T J is the normal matrix.
     for _ in range(n_iter):
         ia = np.flatnonzero(active)
         if ia.size == 0:
             break
         whole = ia.size == n
-        Ja = J if whole else J[ia]
-        ra = r if whole else r[ia]
-        fx = fixed if whole else fixed[ia]
+        Ja, ra, fx = _take(J, ia, whole), _take(r, ia, whole), _take(fixed, ia, whole)
         N = _restrict(np.matmul(Ja, Ja.transpose(0, 2, 1)).astype(np.float64), fx)
         g = np.where(fx, 0.0, np.matmul(Ja, ra[:, :, None])[:, :, 0].astype(np.float64))
-        diag = np.einsum("nkk->nk", N)
-        Nd = N + lam[ia, None, None] * diag[:, :, None] * eye[None] + 1e-12 * eye[None]
-        try:
-            step = np.linalg.solve(Nd, g[:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:
-            step = np.zeros_like(g)
-            for k in range(ia.size):
-                try:
-                    step[k] = np.linalg.solve(Nd[k], g[k])
-                except np.linalg.LinAlgError:
-                    step[k] = 0.0
+        step, _ = damped_solve(N, g, lam[ia])
         trial = p[ia] + step
-        ok_t = _valid(trial, half, min_sigma_px) & np.all(np.isfinite(trial), axis=1)
+        ok_t = valid(trial) & np.all(np.isfinite(trial), axis=1)
         # Converged when the proposed position step is negligible against the
-        # position error and the chi-square gain is below 0.03 residual
-        # variances (every parameter within ~0.2 sigma of the minimum); the
-        # error from the diagonal understates it, which only tightens the test.
+        # position error and the chi-square gain is small (every parameter
+        # within ~0.2 sigma of the minimum); the error from the diagonal
+        # understates it, which only tightens the test.
         rv = np.maximum(chi[ia] / dof[ia], 1e-300)
+        diag = np.einsum("nkk->nk", N)
         with np.errstate(all="ignore"):
-            err = np.sqrt(rv / np.maximum(np.minimum(diag[:, 0], diag[:, 1]), 1e-300))
+            err = np.sqrt(rv / np.maximum(diag[:, pos].min(axis=1), 1e-300))
         tol = np.maximum(1e-4, tol_sigma * np.nan_to_num(err, nan=0.0))
-        small = (np.abs(step[:, 0]) < tol) & (np.abs(step[:, 1]) < tol)
-        # A Gauss-Newton step predicts its own gain, 2 step.g - step.N.step: a
-        # negligible one is taken without evaluating the model there.
+        small = np.all(np.abs(step[:, pos]) < tol[:, None], axis=1)
+        # A Gauss-Newton step predicts its own gain: a negligible one is
+        # taken without evaluating the model there.
         pred = (2.0 * np.einsum("nk,nk->n", step, g) - np.einsum("nk,nkl,nl->n", step, N, step)) / rv
-        early = small & ok_t & (pred < 0.03)
+        early = small & ok_t & (pred < gain_tol)
         p[ia[early]] = trial[early]
         active[ia[early]] = False
         keep = ~early
-        ia, trial, ok_t, step, small = ia[keep], trial[keep], ok_t[keep], step[keep], small[keep]
+        ia, trial, ok_t, small = ia[keep], trial[keep], ok_t[keep], small[keep]
         if ia.size == 0:
             break
-        whole = ia.size == n
-        wa = wf32 if whole else wf32[ia]
-        m_t, J_t = _model_and_jacobian(np.where(ok_t[:, None], trial, p[ia]), d1, d1, wa, f32)
-        r_t = ((data32 if whole else data32[ia]) - m_t) * wa
-        chi_t = np.where(ok_t, np.einsum("np,np->n", r_t, r_t, dtype=np.float64), np.inf)
+        J_t, r_t, chi_t = evaluate(np.where(ok_t[:, None], trial, p[ia]), ia)
+        chi_t = np.where(ok_t, chi_t, np.inf)
         better = chi_t < chi[ia]
         gain = np.where(better, (chi[ia] - chi_t) / np.maximum(chi[ia] / dof[ia], 1e-300), 0.0)
         ib = ia[better]
@@ -312,40 +359,76 @@ def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
         J[ib] = J_t[better]
         r[ib] = r_t[better]
         chi[ib] = chi_t[better]
-        lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), lam[ia] * 8.0)
+        lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), np.minimum(lam[ia] * 8.0, 1e10))
         # (accepted or not: at the minimum, round-off makes tiny steps fail)
-        done = (small & (gain < 0.03)) | (lam[ia] > 1e8)
+        done = (small & (gain < gain_tol)) | (lam[ia] > lam_stop)
         active[ia[done]] = False
+    return p, J, chi
+
+
+def covariance(N, rvar, good):
+    """Covariances ``rvar N^-1`` of the stars ``good`` (others NaN), equilibrated; singular ones fail alone.
+
+    Returns ``(cov, fine)``: a badly conditioned matrix (its inverse large,
+    or not finite) is no fit (``fine`` False).
+    """
+    n, k, _ = N.shape
+    cov = np.full((n, k, k), np.nan)
+    fine = np.zeros(n, dtype=bool)
+    gi = np.flatnonzero(good)
+    if gi.size == 0:
+        return cov, fine
+    dg = np.sqrt(np.maximum(np.einsum("nkk->nk", N[gi]), 1e-300))
+    Ns = N[gi] / (dg[:, :, None] * dg[:, None, :])
+    try:
+        inv = np.linalg.inv(Ns)
+        ok = np.ones(gi.size, dtype=bool)
+    except np.linalg.LinAlgError:
+        inv = np.full_like(Ns, np.nan)
+        ok = np.zeros(gi.size, dtype=bool)
+        for i in range(gi.size):
+            try:
+                inv[i] = np.linalg.inv(Ns[i])
+                ok[i] = True
+            except np.linalg.LinAlgError:
+                pass
+    ok &= np.all(np.isfinite(inv), axis=(1, 2)) & (np.abs(inv).max(axis=(1, 2)) < 1e10)
+    cov[gi] = inv / (dg[:, :, None] * dg[:, None, :]) * rvar[gi, None, None]
+    fine[gi] = ok
+    return cov, fine
+
+
+def _fit_chunk(stamps, weight, p, n_iter, min_sigma_px, tol_sigma, free):
+    n, s, _ = stamps.shape
+    half = (s - 1) // 2
+    d1 = np.arange(-half, half + 1, dtype=float)
+    wf = weight.reshape(n, -1).astype(np.float64)
+    npix = wf.sum(axis=1)
+    fixed = ~free
+    dof = np.maximum(npix - free.sum(axis=1), 1.0)
+    # Iterations in float32 (the steps need no more; the pixel values are
+    # integers or density to 1e-4), the final covariance in float64.
+    f32 = np.float32
+    data32, wf32 = stamps.reshape(n, -1).astype(f32), wf.astype(f32)
+
+    def evaluate(q, ia):
+        whole = ia.size == n
+        wa = _take(wf32, ia, whole)
+        m, J = _model_and_jacobian(q, d1, d1, wa, f32)
+        r = (_take(data32, ia, whole) - m) * wa
+        return J, r, np.einsum("np,np->n", r, r, dtype=np.float64)
+
+    p, J, chi = levenberg_marquardt(evaluate, p, lambda q: _valid(q, half, min_sigma_px), dof, n_iter=n_iter,
+                                    fixed=fixed, pos_idx=(0, 1), tol_sigma=tol_sigma, gain_tol=0.03,
+                                    lam_stop=1e8)
     # The covariance from the last accepted Jacobian (float32 is ample for
     # an error); early-stopped stars moved by a negligible step since.
     rvar = chi / dof
     N = _restrict(np.matmul(J, J.transpose(0, 2, 1)).astype(np.float64), fixed)
-    cov = np.full((n, N_PAR, N_PAR), np.nan)
     good = _valid(p, half, min_sigma_px) & (npix > 2 * N_PAR) & np.isfinite(chi)
-    if good.any():
-        gi = np.flatnonzero(good)
-        # Equilibrate before inverting; a singular or hopeless matrix is no fit.
-        dg = np.sqrt(np.maximum(np.einsum("nkk->nk", N[gi]), 1e-300))
-        Ns = N[gi] / (dg[:, :, None] * dg[:, None, :])
-        try:
-            inv = np.linalg.inv(Ns)
-            fine = np.ones(gi.size, dtype=bool)
-        except np.linalg.LinAlgError:
-            inv = np.full_like(Ns, np.nan)
-            fine = np.zeros(gi.size, dtype=bool)
-            for k in range(gi.size):
-                try:
-                    inv[k] = np.linalg.inv(Ns[k])
-                    fine[k] = True
-                except np.linalg.LinAlgError:
-                    pass
-        # Inverse of a badly conditioned matrix: large, or not an inverse.
-        fine &= np.all(np.isfinite(inv), axis=(1, 2)) & (np.abs(inv).max(axis=(1, 2)) < 1e10)
-        cov[gi] = inv / (dg[:, :, None] * dg[:, None, :]) * rvar[gi, None, None]
-        # Fixed parameters have no variance.
-        fr = free[gi]
-        cov[gi] *= fr[:, :, None] & fr[:, None, :]
-        good[gi] = fine
+    cov, good = covariance(N, rvar, good)
+    # Fixed parameters have no variance.
+    cov *= free[:, :, None] & free[:, None, :]
     good &= np.isfinite(cov[:, 0, 0]) & (cov[:, 0, 0] > 0) & (cov[:, 1, 1] > 0)
     return p, cov, rvar, good
 
@@ -467,7 +550,6 @@ def fit_psf_pairs(stamps, weight, p0, abc, n_iter=12):
     data = stamps.reshape(n, -1).astype(float)
     abc = np.asarray(abc, dtype=float)
     p = np.array(p0, dtype=float)
-    eye = np.eye(N_PAIR)
 
     def evaluate(q, ia):
         m, J = _pair_model(q, abc[ia], d1)
@@ -479,53 +561,12 @@ def fit_psf_pairs(stamps, weight, p0, abc, n_iter=12):
         return ((q[:, 2] > 0) & (q[:, 5] > 0) & np.all(np.abs(q[:, [0, 1, 3, 4]]) < half, axis=1)
                 & np.all(np.isfinite(q), axis=1))
 
-    everyone = np.arange(n)
-    J, r, chi = evaluate(p, everyone)
-    lam = np.full(n, 1e-3)
-    dof = np.maximum(w.sum(axis=1) - N_PAIR, 1.0)
-    active = np.ones(n, dtype=bool)
-    for _ in range(n_iter):
-        ia = np.flatnonzero(active)
-        if ia.size == 0:
-            break
-        Ja, ra = J[ia], r[ia]
-        N = np.matmul(Ja, Ja.transpose(0, 2, 1))
-        g = np.matmul(Ja, ra[:, :, None])[:, :, 0]
-        diag = np.einsum("nkk->nk", N)
-        Nd = N + lam[ia, None, None] * diag[:, :, None] * eye + 1e-12 * eye
-        try:
-            step = np.linalg.solve(Nd, g[:, :, None])[:, :, 0]
-        except np.linalg.LinAlgError:
-            step = np.zeros_like(g)
-        # A Gauss-Newton step predicts its own gain: a negligible one ends the fit.
-        pred = (2.0 * np.einsum("nk,nk->n", step, g) - np.einsum("nk,nkl,nl->n", step, N, step)) \
-            * dof[ia] / np.maximum(chi[ia], 1e-300)
-        stop = pred < 0.01
-        active[ia[stop]] = False
-        ia, step = ia[~stop], step[~stop]
-        if ia.size == 0:
-            break
-        trial = p[ia] + step
-        Jt, rt, chit = evaluate(trial, ia)
-        better = valid(trial) & (chit < chi[ia])
-        # Converged: a gain below 0.01 residual variances, or no step left that gains.
-        gain = np.where(better, (chi[ia] - chit) * dof[ia] / np.maximum(chit, 1e-300), 0.0)
-        ib = ia[better]
-        p[ib], J[ib], r[ib], chi[ib] = trial[better], Jt[better], rt[better], chit[better]
-        lam[ia] = np.where(better, np.maximum(lam[ia] / 5.0, 1e-7), np.minimum(lam[ia] * 8.0, 1e10))
-        active[ia[(better & (gain < 0.01)) | (lam[ia] > 1e3)]] = False
     npix = w.sum(axis=1)
-    rvar = chi / np.maximum(npix - N_PAIR, 1.0)
+    dof = np.maximum(npix - N_PAIR, 1.0)
+    p, J, chi = levenberg_marquardt(evaluate, p, valid, dof, n_iter=n_iter, pos_idx=(0, 1, 3, 4),
+                                    tol_sigma=0.03, gain_tol=0.01, lam_stop=1e3)
+    rvar = chi / dof
     N = np.matmul(J, J.transpose(0, 2, 1))
-    cov = np.full((n, N_PAIR, N_PAIR), np.nan)
-    ok = valid(p) & (npix > 3 * N_PAIR)
-    for k in np.flatnonzero(ok):
-        dg = np.sqrt(np.maximum(np.diag(N[k]), 1e-300))
-        try:
-            inv = np.linalg.inv(N[k] / np.outer(dg, dg))
-        except np.linalg.LinAlgError:
-            ok[k] = False
-            continue
-        cov[k] = inv / np.outer(dg, dg) * rvar[k]
+    cov, ok = covariance(N, rvar, valid(p) & (npix > 3 * N_PAIR))
     ok &= np.isfinite(cov[:, 0, 0]) & (cov[:, 0, 0] > 0) & (cov[:, 4, 4] > 0) & (cov[:, 3, 3] > 0) & (cov[:, 1, 1] > 0)
     return p, cov, chi, ok
