@@ -69,8 +69,12 @@ def load_distortion(path, camera: Camera) -> dict:
         raise ConfigError(path, "a distortion file needs keys R_cm and A")
     if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
-    return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
-            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+    out = {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
+           "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+    if d.get("scanner_pattern") is not None:       # issue 15: the scanner's pattern, a fixed correction
+        from pipeline.scanner import check_pattern
+        out["scanner_pattern"] = check_pattern(d["scanner_pattern"], path)
+    return out
 
 
 def _certificate(cam: Camera) -> dict | None:
@@ -150,6 +154,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         raise PipelineError(f"--degree must be odd and >= 1, got {degree}")
     fixed = load_distortion(distortion, cam) if distortion else None
     stars = star_table(plate, cam)
+    if fixed and fixed.get("scanner_pattern"):
+        from pipeline.scanner import correct_positions
+        xc, yc = correct_positions(np.asarray(stars["x_mm"]), np.asarray(stars["y_mm"]), fixed["scanner_pattern"])
+        stars["x_mm"][:], stars["y_mm"][:] = xc, yc
     site = places.Site(meta.lat_deg, meta.lon_deg, meta.height_m)
     weather = weather_for(meta, cam)
 
@@ -193,6 +201,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["certificate"] = cert
+    if fixed and fixed.get("scanner_pattern"):
+        solution["scanner_pattern"] = {"applied": True, "source": fixed["source"]}
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
 

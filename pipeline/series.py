@@ -423,6 +423,9 @@ def distortion_yaml(result) -> str:
     doc = {"camera": result["camera"], "R_cm": p["R_cm"], "degree": p["degree"], "A": p["A"], "A_cov": p["A_cov"],
            "n_plates": result["n_used"],
            "units": {"R_cm": "cm", "A": [model.parameter_unit(f"A{2 * j + 1}") for j in range(len(p["A"]))]}}
+    sp = result.get("scanner_pattern") or {}
+    if sp.get("significant"):       # a fixed correction of every later scan, like the distortion (issue 15)
+        doc["scanner_pattern"] = {k: sp[k] for k in ("axis", "x_mm", "dy_um")}
     return "# Pooled systematic distortion: reduce --distortion applies it as a fixed correction.\n" + \
         yaml.safe_dump(doc, sort_keys=False)
 
@@ -597,6 +600,8 @@ def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
     """
     sols = load_solutions(red_dir)
     result = pool_series(sols, camera=camera, degree=degree)
+    from pipeline.scanner import pattern_of_reductions
+    result["scanner_pattern"] = pattern_of_reductions(red_dir, sols)     # issue 15: the scanner's own pattern
     if joint:
         result.update(joint_solution(red_dir, result, sols))
     if compare is not None:

@@ -56,6 +56,7 @@ plates are drawn. Every key below may be omitted (the default serves) except
       grain_exponent: 0.0         # grain std ~ (sky density / fog centre)^p; 0: uniform grain
       pinholes: 0                 # clear pinholes (bright on a negative)
       scratches: 0                # clear straight scratches
+    scanner: {axis: y, peak_um: 0.0, wavelength_mm: 40.0, phase_rad: 0.3}   # scanner pattern; 0: off
     plates:                       # one entry per plate; any of the overrides may be given
       - {kind: starlist}
       - {kind: image, name: demo-008, alt_deg: 72.5}
@@ -99,6 +100,9 @@ DEFAULTS = {
               "faint_density": 0.3, "fog_density": [0.35, 0.12], "density_limit": 2.2,
               "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1,
               "vignetting_focal_mm": 0.0, "grain_exponent": 0.0, "pinholes": 0, "scratches": 0},
+    # the scanner's own pattern (issue 15): a displacement along the scan axis, a sine of the
+    # coordinate across it, the same on every plate; peak 0: off
+    "scanner": {"axis": "y", "peak_um": 0.0, "wavelength_mm": 40.0, "phase_rad": 0.3},
     "plates": None,
 }
 
@@ -241,6 +245,8 @@ def series_from_dict(data: dict, source="<dict>") -> dict:
         raise ConfigError(source, "'image.polarity' must be negative or positive")
     if im["pixel_size_um"] <= 0 or len(im["fwhm_px"]) != 2 or len(im["fog_density"]) != 2:
         raise ConfigError(source, "'image.pixel_size_um' must be positive, 'fwhm_px' and 'fog_density' pairs")
+    if cfg["scanner"]["axis"] not in ("x", "y") or cfg["scanner"]["wavelength_mm"] <= 0:
+        raise ConfigError(source, "'scanner.axis' must be x or y and 'scanner.wavelength_mm' positive")
     if len(cfg["epochs"]["local_hours"]) != 2:
         raise ConfigError(source, "'epochs.local_hours' must be [from, to]")
     cfg["source"] = str(source)

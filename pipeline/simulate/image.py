@@ -36,6 +36,22 @@ FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
 _SQRT2PI = np.sqrt(2.0 * np.pi)
 
 
+def scanner_displacement_um(x_mm, y_mm, cfg):
+    """The scanner's pattern (``cfg``: the series' ``scanner`` section) at plate positions: ``(dx_um, dy_um)``.
+
+    ``peak_um sin(2 pi u / wavelength_mm + phase_rad)`` along the scan axis,
+    ``u`` the coordinate across it (x for axis y); zero when ``peak_um`` is 0.
+    """
+    x = np.asarray(x_mm, dtype=float)
+    y = np.asarray(y_mm, dtype=float)
+    zero = np.zeros(np.broadcast(x, y).shape)
+    if not cfg or not cfg.get("peak_um"):
+        return zero, zero
+    u = x if cfg.get("axis", "y") == "y" else y
+    d = cfg["peak_um"] * np.sin(2.0 * np.pi * u / cfg["wavelength_mm"] + cfg.get("phase_rad", 0.0))
+    return (zero, zero + d) if cfg.get("axis", "y") == "y" else (zero + d, zero)
+
+
 def image_shape(size_mm, pixel_um) -> tuple[int, int]:
     """(nrow, ncol) of a scan of a plate of size (x, y) mm at ``pixel_um``."""
     return int(round(size_mm[1] * 1000.0 / pixel_um)), int(round(size_mm[0] * 1000.0 / pixel_um))

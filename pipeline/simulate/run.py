@@ -216,6 +216,8 @@ def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Came
     rows = starlist.make_starlist(stars["x_mm"], stars["y_mm"], stars["mag"], camera.plate_size_mm,
                                   camera.mag_limit, sl, rng)
     name = truth["plate"]
+    sdx, sdy = image.scanner_displacement_um(rows["x_mm"], rows["y_mm"], cfg["scanner"])  # issue 15
+    rows["x_mm"], rows["y_mm"] = rows["x_mm"] + sdx / 1000.0, rows["y_mm"] + sdy / 1000.0
     data = np.column_stack([rows["x_mm"], rows["y_mm"], rows["flux"], rows["sigma_um"], rows["sigma_um"],
                             rows["id"]])
     np.savetxt(tmp / "plates" / f"{name}.csv", data, delimiter=",",
@@ -258,7 +260,9 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
 
     rng = np.random.default_rng([int(cfg["seed"]), index, 2])
     im = cfg["image"]
-    counts, info = image.render_plate(stars["x_mm"], stars["y_mm"], stars["mag"], camera.plate_size_mm,
+    sdx, sdy = image.scanner_displacement_um(stars["x_mm"], stars["y_mm"], cfg["scanner"])  # issue 15
+    counts, info = image.render_plate(stars["x_mm"] + sdx / 1000.0, stars["y_mm"] + sdy / 1000.0, stars["mag"],
+                                      camera.plate_size_mm,
                                       camera.mag_limit, im, rng)
     name = truth["plate"]
     hdu = fits.PrimaryHDU(counts)  # uint16 is stored as int16 with BZERO = 32768
