@@ -206,5 +206,7 @@ def cmd_detect(args):
         print(f"error: {err}", file=sys.stderr)
         return 1
     if not args.quiet:
-        print(f"detect: {len(tab)} sources -> {args.out}", file=sys.stderr)
+        conf = tab.meta.get("polarity_confidence")
+        how = f"polarity {tab.meta.get('polarity')}" + (f", confidence {conf:.2f}" if conf is not None else "")
+        print(f"detect: {len(tab)} sources ({how}) -> {args.out}", file=sys.stderr)
     return 0
