@@ -319,16 +319,45 @@ def jacobian(params: np.ndarray, e: np.ndarray, parity: int, R_cm: float, A_fixe
     return Jx, Jy
 
 
-def invert_to_ideal(x_mm, y_mm, params: np.ndarray, parity: int, R_cm: float, A_fixed=None, n_iter: int = 4):
-    """Ideal coordinates (xi, eta) mm of measured (x, y): undo principal point, parity and distortion.
+def plate_plane_jacobian(xi_mm, eta_mm, params: np.ndarray, parity: int, R_cm: float, A_fixed=None, terms=()):
+    """d(x, y)/d(xi, eta) of the measured coordinates by the ideal ones, every plate term included.
 
-    For the model without plate terms.
+    Returns ``(x_xi, x_eta, y_xi, y_eta)``, dimensionless arrays of the shape of ``xi_mm``.
     """
-    x0, y0 = params[4], params[5]
-    A = params[6:] if A_fixed is None else np.asarray(A_fixed, float)
-    xd, yd = np.asarray(x_mm) - x0, parity * (np.asarray(y_mm) - y0)
-    xi, eta = xd.copy(), yd.copy()
-    for _ in range(n_iter):  # fixed point: distortion is < 1e-4 relative
-        s, _ = distortion_scale((xi**2 + eta**2) / 100.0, R_cm, A)
-        xi, eta = xd / s, yd / s
+    _, A, part = _unpack(params, terms, A_fixed)
+    _, _, d = _plate_plane(np.asarray(xi_mm, float), np.asarray(eta_mm, float), R_cm, A, part, parity, True)
+    fx, fy = d["fx"], d["fy"]
+    return (fx * d["xp_xi"] + fy * d["yp_xi"], fx * d["xp_eta"] + fy * d["yp_eta"],
+            parity * d["yp_xi"], parity * d["yp_eta"])
+
+
+def ideal_to_plate(xi_mm, eta_mm, params: np.ndarray, parity: int, R_cm: float, A_fixed=None, terms=()):
+    """Measured (x, y) mm of ideal coordinates (xi, eta) mm: distortion, plate terms, parity, principal point."""
+    _, A, part = _unpack(params, terms, A_fixed)
+    xm, ym, _ = _plate_plane(np.asarray(xi_mm, float), np.asarray(eta_mm, float), R_cm, A, part, parity, False)
+    return params[4] + xm, params[5] + ym
+
+
+def invert_to_ideal(x_mm, y_mm, params: np.ndarray, parity: int, R_cm: float, A_fixed=None, n_iter: int = 20,
+                    terms=(), tol_mm: float = 1e-11):
+    """Ideal coordinates (xi, eta) mm of measured (x, y): the inverse of :func:`ideal_to_plate`.
+
+    Every plate term is undone: Newton's method on the plate plane with its
+    analytic 2x2 Jacobian, started from the measured point less the principal
+    point (the distortion and terms are below 1e-3 relative, so two or three
+    steps reach 1e-12 mm). Stops when every point moves less than ``tol_mm``
+    or after ``n_iter`` steps.
+    """
+    x = np.asarray(x_mm, float)
+    y = np.asarray(y_mm, float)
+    xi, eta = x - params[4], parity * (y - params[5])
+    for _ in range(n_iter):
+        fx, fy = ideal_to_plate(xi, eta, params, parity, R_cm, A_fixed, terms)
+        rx, ry = x - fx, y - fy
+        a, b, c, d = plate_plane_jacobian(xi, eta, params, parity, R_cm, A_fixed, terms)
+        det = a * d - b * c
+        dxi, deta = (d * rx - b * ry) / det, (a * ry - c * rx) / det
+        xi, eta = xi + dxi, eta + deta
+        if np.all(np.abs(dxi) < tol_mm) and np.all(np.abs(deta) < tol_mm):
+            break
     return xi, eta

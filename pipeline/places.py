@@ -339,26 +339,85 @@ def icrs_to_observed(ra_deg, dec_deg, epoch_utc, site: Site, weather: Weather):
     return _observe(ra, dec, np.zeros_like(ra), astrom)
 
 
+def earth_orientation_many(epochs_utc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """UT1-UTC (s) and pole xp, yp (rad) at many epochs (an array Time): :func:`earth_orientation` vectorised.
+
+    The table is chosen once, by the earliest epoch (a plate's epochs lie
+    within minutes of each other).
+    """
+    t = Time(epochs_utc, scale="utc") if not isinstance(epochs_utc, Time) else epochs_utc
+    t = t.utc
+    t = t.reshape(-1) if not t.isscalar else t.reshape(1)
+    table = eop_table_for(t[int(np.argmin(t.mjd))])
+    dut1, status_u = table.ut1_utc(t, return_status=True)
+    xp, yp, status = table.pm_xy(t, return_status=True)
+    outside = np.isin(status, (iers.TIME_BEFORE_IERS_RANGE, iers.TIME_BEYOND_IERS_RANGE))
+    if np.any(np.isin(status_u, (iers.TIME_BEFORE_IERS_RANGE, iers.TIME_BEYOND_IERS_RANGE))):
+        warnings.warn(f"no IERS UT1-UTC for some of the epochs near {t[0].isot}; using the table's edge value",
+                      stacklevel=2)
+    xp_rad, yp_rad = np.asarray(xp.to_value("rad"), float), np.asarray(yp.to_value("rad"), float)
+    if outside.any():
+        warnings.warn(f"no IERS polar motion for some of the epochs near {t[0].isot}; using the 50-year mean "
+                      f"pole", stacklevel=2)
+        xp_rad = np.where(outside, np.radians(_DEFAULT_PM_ARCSEC[0] / 3600.0), xp_rad)
+        yp_rad = np.where(outside, np.radians(_DEFAULT_PM_ARCSEC[1] / 3600.0), yp_rad)
+    return np.asarray(dut1.to_value("s"), float), xp_rad, yp_rad
+
+
+def astrometry_contexts(epochs_utc, site: Site, weather: Weather):
+    """ERFA astrometry contexts (an array of ASTROM, one per epoch) for many epochs at one site.
+
+    ``erfa.apco13`` is a ufunc: one call over all epochs. For the per-image
+    epochs of a fixed camera (plate-io.md).
+    """
+    t = (Time(epochs_utc, scale="utc") if not isinstance(epochs_utc, Time) else epochs_utc).utc
+    t = t.reshape(-1) if not t.isscalar else t.reshape(1)
+    dut1, xp, yp = earth_orientation_many(t)
+    astrom, _ = erfa.apco13(
+        t.jd1, t.jd2, dut1,
+        np.radians(float(site.lon_deg)), np.radians(float(site.lat_deg)), float(site.height_m),
+        xp, yp,
+        float(weather.pressure_hpa), float(weather.temperature_c),
+        float(weather.humidity_pct) / 100.0, float(weather.wavelength_um),
+    )
+    return astrom
+
+
+def observed_to_icrs_with(az_rad, zd_rad, astrom):
+    """ICRS RA, Dec (radians) of observed azimuths and zenith distances (radians) with ready contexts.
+
+    ``astrom`` is one ERFA ASTROM or an array broadcasting with the directions.
+    ``erfa.atoiq``'s inverse refraction is approximate (1 mas at 20 deg
+    altitude, 20 mas at 10 deg): the observed input is iterated until
+    ``erfa.atioq`` reproduces the target, then the iterative ``erfa.aticq``.
+    """
+    qa, qz = np.array(az_rad, float), np.array(zd_rad, float)
+    for _ in range(_INVERSE_ITERATIONS):
+        ri, di = erfa.atoiq("A", qa, qz, astrom)
+        fa, fz, _, _, _ = erfa.atioq(ri, di, astrom)
+        qa = qa + (np.remainder(az_rad - fa + np.pi, 2 * np.pi) - np.pi)
+        qz = qz + (zd_rad - fz)
+    ri, di = erfa.atoiq("A", qa, qz, astrom)
+    return erfa.aticq(ri, di, astrom)
+
+
 def observed_to_icrs(az_deg, alt_deg, epoch_utc, site: Site, weather: Weather):
     """ICRS astrometric RA, Dec (degrees) of observed directions at an epoch.
 
     The inverse of :func:`icrs_to_observed` (``erfa.atoiq``, refined by a
     few fixed-point steps against ``erfa.atioq``, then the iterative
     ``erfa.aticq``): for a plate axis given as ``OBJCTAZ``,
-    ``OBJCTALT``, the centre of the catalogue cone. ``alt_deg`` is the
-    observed (refracted) altitude.
+    ``OBJCTALT``, the centre of the catalogue cone, and for every direction
+    measured on a plate. ``alt_deg`` is the observed (refracted) altitude.
+    Vectorised over the directions; ``epoch_utc`` is one time for all, or an
+    array Time of the directions' shape (per-image epochs).
     """
     az = np.radians(np.asarray(az_deg, dtype=np.float64))
     zd = np.radians(90.0 - np.asarray(alt_deg, dtype=np.float64))
-    astrom, _ = astrometry_context(epoch_utc, site, weather)
-    # atoiq's inverse refraction is approximate (1 mas at 20 deg altitude, 20 mas at
-    # 10 deg): iterate on the observed input until atioq reproduces the target
-    qa, qz = az.copy(), zd.copy()
-    for _ in range(_INVERSE_ITERATIONS):
-        ri, di = erfa.atoiq("A", qa, qz, astrom)
-        fa, fz, _, _, _ = erfa.atioq(ri, di, astrom)
-        qa = qa + (np.remainder(az - fa + np.pi, 2 * np.pi) - np.pi)
-        qz = qz + (zd - fz)
-    ri, di = erfa.atoiq("A", qa, qz, astrom)
-    rc, dc = erfa.aticq(ri, di, astrom)
+    t = epoch_utc if isinstance(epoch_utc, Time) else Time(epoch_utc, scale="utc")
+    if t.isscalar:
+        astrom, _ = astrometry_context(t, site, weather)
+    else:
+        astrom = astrometry_contexts(t, site, weather).reshape(np.shape(t))
+    rc, dc = observed_to_icrs_with(az, zd, astrom)
     return np.degrees(rc) % 360.0, np.degrees(dc)
