@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_simulate_parser(sub)
     from pipeline.truth import add_truth_parser
     add_truth_parser(sub)
+    from pipeline import measure
+    measure.add_parser(sub)
     return parser
 
 

@@ -368,3 +368,37 @@ def from_solution(sol: dict) -> OrientedPlate:
         variance_factor=float(sol.get("variance_factor", 1.0)), sigma0_um=float(sol.get("sigma0_um", 2.0)),
         half_format_mm=(size[0] / 2, size[1] / 2) if size else (np.inf, np.inf),
         rho_max_cm=float(sol["distortion"].get("rho_max_cm", np.inf)), frame=sol.get("frame"))
+
+
+def solution_blocks(fit, obs, fixed, plate) -> dict:
+    """What solution.json needs to measure on the plate later: ``covariance`` and the scan's ``frame``."""
+    return {"covariance": joint_covariance(fit, obs, fixed), "frame": plate_frame(plate)}
+
+
+def add_star_directions(table, oriented: OrientedPlate, cat=None, epoch=None) -> None:
+    """Every detection's measured ICRS place and errors (stars.ecsv), in place.
+
+    Adds ``ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec`` (arcsec, both parts
+    together), ``corr_ra_dec``; for matched rows (``catalog_id`` >= 0) the
+    catalogue place carried to the plate epoch, ``cat_ra_deg, cat_dec_deg``
+    (proper motion applied, ``places.space_motion``), so that measured minus
+    catalogue is visible.
+    """
+    t_s = np.asarray(table["t_s"], float) if "t_s" in table.colnames else None
+    d = measure(oriented, np.asarray(table["x_mm"], float), np.asarray(table["y_mm"], float),
+                np.asarray(table["sigma_x_um"], float), np.asarray(table["sigma_y_um"], float), t_s)
+    s_ra, s_dec, corr = sigmas_arcsec(d.cov_meas_radec + d.orientation_blocks("radec"))
+    table["ra_deg"], table["dec_deg"] = d.ra_deg, d.dec_deg
+    table["sigma_ra_cosdec"], table["sigma_dec"], table["corr_ra_dec"] = s_ra, s_dec, corr
+    for col, unit in (("ra_deg", "deg"), ("dec_deg", "deg"), ("sigma_ra_cosdec", "arcsec"),
+                      ("sigma_dec", "arcsec")):
+        table[col].unit = unit
+    if cat is not None and "catalog_id" in table.colnames:
+        ra2, dec2, _ = places.space_motion(cat, oriented.epoch if epoch is None else epoch)
+        row = {int(i): k for k, i in enumerate(cat.id)}
+        cid = np.asarray(table["catalog_id"])
+        k = np.array([row.get(int(i), -1) for i in cid])
+        ok = (cid >= 0) & (k >= 0)
+        table["cat_ra_deg"] = np.where(ok, np.degrees(ra2[np.maximum(k, 0)]) % 360.0, np.nan)
+        table["cat_dec_deg"] = np.where(ok, np.degrees(dec2[np.maximum(k, 0)]), np.nan)
+        table["cat_ra_deg"].unit = table["cat_dec_deg"].unit = "deg"

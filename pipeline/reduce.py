@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, certificate, classical, identify, model, places
+from pipeline import adjust, certificate, classical, directions, identify, model, places
 from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
 from pipeline.errors import ConfigError, PipelineError, PlateError
@@ -193,6 +193,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["certificate"] = cert
+    solution.update(directions.solution_blocks(fit, obs, fixed, plate))
+    directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
 

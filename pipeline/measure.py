@@ -1,0 +1,154 @@
+"""``python -m pipeline measure REDUCTION TARGETS --out DIRECTIONS.ecsv`` (plate-io.md, Targets).
+
+Thin I/O around ``pipeline.directions``: read a reduction's solution.json and
+a target list, write the directions table and, beside it,
+``DIRECTIONS.cov.npy`` (the full covariance between the targets, arcsec^2,
+order ra cos dec, dec per target). Columns are described in docs/directions.md.
+"""
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+from pipeline import directions
+from pipeline.errors import PipelineError, PlateError
+
+
+def read_targets(path, oriented: directions.OrientedPlate) -> Table:
+    """A target list (CSV or ECSV) with ``x_mm, y_mm`` or, on a scan, ``col, row``; plate coordinates added."""
+    path = Path(path)
+    if not path.is_file():
+        raise PlateError(path, "target list not found")
+    try:
+        fmt = "ascii.ecsv" if path.suffix.lower() == ".ecsv" else "ascii.csv"
+        t = Table.read(path, format=fmt)
+    except Exception as exc:  # astropy raises many kinds for a malformed table
+        raise PlateError(path, f"cannot read the target list: {exc}") from None
+    if len(t) == 0:
+        raise PlateError(path, "the target list has no rows")
+    if {"x_mm", "y_mm"} <= set(t.colnames):
+        pass
+    elif {"col", "row"} <= set(t.colnames):
+        if oriented.frame is None:
+            raise PlateError(path, "targets in col, row but the reduction is of a star list (no pixel frame); "
+                                   "give x_mm, y_mm")
+        t["x_mm"], t["y_mm"] = oriented.pixel_to_mm(np.asarray(t["col"], float), np.asarray(t["row"], float))
+    else:
+        raise PlateError(path, "the target list needs columns x_mm, y_mm (or col, row on a scan)")
+    for col in ("x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "t_s"):
+        if col in t.colnames:
+            v = np.asarray(t[col], float)
+            if not np.all(np.isfinite(v)):
+                raise PlateError(path, f"column {col} has missing or non-finite values")
+            if col.startswith("sigma") and np.any(v <= 0):
+                raise PlateError(path, f"column {col} must be > 0 um")
+    if "sigma_x_um" in t.colnames and "sigma_y_um" not in t.colnames:
+        t["sigma_y_um"] = t["sigma_x_um"]
+    if "id" not in t.colnames:
+        t["id"] = np.arange(len(t))
+    return t
+
+
+def load_reduction(folder) -> tuple[directions.OrientedPlate, dict]:
+    """The oriented plate of a reduction folder (its solution.json)."""
+    path = Path(folder) / "solution.json"
+    if not path.is_file():
+        raise PlateError(folder, "not a reduction folder (no solution.json)")
+    try:
+        sol = json.loads(path.read_text())
+        return directions.from_solution(sol), sol
+    except (ValueError, KeyError, TypeError) as exc:
+        raise PlateError(path, f"cannot use this solution: {type(exc).__name__} {exc}") from None
+
+
+_PARTS = (("", None), ("_meas", "meas"), ("_orient", "orient"))
+
+
+def directions_table(oriented: directions.OrientedPlate, targets: Table):
+    """The directions of the targets (Table) and their full covariance (2N x 2N, arcsec^2, ra cos dec, dec)."""
+    sx = np.asarray(targets["sigma_x_um"], float) if "sigma_x_um" in targets.colnames else None
+    sy = np.asarray(targets["sigma_y_um"], float) if "sigma_y_um" in targets.colnames else None
+    t_s = np.asarray(targets["t_s"], float) if "t_s" in targets.colnames else None
+    d = directions.measure(oriented, targets["x_mm"], targets["y_mm"], sx, sy, t_s)
+    out = Table()
+    out["id"] = targets["id"]
+    out["x_mm"], out["y_mm"] = np.asarray(targets["x_mm"], float), np.asarray(targets["y_mm"], float)
+    if t_s is not None:
+        out["t_s"] = t_s
+    out["az_deg"], out["alt_deg"] = d.az_deg, d.alt_deg
+    out["ra_deg"], out["dec_deg"] = d.ra_deg, d.dec_deg
+    blocks = {
+        "radec": {"meas": d.cov_meas_radec, "orient": d.orientation_blocks("radec")},
+        "azalt": {"meas": d.cov_meas_azalt, "orient": d.orientation_blocks("azalt")},
+    }
+    for frame, (a, b, c) in (("radec", ("sigma_ra_cosdec", "sigma_dec", "corr_ra_dec")),
+                             ("azalt", ("sigma_az_cosalt", "sigma_alt", "corr_az_alt"))):
+        for suffix, part in _PARTS:
+            B = blocks[frame]["meas"] + blocks[frame]["orient"] if part is None else blocks[frame][part]
+            s1, s2, r = directions.sigmas_arcsec(B)
+            out[a + suffix], out[b + suffix], out[c + suffix] = s1, s2, r
+            out[a + suffix].unit = out[b + suffix].unit = "arcsec"
+    out["outside_format"] = d.outside_format
+    out["extrapolated"] = d.extrapolated
+    for col in ("x_mm", "y_mm"):
+        out[col].unit = "mm"
+    for col in ("az_deg", "alt_deg", "ra_deg", "dec_deg"):
+        out[col].unit = "deg"
+    if t_s is not None:
+        out["t_s"].unit = "s"
+    out.meta["description"] = (
+        "directions measured on an oriented plate (docs/directions.md): az/alt observed (refraction "
+        "included), ra/dec ICRS; sigma_* in arcsec, total and split into _meas (the target's own "
+        "measurement) and _orient (the plate's orientation and calibration, common to all targets); "
+        "outside_format: beyond the plate format; extrapolated: beyond the radius that carried stars")
+    cov = d.total_cov("radec") * directions.RAD2AS**2
+    return out, cov
+
+
+def add_parser(subparsers):
+    """Register ``measure REDUCTION TARGETS --out DIRECTIONS.ecsv``."""
+    p = subparsers.add_parser("measure", help="directions (az/alt, ICRS) of targets measured on a reduced plate",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("reduction", metavar="REDUCTION", help="a plate's reduction folder (with solution.json)")
+    p.add_argument("targets", metavar="TARGETS", help="CSV/ECSV with x_mm, y_mm (or col, row on a scan)")
+    p.add_argument("--out", required=True, help="output table DIRECTIONS.ecsv (the .cov.npy goes beside it)")
+    p.set_defaults(func=run)
+    return p
+
+
+def cov_path(out) -> Path:
+    out = Path(out)
+    return out.with_name(out.name[: -len(out.suffix)] + ".cov.npy" if out.suffix else out.name + ".cov.npy")
+
+
+def run(args) -> int:
+    oriented, _ = load_reduction(args.reduction)
+    targets = read_targets(args.targets, oriented)
+    table, cov = directions_table(oriented, targets)
+    out = Path(args.out)
+    if out.is_dir():
+        raise PipelineError(f"{out}: --out names a folder; give the table's file name")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    text = io.StringIO()
+    table.write(text, format="ascii.ecsv")
+    buf = io.BytesIO()
+    np.save(buf, cov)
+    # both through temporary names: a reader never sees half of either
+    tmp_t, tmp_c = out.with_name(f".{out.name}.tmp"), cov_path(out).with_name(f".{cov_path(out).name}.tmp")
+    try:
+        tmp_t.write_text(text.getvalue())
+        tmp_c.write_bytes(buf.getvalue())
+        tmp_t.replace(out)
+        tmp_c.replace(cov_path(out))
+    finally:
+        for p in (tmp_t, tmp_c):
+            p.unlink(missing_ok=True)
+    n_flag = int((table["outside_format"] | table["extrapolated"]).sum())
+    print(f"{out}: {len(table)} directions"
+          f"{f', {n_flag} flagged (outside the format or extrapolated)' if n_flag else ''}; "
+          f"median sigma {np.median(table['sigma_ra_cosdec']):.3f}\" x {np.median(table['sigma_dec']):.3f}\"")
+    return 0

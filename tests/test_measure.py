@@ -1,0 +1,140 @@
+"""measure on simulated plates: stars held out of the list and measured as targets, against the truth."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+from astropy.table import Table
+
+from pipeline import adjust, directions, places
+from pipeline.cli import main
+from pipeline.reduce import reduce_plate
+from pipeline.simulate import simulate_series
+
+HOLDOUT = 0.4
+
+
+def holdout(data, plate, out, rng, fraction=HOLDOUT):
+    """Copy a simulated star list without a random part of its true stars; those become the targets."""
+    lst = Table.read(data / "plates" / f"{plate}.csv", format="ascii.csv")
+    truth = Table.read(data / "truth" / f"{plate}_stars.ecsv")
+    real = truth[(truth["catalog_id"] >= 0) & ~truth["spurious"] & ~truth["outlier"]]
+    # the brightest stay: the identification starts from them
+    bright = real["mag"] <= np.sort(real["mag"])[min(80, len(real) - 1)]
+    pick = real[~bright & (rng.uniform(size=len(real)) < fraction / (1 - bright.mean()))]
+    is_target = np.isin(lst["id"], pick["list_id"])
+    out.mkdir(parents=True, exist_ok=True)
+    lst[~is_target].write(out / f"{plate}.csv", format="ascii.csv", overwrite=True)
+    shutil.copy(data / "plates" / f"{plate}.yaml", out / f"{plate}.yaml")
+    targets = lst[is_target]
+    targets.write(out / f"{plate}-targets.csv", format="ascii.csv", overwrite=True)
+    by_id = {int(i): k for k, i in enumerate(pick["list_id"])}
+    true = pick[[by_id[int(i)] for i in targets["id"]]]
+    return out / f"{plate}.csv", out / f"{plate}-targets.csv", true
+
+
+def standardised(d_arcsec, blocks):
+    """Components of L^-1 d for 2x2 covariance blocks L L' (the whitened errors)."""
+    L = np.linalg.cholesky(blocks)
+    return np.linalg.solve(L, d_arcsec[..., None])[..., 0]
+
+
+@pytest.fixture(scope="module")
+def held_out(tmp_path_factory):
+    """ts-002 with 30 % of its fainter true stars held out of the list, reduced and measured by the command."""
+    root = tmp_path_factory.mktemp("measure")
+    simulate_series("configs/series/test-small.yaml", root / "data", only=["ts-001", "ts-002"])
+    rng = np.random.default_rng(11)
+    lst, targets, true = holdout(root / "data", "ts-002", root / "lists", rng, 0.3)
+    assert main(["reduce", str(lst), "--out", str(root / "out")]) == 0
+    out = root / "dir" / "ts-002.ecsv"
+    assert main(["measure", str(root / "out" / "ts-002"), str(targets), "--out", str(out)]) == 0
+    return root, Table.read(out), np.load(root / "dir" / "ts-002.cov.npy"), true
+
+
+def _z_azalt(d, true):
+    dz = (np.remainder(d["az_deg"] - true["az_deg"] + 180, 360) - 180) * np.cos(np.radians(true["alt_deg"]))
+    dh = d["alt_deg"] - true["alt_deg"]
+    B = np.empty((len(d), 2, 2))
+    s1, s2, r = d["sigma_az_cosalt"], d["sigma_alt"], d["corr_az_alt"]
+    B[:, 0, 0], B[:, 1, 1], B[:, 0, 1] = s1**2, s2**2, r * s1 * s2
+    B[:, 1, 0] = B[:, 0, 1]
+    return standardised(np.c_[dz, dh] * 3600, B)
+
+
+def test_measure_command_on_held_out_stars(held_out):
+    root, d, cov, true = held_out
+    sol = json.loads((root / "out" / "ts-002" / "solution.json").read_text())
+    plate = directions.from_solution(sol)
+    assert len(d) > 100 and not np.any(d["outside_format"])
+    # ICRS: the true observed direction through the same inverse chain
+    ra_t, dec_t = places.observed_to_icrs(true["az_deg"], true["alt_deg"], plate.epoch, plate.site, plate.weather)
+    dra = (np.remainder(d["ra_deg"] - ra_t + 180, 360) - 180) * np.cos(np.radians(dec_t)) * 3600
+    ddec = (d["dec_deg"] - dec_t) * 3600
+    idx = np.arange(len(d))
+    Bc = cov.reshape(len(d), 2, len(d), 2)[idx, :, idx, :]
+    for z in (_z_azalt(d, true), standardised(np.c_[dra, ddec], Bc)):
+        assert 0.75 < np.sqrt(np.mean(z**2)) < 1.3      # 130 targets; the >= 500 test is below
+    # the .cov.npy diagonal blocks are the table's, the two parts add up, the off-diagonal is the common part
+    assert np.allclose(np.sqrt(Bc[:, 0, 0]), d["sigma_ra_cosdec"], rtol=1e-9)
+    assert np.allclose(d["sigma_dec"]**2, d["sigma_dec_meas"]**2 + d["sigma_dec_orient"]**2, rtol=1e-9)
+    assert cov[0, 3] != 0 and np.allclose(cov, cov.T)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def _refit_without(fit, obs, drop):
+    used = fit.used & ~drop
+    return adjust.fit_plate(obs, fit.params, fit.parity, fit.R_cm, terms=fit.terms, used=used, robust=False)
+
+
+def test_held_out_folds_standardised_errors_over_500_targets(held_out):
+    """Five folds of ts-001's identified stars: each adjusted without its fold, the fold measured as
+    targets against the true directions. RMS of the whitened errors (total covariance) in 0.8 .. 1.25."""
+    root = held_out[0]
+    red = reduce_plate(root / "data" / "plates" / "ts-001.csv")
+    fit, obs = red.fit, red.obs
+    plate0 = directions.from_solution(red.solution)
+    rng = np.random.default_rng(4)
+    fold = rng.integers(0, 5, len(obs))
+    fold[~fit.used] = -1                                   # rejected stars are no targets
+    z, n = [], 0
+    for k in range(5):
+        drop = fold == k
+        f = _refit_without(fit, obs, drop)
+        p = directions.OrientedPlate(**{**plate0.__dict__, "params": f.params, "cov": f.cov,
+                                        "variance_factor": f.variance_factor, "sigma0_um": f.sigma0_um})
+        d = directions.measure(p, obs.x_mm[drop], obs.y_mm[drop], obs.sigma_x_um[drop], obs.sigma_y_um[drop])
+        az, alt = places.enu_to_azalt(obs.e[drop])
+        dz = (np.remainder(d.az_deg - az + 180, 360) - 180) * np.cos(np.radians(alt))
+        dd = np.radians(np.c_[dz, d.alt_deg - alt])
+        z.append(standardised(dd, d.cov_meas_azalt + d.orientation_blocks("azalt")))
+        n += int(drop.sum())
+    assert n >= 500
+    rms = np.sqrt(np.mean(np.concatenate(z) ** 2))
+    assert 0.8 < rms < 1.25, rms
+
+
+def test_orientation_part_by_resimulated_plates(held_out):
+    """Re-draw the measurement noise of the plate's stars around its fitted model, re-adjust, measure fixed
+    targets: the spread of the directions against the reported orientation part (whitened RMS ~ 1)."""
+    root = held_out[0]
+    red = reduce_plate(root / "lists" / "ts-002.csv")
+    fit, obs = red.fit, red.obs
+    plate0 = directions.from_solution(red.solution)
+    rng = np.random.default_rng(2)
+    xt, yt = rng.uniform(-25, 25, 8), rng.uniform(-25, 25, 8)
+    truth_d = directions.measure(plate0, xt, yt)
+    x0, y0 = plate0.project(obs.e)
+    errs = []
+    for _ in range(40):
+        o = adjust.Observations(x0 + rng.standard_normal(len(x0)) * obs.sigma_x_um / 1000,
+                                y0 + rng.standard_normal(len(x0)) * obs.sigma_y_um / 1000,
+                                obs.sigma_x_um, obs.sigma_y_um, obs.e)
+        f = adjust.fit_plate(o, fit.params, fit.parity, fit.R_cm, terms=fit.terms, used=fit.used, robust=False)
+        d = directions.measure(directions.OrientedPlate(**{**plate0.__dict__, "params": f.params}), xt, yt)
+        dz = (np.remainder(d.ra_deg - truth_d.ra_deg + 180, 360) - 180) * np.cos(np.radians(truth_d.dec_deg))
+        errs.append(np.radians(np.c_[dz, d.dec_deg - truth_d.dec_deg]))
+    reported = truth_d.orientation_blocks("radec") / fit.variance_factor   # noise drawn at the a-priori sigmas
+    z = np.array([standardised(e, reported) for e in np.array(errs)])
+    rms = np.sqrt(np.mean(z**2))
+    assert 0.8 < rms < 1.25, rms
