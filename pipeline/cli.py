@@ -77,6 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_truth_parser(sub)
     from pipeline import measure
     measure.add_parser(sub)
+    from pipeline import wcs
+    wcs.add_parser(sub)
     return parser
 
 

@@ -6,13 +6,13 @@ together and owns the layout of a reduction folder (``PlateDir``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, certificate, classical, directions, identify, model, places
+from pipeline import adjust, certificate, classical, directions, identify, model, places, wcs
 from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
 from pipeline.errors import ConfigError, PipelineError, PlateError
@@ -33,6 +33,7 @@ class Reduction:
     obs: adjust.Observations
     solution: dict
     fixed_distortion: dict | None = None
+    files: dict = field(default_factory=dict)  # more outputs {name: bytes | text}: plate.wcs, stars.reg
 
 
 class PlateDir:
@@ -195,7 +196,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution["certificate"] = cert
     solution.update(directions.solution_blocks(fit, obs, fixed, plate))
     directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
-    return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
+    files = wcs.reduction_files(solution, table)
+    return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
@@ -342,4 +344,6 @@ def write_reduction(red: Reduction, out_dir) -> Path:
         (tmp / d.solution.name).write_text(dump_json(red.solution))
         red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)
         (tmp / d.report.name).write_text(plate_report(red))
+        for name, data in red.files.items():
+            (tmp / name).write_bytes(data if isinstance(data, bytes) else data.encode())
     return d.root

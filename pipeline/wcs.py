@@ -1,0 +1,400 @@
+"""World coordinates for the rest of astronomy: a celestial FITS WCS fitted to the rigorous model.
+
+plate-io.md: every reduced plate gets ``plate.wcs``, a FITS header (a
+header-only FITS file, as astrometry.net writes them) with an ICRS WCS, TPV
+by default, SIP on request, fitted to the rigorous model (inverse plate
+model + ERFA's inverse chain, ``pipeline.directions``) on a dense grid over
+the whole plate; its largest deviation from the model in ``WCSDEV`` (pixels,
+or mm for a star list) and in solution.json's ``wcs`` block.
+
+Pixel frame (plate-model.md): for a scan the WCS's pixel coordinates are the
+scan's, FITS 1-based (pixel centre of 0-based column ``col`` at ``col + 1``);
+``all_pix2world(col, row, 0)`` with 0-based coordinates. For a star list the
+"pixel" axes are the plate coordinates in mm, 0-based origin at x = y = 0
+(``CRPIX = 1`` there), and ``WCSDEV`` is in mm.
+
+TPV (Calabretta et al., the wcslib convention): intermediate coordinates
+``(x', y') = CD (p - CRPIX)`` degrees, then
+``xi = sum PV1_k T_k(x', y')``, ``eta = sum PV2_k T_k(y', x')`` with the
+monomials ``T`` in wcslib's order (1; x, y, r; x^2, xy, y^2; x^3 ..., r^3;
+...), and the gnomonic projection about ``CRVAL``. We fit every monomial up
+to the order and no radial ``r`` term. SIP: astropy's ``fit_wcs_from_points``.
+"""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from astropy.io import fits
+
+from pipeline import directions, model, places
+
+TOLERANCE_PX = 0.05
+MAX_TPV_ORDER = 7        # wcslib's TPV goes to degree 7
+GRID = 41                # fitting grid per axis over the whole plate
+
+
+def plate_to_icrs(oriented: directions.OrientedPlate, x_mm, y_mm):
+    """ICRS RA, Dec (deg) of plate coordinates at the plate epoch: the rigorous model, no errors."""
+    e = directions.plate_to_enu(np.asarray(x_mm, float), np.asarray(y_mm, float), oriented.params,
+                                oriented.parity, oriented.R_cm, oriented.terms)
+    az, alt = places.enu_to_azalt(e)
+    return places.observed_to_icrs(az, alt, oriented.epoch, oriented.site, oriented.weather)
+
+
+def icrs_to_plate(oriented: directions.OrientedPlate, ra_deg, dec_deg):
+    """Plate coordinates (mm) of ICRS directions at the plate epoch: the rigorous forward model."""
+    az, alt = places.icrs_to_observed(ra_deg, dec_deg, oriented.epoch, oriented.site, oriented.weather)
+    return oriented.project(places.enu_vectors(az, alt))
+
+
+def _to_mm(oriented, px, py):
+    return oriented.pixel_to_mm(px, py) if oriented.frame else (np.asarray(px, float), np.asarray(py, float))
+
+
+def _to_px(oriented, x, y):
+    return oriented.mm_to_pixel(x, y) if oriented.frame else (np.asarray(x, float), np.asarray(y, float))
+
+
+def pixel_extent(oriented) -> tuple[np.ndarray, np.ndarray]:
+    """0-based pixel limits (lo, hi) over the whole plate: the scan, or the plate format in mm."""
+    if oriented.frame:
+        n1, n2 = oriented.frame["naxis"]
+        return np.array([0.0, 0.0]), np.array([n1 - 1.0, n2 - 1.0])
+    h = np.asarray(oriented.half_format_mm, float)
+    return -h, h
+
+
+def gnomonic(ra_deg, dec_deg, ra0_deg, dec0_deg):
+    """Standard coordinates (xi, eta) in degrees of directions about a tangent point (TAN)."""
+    a, d = np.radians(ra_deg) - np.radians(ra0_deg), np.radians(dec_deg)
+    d0 = np.radians(dec0_deg)
+    cosc = np.sin(d0) * np.sin(d) + np.cos(d0) * np.cos(d) * np.cos(a)
+    xi = np.cos(d) * np.sin(a) / cosc
+    eta = (np.cos(d0) * np.sin(d) - np.sin(d0) * np.cos(d) * np.cos(a)) / cosc
+    return np.degrees(xi), np.degrees(eta)
+
+
+def tpv_terms(order: int):
+    """(k, i, j) of the TPV monomials x^i y^j up to ``order``, wcslib's PV index k (radial r^n skipped)."""
+    out, k = [], 0
+    for n in range(order + 1):
+        for j in range(n + 1):
+            out.append((k, n - j, j))
+            k += 1
+        if n % 2 == 1:
+            k += 1  # the radial term r^n
+    return out
+
+
+def _fit_tpv(u, v, xi, eta, order):
+    """Least-squares CD and PV of one order: (cd (2,2), pv1 {k: c}, pv2 {k: c})."""
+    A = np.c_[u, v]
+    cd = np.linalg.lstsq(A, np.c_[xi, eta], rcond=None)[0].T
+    xp, yp = cd @ np.vstack([u, v])
+    terms = tpv_terms(order)
+    s = max(np.abs(xp).max(), np.abs(yp).max(), 1e-12)
+    X1 = np.stack([(xp / s) ** i * (yp / s) ** j for _, i, j in terms], -1)   # for xi: T(x', y')
+    X2 = np.stack([(yp / s) ** i * (xp / s) ** j for _, i, j in terms], -1)   # for eta: T(y', x')
+    c1 = np.linalg.lstsq(X1, xi, rcond=None)[0]
+    c2 = np.linalg.lstsq(X2, eta, rcond=None)[0]
+    scale = np.array([s ** -(i + j) for _, i, j in terms])
+    return cd, {k: c for (k, _, _), c in zip(terms, c1 * scale)}, {k: c for (k, _, _), c in zip(terms, c2 * scale)}
+
+
+def _poly(u, v, order, lowest):
+    pq = [(p, q) for p in range(order + 1) for q in range(order + 1 - p) if p + q >= lowest]
+    return pq, np.stack([u**p * v**q for p, q in pq], -1)
+
+
+def _fit_sip(u, v, xi, eta, order):
+    """SIP of one order, linear least squares: (cd, A, B, AP, BP) with {(p, q): coefficient}.
+
+    With ``(U, V) = CD0^-1 (xi, eta)`` fitted as ``M (u, v) + g(u, v)`` (g of
+    orders >= 2), ``CD = CD0 M`` and the SIP polynomial ``f = M^-1 g``, exactly;
+    the inverse AP, BP likewise from ``(U', V') = M (u, v) ...`` read backwards.
+    """
+    s = max(np.abs(u).max(), np.abs(v).max())
+    cd0 = np.linalg.lstsq(np.c_[u, v], np.c_[xi, eta], rcond=None)[0].T
+    U, V = np.linalg.solve(cd0, np.vstack([xi, eta]))
+    pq, X = _poly(u / s, v / s, order, 1)
+    cU, cV = (np.linalg.lstsq(X, t / s, rcond=None)[0] for t in (U, V))
+    lin = [pq.index((1, 0)), pq.index((0, 1))]
+    M = np.array([[cU[lin[0]], cU[lin[1]]], [cV[lin[0]], cV[lin[1]]]])
+    hi = [k for k, t in enumerate(pq) if sum(t) >= 2]
+    g = np.linalg.solve(M, np.vstack([cU[hi], cV[hi]]))
+    sc = np.array([s ** (1 - sum(pq[k])) for k in hi])
+    A = {pq[k]: c for k, c in zip(hi, g[0] * sc)}
+    B = {pq[k]: c for k, c in zip(hi, g[1] * sc)}
+    cd = cd0 @ M
+    # inverse: from the intermediate pixel offsets (u + f) back to (u, v)
+    Ui, Vi = np.linalg.solve(cd, np.vstack([xi, eta]))
+    pq2, X2 = _poly(Ui / s, Vi / s, order, 1)
+    cu, cv = (np.linalg.lstsq(X2, (t - T) / s, rcond=None)[0] for t, T in ((u, Ui), (v, Vi)))
+    sc2 = np.array([s ** (1 - sum(t)) for t in pq2])
+    AP = {t: c for t, c in zip(pq2, cu * sc2)}
+    BP = {t: c for t, c in zip(pq2, cv * sc2)}
+    return cd, A, B, AP, BP
+
+
+def _sip_header(ra0, dec0, crpix, cd, A, B, AP, BP, order) -> fits.Header:
+    h = fits.Header()
+    h["WCSAXES"] = 2
+    h["CTYPE1"], h["CTYPE2"] = "RA---TAN-SIP", "DEC--TAN-SIP"
+    h["CUNIT1"], h["CUNIT2"] = "deg", "deg"
+    h["CRVAL1"], h["CRVAL2"] = float(ra0), float(dec0)
+    h["CRPIX1"], h["CRPIX2"] = float(crpix[0]), float(crpix[1])
+    for i in range(2):
+        for j in range(2):
+            h[f"CD{i + 1}_{j + 1}"] = float(cd[i, j])
+    h["RADESYS"] = "ICRS"
+    for name, coef in (("A", A), ("B", B), ("AP", AP), ("BP", BP)):
+        h[f"{name}_ORDER"] = order
+        for (p, q), c in sorted(coef.items()):
+            h[f"{name}_{p}_{q}"] = float(c)
+    return h
+
+
+def _tpv_header(ra0, dec0, crpix, cd, pv1, pv2) -> fits.Header:
+    h = fits.Header()
+    h["WCSAXES"] = 2
+    h["CTYPE1"], h["CTYPE2"] = "RA---TPV", "DEC--TPV"
+    h["CUNIT1"], h["CUNIT2"] = "deg", "deg"
+    h["CRVAL1"], h["CRVAL2"] = float(ra0), float(dec0)
+    h["CRPIX1"], h["CRPIX2"] = float(crpix[0]), float(crpix[1])
+    for i in range(2):
+        for j in range(2):
+            h[f"CD{i + 1}_{j + 1}"] = float(cd[i, j])
+    h["RADESYS"] = "ICRS"
+    for ax, pv in ((1, pv1), (2, pv2)):
+        for k, c in sorted(pv.items()):
+            h[f"PV{ax}_{k}"] = float(c)
+    return h
+
+
+def _deviation(oriented, w, px, py):
+    """|WCS pixel - rigorous pixel| of the WCS's sky places of pixels (px, py): pixels (mm for star lists)."""
+    ra, dec = w.all_pix2world(px, py, 0)
+    x, y = icrs_to_plate(oriented, ra, dec)
+    qx, qy = _to_px(oriented, x, y)
+    return np.hypot(qx - px, qy - py)
+
+
+def fit_wcs(oriented: directions.OrientedPlate, *, kind="TPV", order=None, grid=GRID):
+    """A celestial WCS of the plate fitted to the rigorous model: (astropy WCS, fits.Header, info dict).
+
+    ``order`` fixes the polynomial order (TPV up to 7, SIP any); by default the
+    lowest order from 3 whose largest deviation over a check grid between
+    the fitting points is below a fifth of the tolerance, else the highest.
+    """
+    from astropy.wcs import WCS
+
+    lo, hi = pixel_extent(oriented)
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid))
+    px, py = gx.ravel(), gy.ravel()
+    ra, dec = plate_to_icrs(oriented, *_to_mm(oriented, px, py))
+    # check grid: the midpoints of the fitting grid and the edges
+    cx = np.r_[(np.linspace(lo[0], hi[0], grid)[:-1] + np.linspace(lo[0], hi[0], grid)[1:]) / 2, lo[0], hi[0]]
+    cy = np.r_[(np.linspace(lo[1], hi[1], grid)[:-1] + np.linspace(lo[1], hi[1], grid)[1:]) / 2, lo[1], hi[1]]
+    kx, ky = (a.ravel() for a in np.meshgrid(cx, cy))
+    # tangent point: the sky at the plate centre (x = y = 0 mm)
+    ra0, dec0 = (float(np.squeeze(v)) for v in plate_to_icrs(oriented, 0.0, 0.0))
+    c0 = np.asarray(_to_px(oriented, 0.0, 0.0), float)
+    kind = kind.upper()
+    orders = [order] if order else list(range(3, (MAX_TPV_ORDER if kind == "TPV" else 7) + 1))
+    unit = "px" if oriented.frame else "mm"
+    tol = TOLERANCE_PX if oriented.frame else TOLERANCE_PX * _mm_per_px_equivalent(oriented)
+    best = None
+    for n in orders:
+        if kind == "TPV":
+            xi, eta = gnomonic(ra, dec, ra0, dec0)
+            cd, pv1, pv2 = _fit_tpv(px - c0[0], py - c0[1], xi, eta, n)
+            header = _tpv_header(ra0, dec0, c0 + 1.0, cd, pv1, pv2)
+            w = WCS(header)
+        elif kind == "SIP":
+            xi, eta = gnomonic(ra, dec, ra0, dec0)
+            header = _sip_header(ra0, dec0, c0 + 1.0, *_fit_sip(px - c0[0], py - c0[1], xi, eta, n), n)
+            w = WCS(header)
+        else:
+            raise ValueError(f"WCS kind must be TPV or SIP, got {kind!r}")
+        dev = _deviation(oriented, w, kx, ky)
+        best = (w, header, n, dev)
+        if dev.max() < tol / 5:
+            break
+    w, header, n, dev = best
+    dev_max = float(dev.max())
+    header["WCSDEV"] = (dev_max, f"[{unit}] largest deviation from the rigorous model")
+    header["WCSORDER"] = (n, "polynomial order of the distortion")
+    header["DATE-OBS"] = oriented.epoch.utc.isot
+    header["MJD-OBS"] = float(oriented.epoch.utc.mjd)
+    if oriented.frame:
+        header["IMAGEW"], header["IMAGEH"] = oriented.frame["naxis"]
+    info = {"ctype": kind, "order": int(n), f"max_deviation_{unit}": dev_max,
+            f"rms_deviation_{unit}": float(np.sqrt(np.mean(dev**2))), "ok": bool(dev_max < tol),
+            "tolerance": tol, "unit": unit, "crval_deg": [ra0, dec0], "grid": grid,
+            "deviation_map": _deviation_map(oriented, w, lo, hi, unit)}
+    if not oriented.frame:
+        info["tolerance_note"] = "star list: WCSDEV in mm; tolerance 0.05 px of 25 um (1.25 um)"
+    return w, header, info
+
+
+def _mm_per_px_equivalent(oriented):
+    """A star list's tolerance: 0.05 of a 25-um pixel, in mm (the scans of the project)."""
+    return 0.025
+
+
+def _deviation_map(oriented, w, lo, hi, unit, n=15):
+    """The deviation on a coarse grid, for the report's map: {x, y, dev, unit} (rows along y)."""
+    gx, gy = np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n)
+    X, Y = np.meshgrid(gx, gy)
+    d = _deviation(oriented, w, X.ravel(), Y.ravel()).reshape(X.shape)
+    return {"x": gx.tolist(), "y": gy.tolist(), "dev": d.tolist(), "unit": unit,
+            "frame": "pixel (0-based)" if unit == "px" else "plate mm"}
+
+
+def header_bytes(header: fits.Header) -> bytes:
+    """A header-only FITS file (NAXIS = 0) holding ``header``."""
+    hdu = fits.PrimaryHDU()
+    hdu.header.update(header)
+    buf = io.BytesIO()
+    hdu.writeto(buf)
+    return buf.getvalue()
+
+
+def merged_header(scan_header: fits.Header, wcs_header: fits.Header) -> fits.Header:
+    """A copy of a scan's header with the WCS merged in (any earlier celestial WCS keywords replaced)."""
+    h = scan_header.copy()
+    stale = ("CTYPE", "CUNIT", "CRVAL", "CRPIX", "CDELT", "CD1_", "CD2_", "PC1_", "PC2_", "PV1_", "PV2_", "A_",
+             "B_", "AP_", "BP_", "LONPOLE", "LATPOLE", "RADESYS", "EQUINOX", "WCSAXES")
+    for key in list(h.keys()):
+        # a header-only file carries no data: its scaling keywords would describe nothing
+        if key.startswith(stale) or key in ("BZERO", "BSCALE", "BLANK", "BUNIT", "DATAMIN", "DATAMAX"):
+            del h[key]
+    for card in wcs_header.cards:
+        if card.keyword not in ("DATE-OBS", "MJD-OBS") or card.keyword not in h:
+            h[card.keyword] = (card.value, card.comment)
+    return h
+
+
+# --------------------------------------------------------------------------------------------
+# DS9 regions
+# --------------------------------------------------------------------------------------------
+
+REGION_COLOURS = {"identified": "green", "rejected": "red", "unmatched": "yellow"}
+
+
+def ds9_regions(stars, oriented: directions.OrientedPlate, radius_px: float = 6.0) -> str:
+    """A DS9 region file of the detections: identified (used), rejected, unmatched in three colours.
+
+    Scans in image coordinates (1-based), star lists in ICRS (their measured places).
+    """
+    matched = np.asarray(stars["matched"], bool) if "matched" in stars.colnames else np.zeros(len(stars), bool)
+    rejected = np.asarray(stars["rejected"], bool) if "rejected" in stars.colnames else np.zeros(len(stars), bool)
+    cls = np.where(~matched, "unmatched", np.where(rejected, "rejected", "identified"))
+    lines = ["# Region file format: DS9 version 4.1",
+             "# green: identified and used; red: identified, rejected by data snooping; yellow: not identified",
+             'global font="helvetica 9 normal" width=1']
+    ids = np.asarray(stars["id"]) if "id" in stars.colnames else np.arange(len(stars))
+    cid = np.asarray(stars["catalog_id"]) if "catalog_id" in stars.colnames else np.full(len(stars), -1)
+    if oriented.frame:
+        lines.append("image")
+        col, row = oriented.mm_to_pixel(np.asarray(stars["x_mm"], float), np.asarray(stars["y_mm"], float))
+        for c, r, k, i, j in zip(col, row, cls, ids, cid):
+            text = f" text={{{j}}}" if j >= 0 else ""
+            lines.append(f"circle({c + 1:.3f},{r + 1:.3f},{radius_px}) # color={REGION_COLOURS[k]}{text} "
+                         f"tag={{{k}}} tag={{det {i}}}")
+    else:
+        lines.append("icrs")
+        ra, dec = np.asarray(stars["ra_deg"], float), np.asarray(stars["dec_deg"], float)
+        r_arcsec = 2 * radius_px * 0.025 / oriented.params[3] * directions.RAD2AS
+        for a, d, k, i, j in zip(ra, dec, cls, ids, cid):
+            text = f" text={{{j}}}" if j >= 0 else ""
+            lines.append(f'circle({a:.7f},{d:.7f},{r_arcsec:.2f}") # color={REGION_COLOURS[k]}{text} '
+                         f"tag={{{k}}} tag={{det {i}}}")
+    return "\n".join(lines) + "\n"
+
+
+def reduction_files(solution: dict, stars, kind="TPV") -> dict:
+    """The WCS outputs of a reduction: {file name: bytes or text}, and ``solution['wcs']`` filled in.
+
+    ``plate.wcs`` (header-only FITS) and ``stars.reg`` (DS9). The reduction
+    writer writes them beside solution.json.
+    """
+    oriented = directions.from_solution(solution)
+    _, header, info = fit_wcs(oriented, kind=kind)
+    info["file"] = "plate.wcs"
+    solution["wcs"] = info
+    if not info["ok"]:
+        solution.setdefault("warnings", []).append(
+            f"WCS deviates from the rigorous model by {info['max_deviation_' + info['unit']]:.3g} "
+            f"{info['unit']} (over the {info['tolerance']:.3g} tolerance)")
+    return {"plate.wcs": header_bytes(header), "stars.reg": ds9_regions(stars, oriented)}
+
+
+__all__ = ["fit_wcs", "reduction_files", "ds9_regions", "merged_header", "header_bytes", "plate_to_icrs",
+           "icrs_to_plate", "gnomonic", "tpv_terms", "model"]
+
+
+# --------------------------------------------------------------------------------------------
+# The command: python -m pipeline wcs REDUCTION [--sip] [--order N] [--write-wcs-header] [--out FILE]
+# --------------------------------------------------------------------------------------------
+
+def scan_header(source) -> fits.Header:
+    """The header of a FITS scan's image HDU (primary, or the first image extension), read only."""
+    from pipeline.errors import PlateError
+
+    try:
+        with fits.open(source, memmap=True) as hdul:
+            for hdu in hdul:
+                if hdu.is_image and hdu.header.get("NAXIS", 0) >= 2:
+                    return hdu.header.copy()
+    except OSError as exc:
+        raise PlateError(source, f"cannot read the scan's header: {exc}") from None
+    raise PlateError(source, "no image HDU in the scan")
+
+
+def add_parser(subparsers):
+    """Register ``wcs REDUCTION``: a WCS of a reduced plate (SIP on request), the scan's header merged."""
+    p = subparsers.add_parser("wcs", help="celestial WCS of a reduced plate (TPV or SIP), scan header with it",
+                              description="Fit a FITS WCS to a reduction's rigorous model (plate-io.md).")
+    p.add_argument("reduction", metavar="REDUCTION", help="a plate's reduction folder (with solution.json)")
+    p.add_argument("--sip", action="store_true", help="SIP instead of TPV")
+    p.add_argument("--order", type=int, help="polynomial order (default: the lowest that fits)")
+    p.add_argument("--out", help="WCS file (default REDUCTION/plate.wcs, REDUCTION/plate-sip.wcs with --sip)")
+    p.add_argument("--write-wcs-header", action="store_true",
+                   help="also write a copy of the scan's header with the WCS merged in, REDUCTION/<stem>.wcs.hdr "
+                        "(a header-only FITS file; the scan itself is never touched)")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from pipeline.errors import PipelineError
+    from pipeline.io import plate_stem
+    from pipeline.measure import load_reduction
+
+    oriented, sol = load_reduction(args.reduction)
+    kind = "SIP" if args.sip else "TPV"
+    if args.order is not None and not (1 <= args.order <= (MAX_TPV_ORDER if kind == "TPV" else 9)):
+        raise PipelineError(f"--order {args.order} outside 1..{MAX_TPV_ORDER if kind == 'TPV' else 9} for {kind}")
+    _, header, info = fit_wcs(oriented, kind=kind, order=args.order)
+    folder = Path(args.reduction)
+    out = Path(args.out) if args.out else folder / ("plate-sip.wcs" if args.sip else "plate.wcs")
+    outputs = {out: header_bytes(header)}
+    if args.write_wcs_header:
+        if not oriented.frame or not str(sol.get("source", "")).lower().endswith((".fits", ".fit", ".fts")):
+            raise PipelineError(f"{args.reduction}: --write-wcs-header needs a reduction of a FITS scan")
+        merged = merged_header(scan_header(sol["source"]), header)
+        outputs[folder / f"{plate_stem(sol['source'])}.wcs.hdr"] = header_bytes(merged)
+    for path, data in outputs.items():
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_bytes(data)
+        tmp.replace(path)
+    unit = info["unit"]
+    print(f"{out}: {kind} order {info['order']}, largest deviation {info['max_deviation_' + unit]:.2e} {unit}"
+          f"{'' if info['ok'] else ' (over the tolerance)'}")
+    for path in list(outputs)[1:]:
+        print(path)
+    return 0

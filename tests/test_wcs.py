@@ -1,0 +1,126 @@
+"""plate.wcs of a reduced scan read by astropy.wcs, used by reproject; stars.reg; the wcs command."""
+import hashlib
+import json
+import warnings
+
+import numpy as np
+import pytest
+from astropy.io import fits
+from astropy.table import Table
+from astropy.wcs import WCS
+
+from pipeline import directions, wcs
+from pipeline.cli import main
+from pipeline.simulate import simulate_series
+
+
+def _read_wcs(path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")   # a header-only file: "more axes than the image"
+        return WCS(fits.getheader(path))
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wcs")
+    simulate_series("configs/series/test-small.yaml", root / "data", only=["ts-004"])
+    assert main(["reduce", str(root / "data" / "plates" / "ts-004.fits"), "--out", str(root / "out")]) == 0
+    folder = root / "out" / "ts-004"
+    sol = json.loads((folder / "solution.json").read_text())
+    return root, folder, sol, Table.read(folder / "stars.ecsv")
+
+
+def test_solution_wcs_block_and_header(scan):
+    _, folder, sol, _ = scan
+    w = sol["wcs"]
+    assert w["ctype"] == "TPV" and w["ok"] and w["max_deviation_px"] < 0.05
+    h = fits.getheader(folder / "plate.wcs")
+    assert h["CTYPE1"] == "RA---TPV" and h["RADESYS"] == "ICRS"
+    assert h["WCSDEV"] == pytest.approx(w["max_deviation_px"])
+    assert (h["IMAGEW"], h["IMAGEH"]) == tuple(sol["frame"]["naxis"])
+    assert len(w["deviation_map"]["dev"]) == len(w["deviation_map"]["y"])
+
+
+def test_astropy_wcs_places_every_identified_star_within_005_px(scan):
+    _, folder, sol, stars = scan
+    plate = directions.from_solution(sol)
+    w = _read_wcs(folder / "plate.wcs")
+    m = np.asarray(stars["matched"], bool)
+    ra, dec = np.asarray(stars["cat_ra_deg"])[m], np.asarray(stars["cat_dec_deg"])[m]
+    col, row = w.all_world2pix(ra, dec, 0)
+    # the rigorous model's place of the same ICRS direction
+    x, y = wcs.icrs_to_plate(plate, ra, dec)
+    c2, r2 = plate.mm_to_pixel(x, y)
+    assert m.sum() > 100
+    assert np.hypot(col - c2, row - r2).max() < 0.05
+    # and of the catalogue star itself (its parallax too): the computed image of the adjustment
+    c3, r3 = plate.mm_to_pixel(stars["x_calc_mm"][m], stars["y_calc_mm"][m])
+    assert np.hypot(col - c3, row - r3).max() < 0.05
+    # the measured places of stars.ecsv are the WCS's places of the detections
+    cm, rm = plate.mm_to_pixel(stars["x_mm"], stars["y_mm"])
+    ra_w, dec_w = w.all_pix2world(cm, rm, 0)
+    d_as = np.hypot((ra_w - stars["ra_deg"]) * np.cos(np.radians(stars["dec_deg"])), dec_w - stars["dec_deg"])
+    assert d_as.max() * 3600 < 0.05 * 51.6   # 0.05 px of 25 um at c = 100 mm
+
+
+def test_reproject_a_small_scan_with_plate_wcs(scan):
+    from reproject import reproject_interp
+
+    root, folder, sol, stars = scan
+    data = fits.getdata(root / "data" / "plates" / "ts-004.fits").astype(float)
+    w = _read_wcs(folder / "plate.wcs")
+    # the brightest identified star away from the edges: a 160 x 160 px cut around it
+    m = np.asarray(stars["matched"], bool) & ~np.asarray(stars["rejected"], bool)
+    plate = directions.from_solution(sol)
+    col, row = plate.mm_to_pixel(stars["x_mm"], stars["y_mm"])
+    inner = m & (col > 200) & (col < 2200) & (row > 200) & (row < 2200)
+    k = np.flatnonzero(inner)[np.argmin(np.asarray(stars["mag"])[inner])]
+    c0, r0 = int(round(col[k])) - 80, int(round(row[k])) - 80
+    cut = data[r0:r0 + 160, c0:c0 + 160]
+    w_cut = w.deepcopy()
+    w_cut.wcs.crpix = w.wcs.crpix - [c0, r0]
+    # target: a plain TAN frame centred on the star's catalogue place, 2x finer, north up
+    target = WCS(naxis=2)
+    target.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+    target.wcs.crval = [stars["cat_ra_deg"][k], stars["cat_dec_deg"][k]]
+    target.wcs.crpix = [101.0, 101.0]
+    scale = 25e-3 / 100.0 * 180 / np.pi / 2        # deg per target pixel
+    target.wcs.cdelt = [-scale, scale]
+    out, footprint = reproject_interp((cut, w_cut), target, shape_out=(200, 200))
+    assert footprint[90:110, 90:110].all()
+    img = np.nan_to_num(out, nan=np.nanmedian(out))
+    star = np.nanmedian(out) - img if sol["identification"].get("polarity", "negative") != "positive" else img
+    star = np.clip(star - np.percentile(star, 50), 0, None)[85:117, 85:117]
+    yy, xx = np.mgrid[85:117, 85:117]
+    cx, cy = (star * xx).sum() / star.sum(), (star * yy).sum() / star.sum()
+    # the star lands on the target's reference pixel (0-based 100): within 0.5 target px (0.25 scan px)
+    assert np.hypot(cx - 100, cy - 100) < 0.5, (cx, cy)
+
+
+def test_region_file_three_colours(scan):
+    _, folder, _, stars = scan
+    text = (folder / "stars.reg").read_text()
+    lines = [ln for ln in text.splitlines() if ln.startswith("circle(")]
+    assert len(lines) == len(stars)
+    m, rej = np.asarray(stars["matched"], bool), np.asarray(stars["rejected"], bool)
+    assert sum("color=green" in ln for ln in lines) == int((m & ~rej).sum())
+    assert sum("color=red" in ln for ln in lines) == int((m & rej).sum())
+    assert sum("color=yellow" in ln for ln in lines) == int((~m).sum())
+    assert "\nimage\n" in text
+
+
+def test_wcs_command_sip_and_merged_header_leave_the_scan_alone(scan):
+    root, folder, sol, _ = scan
+    src = root / "data" / "plates" / "ts-004.fits"
+    before = hashlib.sha256(src.read_bytes()).hexdigest()
+    assert main(["wcs", str(folder), "--sip", "--write-wcs-header"]) == 0
+    assert hashlib.sha256(src.read_bytes()).hexdigest() == before
+    h = fits.getheader(folder / "plate-sip.wcs")
+    assert h["CTYPE1"] == "RA---TAN-SIP" and h["WCSDEV"] < 0.05
+    merged = fits.getheader(folder / "ts-004.wcs.hdr")
+    assert merged["PLATENUM"] == "ts-004" and merged["CTYPE1"] == "RA---TAN-SIP"
+    w_tpv, w_sip = _read_wcs(folder / "plate.wcs"), _read_wcs(folder / "ts-004.wcs.hdr")
+    g = np.linspace(0, 2399, 9)
+    a1, d1 = w_tpv.all_pix2world(*np.meshgrid(g, g), 0)
+    a2, d2 = w_sip.all_pix2world(*np.meshgrid(g, g), 0)
+    assert np.hypot((a1 - a2) * np.cos(np.radians(d1)), d1 - d2).max() * 3600 < 0.1 * 51.6
