@@ -71,7 +71,8 @@ def load_distortion(path, camera: Camera) -> dict:
     if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
     return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
-            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera"),
+            "A_cov": d.get("A_cov")}
 
 
 def _certificate(cam: Camera) -> dict | None:

@@ -138,3 +138,20 @@ def test_orientation_part_by_resimulated_plates(held_out):
     z = np.array([standardised(e, reported) for e in np.array(errs)])
     rms = np.sqrt(np.mean(z**2))
     assert 0.8 < rms < 1.25, rms
+
+
+def test_fixed_distortion_covariance_is_the_free_fits(held_out):
+    """With the free fit's own A and A_cov held fixed, the joint covariance of a fixed-distortion reduction
+    (conditional covariance + G C_A G') is the free fit's covariance: the Schur complement identity."""
+    root = held_out[0]
+    red = reduce_plate(root / "lists" / "ts-002.csv", degree=5)
+    fit, obs = red.fit, red.obs
+    base = np.r_[fit.params[:6], fit.params[fit.layout.a_slice.stop:]]
+    ff = adjust.fit_plate(obs, base, fit.parity, fit.R_cm, A_fixed=fit.A, terms=fit.terms, used=fit.used,
+                          robust=False)
+    ff.cov *= fit.variance_factor / ff.variance_factor      # the same a-posteriori scale
+    block = directions.joint_covariance(ff, obs, {"A": fit.A.tolist(), "A_cov": fit.A_cov.tolist()})
+    assert block["names"] == list(fit.names)
+    C, C0 = np.asarray(block["matrix"]), fit.cov
+    s = np.sqrt(np.diag(C0))
+    assert np.abs((C - C0) / np.outer(s, s)).max() < 1e-6
