@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import erfa
 import numpy as np
 from astropy.time import Time, TimeDelta
 
@@ -156,25 +157,29 @@ def sky_contexts(plate: OrientedPlate, t_s=None):
 def observed_to_icrs_jacobian(az_deg, alt_deg, astrom):
     """ICRS RA, Dec (deg) of observed directions and K (N,2,2) = d(ra cos dec, dec)/d(az cos alt, alt).
 
-    K by central differences of ERFA's inverse chain (step 0.2 arcsec),
-    expressed in the tangent planes of both frames.
+    One inverse chain for the places; K as the inverse of the forward chain's
+    Jacobian at them (``atciq`` + ``atioq``, no iterations: four times cheaper
+    than differencing the inverse), by central differences (step 0.2 arcsec,
+    truncation ~1e-11 relative), in the tangent planes of both frames.
     """
     az = np.radians(np.asarray(az_deg, float))
     zd = np.pi / 2 - np.radians(np.asarray(alt_deg, float))
+    ra, dec = places.observed_to_icrs_with(az, zd, astrom)
     h = _SKY_STEP_RAD
-    ca = np.cos(np.pi / 2 - zd)
-    A = np.concatenate([az, az + h / ca, az - h / ca, az, az])
-    Z = np.concatenate([zd, zd, zd, zd - h, zd + h])   # altitude up = zenith distance down
-    ast = np.concatenate([astrom] * 5) if np.ndim(astrom) else astrom
-    ra, dec = places.observed_to_icrs_with(A, Z, ast)
+    cd = np.cos(dec)
+    R = np.concatenate([ra + h / cd, ra - h / cd, ra, ra])
+    D = np.concatenate([dec, dec, dec + h, dec - h])
+    ast = np.concatenate([astrom] * 4) if np.ndim(astrom) else astrom
+    zeros = np.zeros_like(R)
+    ri, di = erfa.atciq(R, D, zeros, zeros, zeros, zeros, ast)
+    a, z, _, _, _ = erfa.atioq(ri, di, ast)
     n = len(az)
-    ra, dec = ra.reshape(5, n), dec.reshape(5, n)
-    K = np.empty((n, 2, 2))
-    for j, (p, m) in enumerate(((1, 2), (3, 4))):
-        dra = np.remainder(ra[p] - ra[m] + np.pi, 2 * np.pi) - np.pi
-        K[:, 0, j] = dra * np.cos(dec[0]) / (2 * h)
-        K[:, 1, j] = (dec[p] - dec[m]) / (2 * h)
-    return np.degrees(ra[0]) % 360.0, np.degrees(dec[0]), K
+    a, z = a.reshape(4, n), z.reshape(4, n)
+    J = np.empty((n, 2, 2))   # d(az cos alt, alt)/d(ra cos dec, dec)
+    for j, (p, m) in enumerate(((0, 1), (2, 3))):
+        J[:, 0, j] = (np.remainder(a[p] - a[m] + np.pi, 2 * np.pi) - np.pi) * np.sin(zd) / (2 * h)
+        J[:, 1, j] = -(z[p] - z[m]) / (2 * h)
+    return np.degrees(ra) % 360.0, np.degrees(dec), np.linalg.inv(J)
 
 
 # --------------------------------------------------------------------------------------------
