@@ -321,7 +321,13 @@ def reduction_files(solution: dict, stars, kind="TPV") -> dict:
     writer writes them beside solution.json.
     """
     oriented = directions.from_solution(solution)
-    _, header, info = fit_wcs(oriented, kind=kind)
+    try:
+        _, header, info = fit_wcs(oriented, kind=kind)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        # a plate reduced without its WCS is worth more than no reduction at all
+        solution["wcs"] = {"ctype": kind, "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+        solution.setdefault("warnings", []).append(f"no WCS could be fitted: {exc}")
+        return {"stars.reg": ds9_regions(stars, oriented)}
     info["file"] = "plate.wcs"
     solution["wcs"] = info
     if not info["ok"]:

@@ -155,3 +155,25 @@ def test_fixed_distortion_covariance_is_the_free_fits(held_out):
     C, C0 = np.asarray(block["matrix"]), fit.cov
     s = np.sqrt(np.diag(C0))
     assert np.abs((C - C0) / np.outer(s, s)).max() < 1e-6
+
+
+@pytest.mark.parametrize("content,message", [
+    ("a,b\n1,2\n", "needs columns x_mm, y_mm"),
+    ("col,row\n1,2\n", "star list (no pixel frame)"),
+    ("x_mm,y_mm,sigma_x_um\n1,2,0\n", "sigma_x_um must be > 0"),
+    ("x_mm,y_mm\n", "no rows"),
+])
+def test_bad_targets_one_line_no_output(held_out, tmp_path, capsys, content, message):
+    root = held_out[0]
+    (tmp_path / "t.csv").write_text(content)
+    out = tmp_path / "d.ecsv"
+    assert main(["measure", str(root / "out" / "ts-002"), str(tmp_path / "t.csv"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and str(tmp_path / "t.csv") in err
+    assert not out.exists() and not (tmp_path / "d.cov.npy").exists()
+
+
+def test_not_a_reduction(tmp_path, capsys):
+    (tmp_path / "t.csv").write_text("x_mm,y_mm\n1,2\n")
+    assert main(["measure", str(tmp_path), str(tmp_path / "t.csv"), "--out", str(tmp_path / "d.ecsv")]) == 2
+    assert "no solution.json" in capsys.readouterr().err

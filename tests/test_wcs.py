@@ -124,3 +124,16 @@ def test_wcs_command_sip_and_merged_header_leave_the_scan_alone(scan):
     a1, d1 = w_tpv.all_pix2world(*np.meshgrid(g, g), 0)
     a2, d2 = w_sip.all_pix2world(*np.meshgrid(g, g), 0)
     assert np.hypot((a1 - a2) * np.cos(np.radians(d1)), d1 - d2).max() * 3600 < 0.1 * 51.6
+
+
+def test_measure_targets_in_scan_pixels(scan, tmp_path):
+    _, folder, sol, stars = scan
+    plate = directions.from_solution(sol)
+    col, row = plate.mm_to_pixel(stars["x_mm"][:5], stars["y_mm"][:5])
+    t = Table({"col": col, "row": row, "sigma_x_um": stars["sigma_x_um"][:5], "sigma_y_um": stars["sigma_y_um"][:5]})
+    t.write(tmp_path / "t.csv", format="ascii.csv")
+    assert main(["measure", str(folder), str(tmp_path / "t.csv"), "--out", str(tmp_path / "d.ecsv")]) == 0
+    d = Table.read(tmp_path / "d.ecsv")
+    assert list(d["id"]) == [0, 1, 2, 3, 4]
+    assert np.allclose(d["ra_deg"], stars["ra_deg"][:5], atol=1e-9)
+    assert np.allclose(d["sigma_dec"], stars["sigma_dec"][:5], rtol=1e-9)
