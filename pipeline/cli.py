@@ -10,13 +10,14 @@ from pipeline.errors import PipelineError
 
 
 def _cmd_reduce(args) -> int:
+    from pipeline import wcs
     from pipeline.reduce import reduce_plate, write_reduction
 
     failed = 0
     for plate in args.plates:
         try:
             red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
-                               catalog_path=args.catalog)
+                               catalog_path=args.catalog, **wcs.reduce_options(args))
             folder = write_reduction(red, args.out)
             s = red.solution
             print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
@@ -54,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
     r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
     r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
+    from pipeline.wcs import add_reduce_options
+    add_reduce_options(r)
     r.set_defaults(func=_cmd_reduce)
 
     s = sub.add_parser("series", help="pool the plates of a series into the systematic distortion")

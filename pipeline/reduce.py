@@ -142,7 +142,8 @@ def _usable(t: Table) -> np.ndarray:
     return ok
 
 
-def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_path=None) -> Reduction:
+def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_path=None, wcs_kind="tpv",
+                 wcs_header=False) -> Reduction:
     """Reduce one plate file; raises PlateError (or PipelineError) naming the file on any failure."""
     t0 = time.perf_counter()
     plate = read_plate(path)
@@ -197,7 +198,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution["certificate"] = cert
     solution.update(directions.solution_blocks(fit, obs, fixed, plate))
     directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
-    files = wcs.reduction_files(solution, table)
+    files = wcs.reduction_files(solution, table, kind=wcs_kind, scan_header_too=wcs_header)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
 
 

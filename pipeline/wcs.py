@@ -314,12 +314,28 @@ def ds9_regions(stars, oriented: directions.OrientedPlate, radius_px: float = 6.
     return "\n".join(lines) + "\n"
 
 
-def reduction_files(solution: dict, stars, kind="TPV") -> dict:
+def add_reduce_options(parser):
+    """``reduce --wcs tpv|sip --write-wcs-header`` (the WCS options of a reduction)."""
+    parser.add_argument("--wcs", choices=("tpv", "sip"), default="tpv", help="kind of plate.wcs (default tpv)")
+    parser.add_argument("--write-wcs-header", action="store_true",
+                        help="also write <stem>.wcs.hdr beside plate.wcs: a copy of the FITS scan's header with "
+                             "the WCS merged in (the scan is never touched)")
+
+
+def reduce_options(args) -> dict:
+    """The keyword arguments of ``reduce_plate`` from the options of :func:`add_reduce_options`."""
+    return {"wcs_kind": getattr(args, "wcs", "tpv"), "wcs_header": getattr(args, "write_wcs_header", False)}
+
+
+def reduction_files(solution: dict, stars, kind="TPV", scan_header_too=False) -> dict:
     """The WCS outputs of a reduction: {file name: bytes or text}, and ``solution['wcs']`` filled in.
 
-    ``plate.wcs`` (header-only FITS) and ``stars.reg`` (DS9). The reduction
-    writer writes them beside solution.json.
+    ``plate.wcs`` (header-only FITS) and ``stars.reg`` (DS9); with
+    ``scan_header_too`` and a FITS scan also ``<stem>.wcs.hdr``, the scan's
+    header with the WCS merged in. The reduction writer writes them beside
+    solution.json.
     """
+    kind = kind.upper()
     oriented = directions.from_solution(solution)
     try:
         _, header, info = fit_wcs(oriented, kind=kind)
@@ -334,7 +350,13 @@ def reduction_files(solution: dict, stars, kind="TPV") -> dict:
         solution.setdefault("warnings", []).append(
             f"WCS deviates from the rigorous model by {info['max_deviation_' + info['unit']]:.3g} "
             f"{info['unit']} (over the {info['tolerance']:.3g} tolerance)")
-    return {"plate.wcs": header_bytes(header), "stars.reg": ds9_regions(stars, oriented)}
+    files = {"plate.wcs": header_bytes(header), "stars.reg": ds9_regions(stars, oriented)}
+    src = str(solution.get("source", ""))
+    if scan_header_too and oriented.frame and src.lower().endswith((".fits", ".fit", ".fts")):
+        from pipeline.io import plate_stem
+
+        files[f"{plate_stem(src)}.wcs.hdr"] = header_bytes(merged_header(scan_header(src), header))
+    return files
 
 
 __all__ = ["fit_wcs", "reduction_files", "ds9_regions", "merged_header", "header_bytes", "plate_to_icrs",

@@ -137,3 +137,20 @@ def test_measure_targets_in_scan_pixels(scan, tmp_path):
     assert list(d["id"]) == [0, 1, 2, 3, 4]
     assert np.allclose(d["ra_deg"], stars["ra_deg"][:5], atol=1e-9)
     assert np.allclose(d["sigma_dec"], stars["sigma_dec"][:5], rtol=1e-9)
+
+
+def test_reduce_wcs_options_sip_and_scan_header(scan):
+    from pipeline.cli import build_parser
+
+    root, folder, sol, stars = scan
+    args = build_parser().parse_args(["reduce", "p.fits", "--out", "o", "--wcs", "sip", "--write-wcs-header"])
+    opts = wcs.reduce_options(args)
+    assert opts == {"wcs_kind": "sip", "wcs_header": True}
+    src = root / "data" / "plates" / "ts-004.fits"
+    before = hashlib.sha256(src.read_bytes()).hexdigest()
+    s = json.loads(json.dumps(sol))
+    files = wcs.reduction_files(s, stars, kind=opts["wcs_kind"], scan_header_too=opts["wcs_header"])
+    assert set(files) == {"plate.wcs", "stars.reg", "ts-004.wcs.hdr"}
+    assert s["wcs"]["ctype"] == "SIP" and s["wcs"]["ok"]
+    assert hashlib.sha256(src.read_bytes()).hexdigest() == before
+    assert fits.Header.fromstring(files["ts-004.wcs.hdr"][:28800].decode())["CTYPE1"] == "RA---TAN-SIP"
