@@ -166,7 +166,7 @@ def observed_to_icrs_jacobian(az_deg, alt_deg, astrom):
     zd = np.pi / 2 - np.radians(np.asarray(alt_deg, float))
     ra, dec = places.observed_to_icrs_with(az, zd, astrom)
     h = _SKY_STEP_RAD
-    cd = np.cos(dec)
+    cd = np.maximum(np.cos(dec), 1e-12)  # at the pole itself the RA axis is any (its column is then 0)
     R = np.concatenate([ra + h / cd, ra - h / cd, ra, ra])
     D = np.concatenate([dec, dec, dec + h, dec - h])
     ast = np.concatenate([astrom] * 4) if np.ndim(astrom) else astrom

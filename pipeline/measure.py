@@ -49,7 +49,7 @@ def read_targets(path, oriented: directions.OrientedPlate) -> Table:
     if "sigma_x_um" in t.colnames and "sigma_y_um" not in t.colnames:
         t["sigma_y_um"] = t["sigma_x_um"]
     if "id" not in t.colnames:
-        t["id"] = np.arange(len(t))
+        t["id"] = np.arange(1, len(t) + 1)   # row numbers from 1, as reduce numbers a star list's rows
     return t
 
 

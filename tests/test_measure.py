@@ -177,3 +177,20 @@ def test_not_a_reduction(tmp_path, capsys):
     (tmp_path / "t.csv").write_text("x_mm,y_mm\n1,2\n")
     assert main(["measure", str(tmp_path), str(tmp_path / "t.csv"), "--out", str(tmp_path / "d.ecsv")]) == 2
     assert "no solution.json" in capsys.readouterr().err
+
+
+def test_targets_with_their_own_epochs(held_out):
+    """A fixed camera: the same plate point later is the same az/alt and a direction the Earth has turned by."""
+    from pipeline.measure import directions_table
+
+    root = held_out[0]
+    plate = directions.from_solution(json.loads((root / "out" / "ts-002" / "solution.json").read_text()))
+    t = Table({"x_mm": [5.0, 5.0, 5.0], "y_mm": [-3.0, -3.0, -3.0], "t_s": [0.0, 60.0, -60.0], "id": [1, 2, 3]})
+    d, cov = directions_table(plate, t)
+    d0, _ = directions_table(plate, Table({"x_mm": [5.0], "y_mm": [-3.0], "id": [1]}))
+    assert d["az_deg"][1] == d["az_deg"][0] and d["alt_deg"][1] == d["alt_deg"][0]
+    assert abs(d["ra_deg"][0] - d0["ra_deg"][0]) * 3.6e6 < 1e-3 and "t_s" in d.colnames
+    # 60 s of Earth rotation: 902" of sidereal angle, in ICRS within the precession's tilt of it
+    dra = (np.remainder(d["ra_deg"][1:] - d["ra_deg"][0] + 180, 360) - 180) * 3600
+    assert np.allclose(dra, [902.5, -902.5], atol=3.0)
+    assert np.allclose(d["sigma_dec_orient"], d["sigma_dec_orient"][0], rtol=1e-3)

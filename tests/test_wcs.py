@@ -134,7 +134,7 @@ def test_measure_targets_in_scan_pixels(scan, tmp_path):
     t.write(tmp_path / "t.csv", format="ascii.csv")
     assert main(["measure", str(folder), str(tmp_path / "t.csv"), "--out", str(tmp_path / "d.ecsv")]) == 0
     d = Table.read(tmp_path / "d.ecsv")
-    assert list(d["id"]) == [0, 1, 2, 3, 4]
+    assert list(d["id"]) == [1, 2, 3, 4, 5]
     assert np.allclose(d["ra_deg"], stars["ra_deg"][:5], atol=1e-9)
     assert np.allclose(d["sigma_dec"], stars["sigma_dec"][:5], rtol=1e-9)
 
