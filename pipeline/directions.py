@@ -75,12 +75,14 @@ class OrientedPlate:
     def pixel_to_mm(self, col, row):
         n1, n2 = self.frame["naxis"]
         p1, p2 = self.frame["pixsize_um"]
-        return (np.asarray(col, float) - (n1 - 1) / 2) * p1 / 1000.0, (np.asarray(row, float) - (n2 - 1) / 2) * p2 / 1000.0
+        x = (np.asarray(col, float) - (n1 - 1) / 2) * p1 / 1000.0
+        return x, (np.asarray(row, float) - (n2 - 1) / 2) * p2 / 1000.0
 
     def mm_to_pixel(self, x_mm, y_mm):
         n1, n2 = self.frame["naxis"]
         p1, p2 = self.frame["pixsize_um"]
-        return np.asarray(x_mm, float) * 1000.0 / p1 + (n1 - 1) / 2, np.asarray(y_mm, float) * 1000.0 / p2 + (n2 - 1) / 2
+        col = np.asarray(x_mm, float) * 1000.0 / p1 + (n1 - 1) / 2
+        return col, np.asarray(y_mm, float) * 1000.0 / p2 + (n2 - 1) / 2
 
 
 # --------------------------------------------------------------------------------------------

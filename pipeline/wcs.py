@@ -27,9 +27,10 @@ import io
 import numpy as np
 from astropy.io import fits
 
-from pipeline import directions, model, places
+from pipeline import directions, places
 
 TOLERANCE_PX = 0.05
+STARLIST_TOLERANCE_MM = 0.05 * 0.025   # a star list has no pixel: 0.05 of a 25-um pixel (docs/spec-notes.md 13)
 MAX_TPV_ORDER = 7        # wcslib's TPV goes to degree 7
 GRID = 41                # fitting grid per axis over the whole plate
 
@@ -203,7 +204,7 @@ def fit_wcs(oriented: directions.OrientedPlate, *, kind="TPV", order=None, grid=
     kind = kind.upper()
     orders = [order] if order else list(range(3, (MAX_TPV_ORDER if kind == "TPV" else 7) + 1))
     unit = "px" if oriented.frame else "mm"
-    tol = TOLERANCE_PX if oriented.frame else TOLERANCE_PX * _mm_per_px_equivalent(oriented)
+    tol = TOLERANCE_PX if oriented.frame else STARLIST_TOLERANCE_MM
     best = None
     for n in orders:
         if kind == "TPV":
@@ -236,11 +237,6 @@ def fit_wcs(oriented: directions.OrientedPlate, *, kind="TPV", order=None, grid=
     if not oriented.frame:
         info["tolerance_note"] = "star list: WCSDEV in mm; tolerance 0.05 px of 25 um (1.25 um)"
     return w, header, info
-
-
-def _mm_per_px_equivalent(oriented):
-    """A star list's tolerance: 0.05 of a 25-um pixel, in mm (the scans of the project)."""
-    return 0.025
 
 
 def _deviation_map(oriented, w, lo, hi, unit, n=15):
@@ -360,7 +356,7 @@ def reduction_files(solution: dict, stars, kind="TPV", scan_header_too=False) ->
 
 
 __all__ = ["fit_wcs", "reduction_files", "ds9_regions", "merged_header", "header_bytes", "plate_to_icrs",
-           "icrs_to_plate", "gnomonic", "tpv_terms", "model"]
+           "icrs_to_plate", "gnomonic", "tpv_terms", "add_parser", "run", "add_reduce_options", "reduce_options"]
 
 
 # --------------------------------------------------------------------------------------------

@@ -128,7 +128,6 @@ def test_sky_jacobian_against_differences_and_measured_directions():
     x, y = _grid(5, 25.0)
     d = directions.measure(plate, x, y, 2.0, 2.0)
     # d(ra cos dec, dec)/d(x, y) by differences of the whole chain
-    G = d.G_radec  # noqa: F841  (used below through the blocks)
     h = 1e-3
     dxp = directions.measure(plate, x + h, y, 2.0, 2.0)
     dxm = directions.measure(plate, x - h, y, 2.0, 2.0)
