@@ -6,6 +6,8 @@ import pytest
 from astropy import units as u
 from astropy.coordinates import ICRS, AltAz, EarthLocation, SkyCoord
 from astropy.time import Time
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pipeline import directions, model, places
 
@@ -150,3 +152,15 @@ def test_flags_outside_format_and_extrapolated():
     d = directions.measure(plate, [0.0, 29.0, 31.0, 29.9], [0.0, 29.0, 0.0, -29.9])
     assert list(d.outside_format) == [False, False, True, False]
     assert list(d.extrapolated) == [False, True, False, True]   # rho 4.1 cm, 4.2 cm > 4.0 cm
+
+
+@settings(max_examples=60, deadline=None)
+@given(az=st.floats(0, 360), alt=st.floats(5, 90), swing=st.floats(0, 360), parity=st.sampled_from([1, -1]),
+       A1=st.floats(-0.3, 0.3), A3=st.floats(-5e-3, 5e-3), P=st.floats(-1, 1), b=st.floats(-5, 5),
+       s=st.floats(-0.2, 0.2))
+def test_round_trip_any_orientation_and_terms(az, alt, swing, parity, A1, A3, P, b, s):
+    p = np.r_[np.radians([az, alt, swing]), 100.0, 0.02, -0.01, A1, A3, P, -P / 2, b, -b / 3, s, -s]
+    x, y = _grid(9, 30.0)
+    e = directions.plate_to_enu(x, y, p, parity, 2.5, TERMS)
+    xb, yb = model.project(p, e, parity, 2.5, None, TERMS)
+    assert np.abs(xb - x).max() < 1e-9 and np.abs(yb - y).max() < 1e-9
