@@ -194,3 +194,17 @@ def test_targets_with_their_own_epochs(held_out):
     dra = (np.remainder(d["ra_deg"][1:] - d["ra_deg"][0] + 180, 360) - 180) * 3600
     assert np.allclose(dra, [902.5, -902.5], atol=3.0)
     assert np.allclose(d["sigma_dec_orient"], d["sigma_dec_orient"][0], rtol=1e-3)
+
+
+def test_older_solution_without_covariance_block(held_out):
+    """A solution.json without ``covariance`` is rebuilt from parameters, std and correlation: same errors."""
+    root = held_out[0]
+    sol = json.loads((root / "out" / "ts-002" / "solution.json").read_text())
+    old = {k: v for k, v in sol.items() if k != "covariance"}
+    p_new, p_old = directions.from_solution(sol), directions.from_solution(old)
+    assert p_new.names == p_old.names
+    assert np.allclose(p_new.params, p_old.params, rtol=1e-12, atol=1e-15)
+    x, y = np.array([0.0, 20.0, -25.0]), np.array([0.0, -10.0, 25.0])
+    b_new = directions.measure(p_new, x, y).orientation_blocks()
+    b_old = directions.measure(p_old, x, y).orientation_blocks()
+    assert np.allclose(b_new, b_old, rtol=1e-6)
