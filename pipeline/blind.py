@@ -417,9 +417,13 @@ class _Verifier:
         self.tested += 1
         t = self.tested
         det = self.top[~np.isin(self.top, quad_det)]
-        n = len(det)
-        pred, rows = self.predict(rot, flip, c_mm, max_stars=int(1.5 * n) + 10)
+        pred, rows = self.predict(rot, flip, c_mm, max_stars=int(1.5 * len(det)) + 10)
         m = len(pred)
+        # an index shallower than the image predicts fewer stars than there are detections: only the
+        # brightest 2 m + 10 detections can be expected to match (the choice depends on m, not on positions,
+        # so the binomial null below still holds)
+        det = det[:2 * m + 10]
+        n = len(det)
         if m < 5 or n < 5:
             return None
         tree = cKDTree(pred)

@@ -57,3 +57,20 @@ def test_frame_identified_without_mag_limit(seed, parity):
     d = res.to_dict()["search"]
     assert d["depth_mag"] in blind.depth_ladder(cat, cam.emulsion_model, 98.0)
     assert d["depths_tried"][-1]["passed"] and d["handover_depth_mag"] >= d["depth_mag"]
+
+
+def test_noise_refused_at_every_rung():
+    """Random points on the small camera's frame: no rung of the ladder accepts them."""
+    from pipeline.identify import IdentificationError
+
+    cat, cone = open_catalog()
+    cam = load_camera("cmos-35mm")
+    rng = np.random.default_rng(3)
+    hx, hy = np.asarray(cam.plate_size_mm) / 2
+    for _ in range(2):
+        xy = np.c_[rng.uniform(-hx, hx, 40), rng.uniform(-hy, hy, 40)]
+        with pytest.raises(IdentificationError, match="index depths"):
+            blind.identify_blind(xy, rng.uniform(1, 100, 40), catalog=cat, cone_index=cone,
+                                 epoch_utc=Time("2020-03-01T22:00:00"), site=places.Site(45.0, 10.0, 300.0),
+                                 weather=places.Weather(pressure_hpa=980.0), camera=cam,
+                                 emulsion=cam.emulsion_model)
