@@ -606,7 +606,7 @@ def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, n_rounds=4):
 
 def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site, weather, camera,
                    index: AsterismIndex | None = None, emulsion: Emulsion = BLUE, mag_limit=None,
-                   alpha: float = 1e-9, fov_range_deg=None) -> BlindIdentification:
+                   alpha: float = 1e-9, fov_range_deg=None, depths=None) -> BlindIdentification:
     """Identify a plate with no approximate axis.
 
     Parameters
@@ -626,6 +626,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     emulsion : colour transformation for the magnitude cut.
     mag_limit : emulsion magnitude tried first (a hint); default ``camera.mag_limit``; None: the ladder alone.
     alpha : accepted bound on the probability that the solution is wrong.
+    depths : the index depths (emulsion magnitude) to try, in order, instead of :func:`depth_ladder`.
 
     Returns
     -------
@@ -650,7 +651,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
         depths = [float(index.meta["mag_limit"])]
     else:
         fov_range_deg = fov_range_deg or camera_fov_range_deg(camera)
-        depths = depth_ladder(catalog, emulsion, field_deg2, hint)
+        depths = [float(d) for d in depths] if depths else depth_ladder(catalog, emulsion, field_deg2, hint)
     tried = []
     # each rung's false-alarm bound is alpha / (number of rungs): alpha holds for the whole ladder
     for depth in depths:

@@ -60,7 +60,7 @@ def test_frame_identified_without_mag_limit(seed, parity):
 
 
 def test_noise_refused_at_every_rung():
-    """Random points on the small camera's frame: no rung of the ladder accepts them."""
+    """Random points on the small camera's frame: no rung accepts them (two shallow rungs: small indexes)."""
     from pipeline.identify import IdentificationError
 
     cat, cone = open_catalog()
@@ -69,8 +69,8 @@ def test_noise_refused_at_every_rung():
     hx, hy = np.asarray(cam.plate_size_mm) / 2
     for _ in range(2):
         xy = np.c_[rng.uniform(-hx, hx, 40), rng.uniform(-hy, hy, 40)]
-        with pytest.raises(IdentificationError, match="index depths"):
+        with pytest.raises(IdentificationError, match="index depths 6, 6.5 mag"):
             blind.identify_blind(xy, rng.uniform(1, 100, 40), catalog=cat, cone_index=cone,
                                  epoch_utc=Time("2020-03-01T22:00:00"), site=places.Site(45.0, 10.0, 300.0),
                                  weather=places.Weather(pressure_hpa=980.0), camera=cam,
-                                 emulsion=cam.emulsion_model)
+                                 emulsion=cam.emulsion_model, depths=(6.0, 6.5))
