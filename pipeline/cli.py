@@ -19,7 +19,8 @@ def _cmd_reduce(args) -> int:
                                catalog_path=args.catalog)
             folder = write_reduction(red, args.out)
             s = red.solution
-            print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
+            top = " (max_degree reached)" if s["distortion"].get("selection", {}).get("max_degree_reached") else ""
+            print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}{top}, "
                   f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
         except PipelineError as exc:
             failed += 1

@@ -186,18 +186,19 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
                  "degree": cert["degree"], "camera": cam.name}
     try:
-        fit, trials = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
+        fit, trials, selection = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
+    solution["distortion"]["selection"] = selection
     solution["certificate"] = cert
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
-    """The adjustment the options ask for: (Fit, trial records).
+    """The adjustment the options ask for: (Fit, trial records, the contract's ``selection``).
 
     A fixed distortion (``--distortion`` or a certificate used as fixed), a
     certificate as a weighted prior (at its own degree), a fixed ``--degree``,
@@ -207,7 +208,8 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
     start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
     base = model.Layout(1, terms)
     if fixed is not None:
-        return adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms), []
+        fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms)
+        return fit, [], _fixed_selection("fixed_distortion")
     if cert is not None and cert["use"] == "prior":
         # the prior speaks of the coefficients of its own degree: that degree is fitted
         if degree is not None and degree != cert["degree"]:
@@ -219,7 +221,7 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
         prior = (np.arange(layout.a_slice.start, layout.a_slice.stop), cert["A"],
                  np.linalg.inv(np.asarray(cert["A_cov"])))
         fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
-        return fit, [adjust.trial_record(obs, fit)]
+        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("prior")
     if degree is not None:
         layout = model.Layout(degree, terms)
         p0 = adjust.with_degree(start, base, degree)
@@ -227,10 +229,15 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
             p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
                                                     degree)[6:]
         fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
-        return fit, [adjust.trial_record(obs, fit)]
+        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("fixed_degree")
     fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
                                           terms=terms, A0=cert["A"] if cert else None)
-    return fit, trials
+    return fit, trials, adjust.selection_of(trials, cam.max_degree)
+
+
+def _fixed_selection(how: str) -> dict:
+    """``distortion.selection`` where no search ran (the degree or the distortion was given)."""
+    return {"stopped_by": how, "negligible_degree": None, "max_degree_reached": False}
 
 
 def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:

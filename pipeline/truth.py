@@ -7,7 +7,9 @@ Checks (thresholds as named constants):
 
 * camera constant and principal point within ``SIGMA_BOUND`` reported standard errors;
 * the plate's distortion curve within ``CURVE_BOUND_UM`` of its true curve over the radii that
-  carry stars;
+  carry stars, or, where the plate's own 1-sigma band is wider than ``CURVE_BOUND_UM / CURVE_SIGMA``
+  (the outermost stars of a plate with few stars: no reduction determines the curve there to
+  0.5 um), within ``CURVE_SIGMA`` of its band (docs/spec-notes.md, item 3);
 * residual RMS within ``RMS_BOUND`` (relative) of the simulated noise: the configured noise
   for star lists, the RMS of the detected minus true positions of the used stars for scans;
 * the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve.
@@ -25,12 +27,21 @@ from pipeline import model
 SIGMA_BOUND = 3.5
 CURVE_BOUND_UM = 0.5
 RMS_BOUND = 0.15
+CURVE_SIGMA = 3.0
 
 
-def _curve_error(rho_min, rho_max, R_cm, A_est, A_true, n=200):
+def _curve_errors(rho_min, rho_max, R_cm, A_est, A_true, A_cov=None, n=200):
+    """Largest |estimated - true| curve (um), that error in units of its band, and whether every
+    radius passes (within CURVE_BOUND_UM, or within CURVE_SIGMA bands where the band is wider)."""
+    from pipeline.report import distortion_band_um
+
     rho = np.linspace(rho_min, rho_max, n)
-    return float(np.max(np.abs(model.radial_distortion_um(rho, R_cm, A_est) -
-                               model.radial_distortion_um(rho, R_cm, A_true))))
+    err = np.abs(model.radial_distortion_um(rho, R_cm, A_est) - model.radial_distortion_um(rho, R_cm, A_true))
+    band = distortion_band_um(rho, R_cm, A_cov) if A_cov is not None and len(A_cov) else np.zeros_like(rho)
+    ok = (err <= CURVE_BOUND_UM) | (err <= CURVE_SIGMA * band)
+    i = int(np.argmax(err))  # the band is zero at R: judge the ratio where the error is largest
+    z = float(err[i] / band[i]) if band[i] > 0 else None
+    return float(err.max()), z, bool(ok.all())
 
 
 def simulated_noise_um(truth: dict, stars: Table, truth_stars: Table) -> float:
@@ -70,12 +81,17 @@ def compare_plate(plate_dir, truth_dir) -> dict:
         "c_err_sigma": (c["value"] - truth["c_mm"]) / c["std"],
         "x0_err_sigma": (pp["x"] - truth["x0_mm"]) / pp["std_x"],
         "y0_err_sigma": (pp["y"] - truth["y0_mm"]) / pp["std_y"],
-        "curve_err_um": _curve_error(d["rho_min_cm"], d["rho_max_cm"], d["R_cm"], d["A"], truth["A"]),
+        "curve_err_um": None, "curve_err_sigma": None,
         "rms_um": sol["rms_um"], "noise_um": noise, "rms_ratio": sol["rms_um"] / noise,
     }
+    trial = next((t for t in d.get("trials", []) if t["degree"] == d["degree"]), None)
+    A_cov = d.get("A_cov") if d.get("fixed") else (trial or {}).get("A_cov")
+    row["curve_err_um"], row["curve_err_sigma"], curve_ok = _curve_errors(
+        d["rho_min_cm"], d["rho_max_cm"], d["R_cm"], d["A"], truth["A"], A_cov)
+    row["curve_ok"] = curve_ok
     row["ok"] = bool(row["parity_ok"] and wrong == 0 and
                      max(abs(row["c_err_sigma"]), abs(row["x0_err_sigma"]), abs(row["y0_err_sigma"])) <= SIGMA_BOUND
-                     and row["curve_err_um"] <= CURVE_BOUND_UM and abs(row["rms_ratio"] - 1) <= RMS_BOUND)
+                     and curve_ok and abs(row["rms_ratio"] - 1) <= RMS_BOUND)
     return row
 
 
@@ -97,11 +113,12 @@ def cmd_truth(args) -> int:
     rows = [compare_plate(d, args.truth) for d in sorted(red.iterdir())
             if d.is_dir() and not d.name.startswith(".") and (d / "solution.json").exists()]
     hdr = f"{'plate':<12}{'kind':<10}{'deg':>4}{'used':>6}{'c/σ':>7}{'x0/σ':>7}{'y0/σ':>7}" \
-          f"{'curve um':>9}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
+          f"{'curve um':>9}{'/band':>6}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
     print(hdr)
     for r in rows:
         print(f"{r['plate']:<12}{r['kind']:<10}{r['degree']:>4}{r['n_used']:>6}{r['c_err_sigma']:>7.2f}"
-              f"{r['x0_err_sigma']:>7.2f}{r['y0_err_sigma']:>7.2f}{r['curve_err_um']:>9.3f}{r['rms_um']:>8.3f}"
+              f"{r['x0_err_sigma']:>7.2f}{r['y0_err_sigma']:>7.2f}{r['curve_err_um']:>9.3f}"
+              f"{'-' if r['curve_err_sigma'] is None else format(r['curve_err_sigma'], '.1f'):>6}{r['rms_um']:>8.3f}"
               f"{r['noise_um']:>7.3f}{r['rms_ratio']:>7.3f}  {'yes' if r['ok'] else 'NO'}")
     ok = all(r["ok"] for r in rows) and bool(rows)
     if args.series:
@@ -110,7 +127,7 @@ def cmd_truth(args) -> int:
               f", within its 2-sigma band: {s['within_2_sigma_band']}  {'yes' if s['ok'] else 'NO'}")
         ok &= s["ok"]
     print(f"truth checks: {'all passed' if ok else 'FAILED'} (bounds: {SIGMA_BOUND} sigma, curve "
-          f"{CURVE_BOUND_UM} um, rms within {RMS_BOUND:.0%} of the noise)")
+          f"{CURVE_BOUND_UM} um or {CURVE_SIGMA:g} of its band where wider, rms within {RMS_BOUND:.0%} of the noise)")
     return 0 if ok else 1
 
 

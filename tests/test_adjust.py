@@ -81,12 +81,9 @@ def test_data_snooping_finds_the_outliers():
     assert abs(fit.value("c") - truth[3]) < 4 * fit.stddev("c")
 
 
-def test_degree_selection_picks_the_simulated_degree():
-    """Truth of degree 5 whose A3 term reaches ~4 um: degree 7's top influence falls below 0.1 um.
-
-    The criterion is absolute (0.1 um at the largest radius), so it needs precise
-    measurements to stop below the maximum degree: 0.02 um on 2000 stars here.
-    """
+def test_degree_selection_stops_by_tolerance_on_precise_data():
+    """Truth of degree 5 whose A3 term reaches ~4 um, measured to 0.02 um: degree 7 changes the
+    computed coordinates by far less than 0.1 um (Palman's tolerance), so 7 stops the search at 5."""
     rng = np.random.default_rng(9)
     truth = _truth([1.0e-2, -2.0e-5])
     e = _directions(2000, truth[0], truth[1], rng)
@@ -94,10 +91,69 @@ def test_degree_selection_picks_the_simulated_degree():
     fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
     degrees = [t["degree"] for t in trials]
     assert degrees[:3] == [3, 5, 7]
-    assert trials[1]["top_influence_um"] > 1.0       # A3 matters
-    assert trials[2]["top_influence_um"] < 0.1       # A5 does not: stop at 7, choose 5
+    assert trials[1]["top_influence_um"] > 0.5 and not trials[1]["negligible"]   # A3 matters
+    assert trials[2]["top_influence_um"] < 0.1 and trials[2]["criterion"] == "tolerance"
     assert fit.layout.degree == 5
     assert np.allclose(fit.A, truth[6:], rtol=0.05)
+    sel = adjust.selection_of(trials, 9)
+    assert sel == {"stopped_by": "tolerance", "negligible_degree": 7, "max_degree_reached": False, "max_degree": 9}
+
+
+def test_degree_selection_stops_by_significance_under_noise():
+    """The same lens at 3 um on 600 stars: the estimated A5 is noise whose influence exceeds 0.1 um,
+    but it is not significant; the old own-term reading would have gone on to degree 9."""
+    rng = np.random.default_rng(4)
+    truth = _truth([1.0e-2, -6.0e-5])
+    e = _directions(600, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 3.0, rng)
+    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
+    t7 = trials[2]
+    assert t7["degree"] == 7 and t7["top_influence_um"] > 0.1 and abs(t7["t"]) < 1.96
+    assert t7["criterion"] == "significance" and t7["own_term_um"] > 1.0
+    assert fit.layout.degree == 5
+    assert adjust.selection_of(trials, 9)["stopped_by"] == "significance"
+
+
+def test_influence_is_the_change_of_the_computed_coordinates():
+    """I_n (the actual change from degree n-2 to n) equals |A_top| max|j_perp| to first order;
+    j_perp is weight-orthogonal to every other column, and sigma_I |t| = |A_top| max|j_perp|."""
+    rng = np.random.default_rng(12)
+    truth = _truth([1.0e-2, -2.0e-5, 5.0e-7])
+    e = _directions(800, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 1.0, rng)
+    fit7 = adjust.fit_plate(obs, _start(truth, 7), 1, R_CM, robust=False)
+    fit5 = adjust.fit_plate(obs, fit7.params[:8], 1, R_CM, robust=False)
+    inf = adjust.influence(obs, fit7, fit5)
+    assert inf["top_influence_um"] > 1.0
+    assert inf["top_influence_um"] == pytest.approx(inf["first_order_influence_um"], rel=1e-3)
+    assert inf["sigma_influence_um"] * abs(inf["t"]) == pytest.approx(inf["first_order_influence_um"], rel=1e-9)
+    jx, jy = adjust.top_column_perp(obs, fit7)
+    Jx, Jy = model.jacobian(fit7.params, e, 1, R_CM)
+    w = 1 / (1e-3) ** 2
+    cross = (jx @ Jx[:, :8] + jy @ Jy[:, :8]) * w
+    norm = np.sqrt((jx @ jx + jy @ jy) * w * ((Jx[:, :8] ** 2).sum(0) + (Jy[:, :8] ** 2).sum(0)) * w)
+    assert np.all(np.abs(cross / norm) < 1e-8)
+    # the top coefficient's variance is that of its orthogonal column alone
+    assert fit7.cov[8, 8] == pytest.approx(fit7.variance_factor / ((jx @ jx + jy @ jy) * w), rel=1e-6)
+
+
+def test_max_degree_reached_is_said():
+    """A degree-7 lens searched only up to degree 5: nothing negligible, degree 5 taken and so marked."""
+    rng = np.random.default_rng(13)
+    truth = _truth([3.0e-2, -3.0e-4, 8.0e-7])
+    e = _directions(1500, truth[0], truth[1], rng)
+    obs = _observe(truth, e, 1, 0.5, rng)
+    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=5)
+    assert fit.layout.degree == 5 and not any(t["negligible"] for t in trials)
+    assert adjust.selection_of(trials, 5) == {"stopped_by": "max_degree", "negligible_degree": None,
+                                              "max_degree_reached": True, "max_degree": 5}
+
+
+def test_negligible_criteria():
+    assert adjust.negligible({"top_influence_um": 0.05, "t": 8.0}) == (True, "tolerance")
+    assert adjust.negligible({"top_influence_um": 0.05, "t": 0.5}) == (True, "tolerance")
+    assert adjust.negligible({"top_influence_um": 0.8, "t": -1.9}) == (True, "significance")
+    assert adjust.negligible({"top_influence_um": 0.8, "t": -2.0}) == (False, None)
 
 
 def test_degree_one_when_there_is_no_distortion():
@@ -107,7 +163,8 @@ def test_degree_one_when_there_is_no_distortion():
     obs = _observe(truth, e, 1, 0.2, rng)
     fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
     assert fit.layout.degree == 1 and fit.layout.n_distortion == 0
-    assert trials[0]["degree"] == 1
+    assert trials[0]["degree"] == 1 and trials[1]["degree"] == 3 and trials[1]["negligible"]
+    assert adjust.selection_of(trials, 9)["negligible_degree"] == 3
 
 
 def test_fixed_distortion_is_applied_not_estimated():

@@ -273,7 +273,7 @@ def test_sidecar_keywords_describe_the_truth(small):
         assert key in meta
     assert abs(meta["c_mm"] - 100.0) < 0.1 and abs(meta["x0_mm"]) < 0.1
     series = json.loads((out / "truth" / "series.json").read_text())
-    assert series["A"] == [0.15, -0.002] and series["R_cm"] == 2.5 and series["degree"] == 5
+    assert series["A"] == [0.2, -0.006] and series["R_cm"] == 2.5 and series["degree"] == 5
 
 
 def test_deterministic_and_only_remakes_one_plate(small, tmp_path):

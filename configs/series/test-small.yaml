@@ -29,7 +29,7 @@ camera_constant:
 principal_point:
   std_um: 20.0
 distortion:
-  A: [0.15, -2.0e-3]              # um/cm^3, um/cm^5 (R = 2.5 cm): ~6 um at the plate corner
+  A: [0.2, -6.0e-3]               # um/cm^3, um/cm^5 (R = 2.5 cm): ~5 um at the plate corner, A3 well determined
   plate_std: [5.0e-3, 1.0e-4]
 starlist:
   noise_um: 1.5
