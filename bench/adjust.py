@@ -5,7 +5,9 @@
    std), and the empirical scatter against the efficient bound (J'WJ)^-1 at
    the truth.
 2. Palman's degree selection: how often the selected degree equals the
-   simulated one, by noise level.
+   lens's, over 200 plates of a degree-5 and of a degree-7 lens (1,000
+   stars, 1.5 um), and how often the curve is within 0.5 um of the truth
+   over the radii carrying stars (and within 3 of its own band).
 3. Speed: one plate of 5,000 stars at degree 9 with every plate term on.
 4. Peer: astropy's fit_wcs_from_points (TAN-SIP, orders 3-5) on the same stars
    of a 30-degree plate: residual RMS of both against the simulated noise.
@@ -83,22 +85,40 @@ def monte_carlo(trials, n_stars, noise_um, rng):
     print(f"   all within the issue's bounds: {ok}")
 
 
-def degree_selection(rng, n_stars=2000, trials=20):
-    print(f"\n2. Degree selection (Palman's 0.1 um rule), truth degree 7, {n_stars} stars, {trials} plates per row")
-    truth = truth_vector()
-    print("   (beside it, for comparison only: the highest degree whose top coefficient is significant at 5%)")
-    print(f"   {'noise um':>9}{'Palman == 7':>13}  {'degrees chosen':<22}{'significance == 7':>18}")
-    for noise in (0.02, 0.1, 0.5, 1.0, 1.5):
-        chosen, signif = [], []
+LENSES = {5: [1.0e-2, -4.0e-5], 7: [3.0e-2, -3.0e-4, 8.0e-7]}  # top terms 4-7 sigma_I at 1.5 um, 1,000 stars
+
+
+def degree_selection(rng, n_stars=1000, trials=200, noise_um=1.5):
+    """Monte Carlo of Palman's rule (plate-model.md) over ``trials`` plates per lens."""
+    from pipeline.report import distortion_band_um
+
+    print(f"\n2. Degree selection (Palman's rule: I_n < 0.1 um or |t| < 1.96), {n_stars} stars, {noise_um} um, "
+          f"{trials} plates per lens, max_degree 9")
+    print("   beside it, for comparison only: the highest degree whose top coefficient is significant at 5%")
+    print(f"   {'lens':>5}{'rule == lens':>14}  {'degrees chosen':<28}{'stopped by':<30}{'signif. == lens':>16}"
+          f"{'curve <= 0.5 um':>17}{'curve <= 3 band':>17}{'median curve um':>17}")
+    for deg, A in LENSES.items():
+        truth = truth_vector(A)
+        chosen, signif, stops, err, inside = [], [], [], [], []
         for _ in range(trials):
             e = directions(n_stars, truth[0], truth[1], rng)
-            fit, recs, _ = adjust.select_degree(observe(truth, e, noise, rng), start(truth, 0), 1, R_CM,
-                                                max_degree=9)
+            obs = observe(truth, e, noise_um, rng)
+            fit, recs, _ = adjust.select_degree(obs, start(truth, 0), 1, R_CM, max_degree=9)
             chosen.append(fit.layout.degree)
             signif.append(adjust.significant_degree(recs))
+            stops.append(adjust.selection_of(recs, 9)["stopped_by"])
+            rho = adjust.star_radii_cm(obs, fit)
+            r = np.linspace(rho.min(), rho.max(), 200)
+            d = np.abs(model.radial_distortion_um(r, R_CM, fit.A) - model.radial_distortion_um(r, R_CM, A))
+            band = distortion_band_um(r, R_CM, fit.A_cov)
+            err.append(d.max())
+            inside.append(bool(np.all(d <= 3 * band + 1e-12)))
         vals, counts = np.unique(chosen, return_counts=True)
-        print(f"   {noise:>9}{np.mean(np.array(chosen) == 7):>13.0%}  "
-              f"{', '.join(f'{v}: {c}' for v, c in zip(vals, counts)):<22}{np.mean(np.array(signif) == 7):>18.0%}")
+        sv, sc = np.unique(stops, return_counts=True)
+        print(f"   {deg:>5}{np.mean(np.array(chosen) == deg):>14.1%}  "
+              f"{', '.join(f'{v}: {c}' for v, c in zip(vals, counts)):<28}"
+              f"{', '.join(f'{v}: {c}' for v, c in zip(sv, sc)):<30}{np.mean(np.array(signif) == deg):>16.1%}"
+              f"{np.mean(np.array(err) <= 0.5):>17.1%}{np.mean(inside):>17.1%}{np.median(err):>17.3f}")
 
 
 def speed(rng):
@@ -149,10 +169,15 @@ def main():
     ap.add_argument("--stars", type=int, default=1000)
     ap.add_argument("--noise", type=float, default=1.5)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only-degree", action="store_true", help="run the degree-selection Monte Carlo only")
+    ap.add_argument("--plates", type=int, default=200, help="plates per lens in the degree-selection Monte Carlo")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
+    if args.only_degree:
+        degree_selection(rng, args.stars, args.plates, args.noise)
+        return
     monte_carlo(args.trials, args.stars, args.noise, rng)
-    degree_selection(rng)
+    degree_selection(rng, args.stars, args.plates, args.noise)
     speed(rng)
     tan_sip(rng)
 

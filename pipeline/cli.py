@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("series", help="pool the plates of a series into the systematic distortion")
     s.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
     s.add_argument("--camera", help="pool only this camera's plates")
-    s.add_argument("--degree", type=int, help="common degree (default: the one selected most often)")
+    s.add_argument("--degree", type=int, help="common degree (default: Palman's rule on the joint adjustment)")
     s.add_argument("--joint", action="store_true",
                    help="also adjust the series jointly (common distortion; reads each plate's stars.ecsv)")
     s.add_argument("--compare", metavar="DIR_FIXED",

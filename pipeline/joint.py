@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import linalg
+from scipy import linalg, stats
 
 from pipeline import adjust, model
 from pipeline.errors import PipelineError
@@ -340,3 +340,73 @@ def compare_with_pooled(joint: dict, pooled: dict, rho_min_cm: float, rho_max_cm
         "note": ("the joint solution models no plate-to-plate variation: its band is the formal one; "
                  "the pooled band includes the plate-to-plate variance tau^2 where homogeneity is rejected"),
     }
+
+
+# --------------------------------------------------------------------------------------------
+# The series' degree: Palman's rule on the joint adjustment
+# --------------------------------------------------------------------------------------------
+
+def _computed(plates, fit: JointFit):
+    """Computed plate coordinates (mm) of every plate's stars under a joint fit: list of (x, y)."""
+    return [model.project(np.r_[fit.own[i], fit.A], p.obs.e, p.parity, fit.R_cm) for i, p in enumerate(plates)]
+
+
+def _top_perp_max_um(plates, fit: JointFit) -> float:
+    """max |j_perp| over the series (um per A unit): the top coefficient's column made weight-orthogonal
+    to every other unknown (all plates' own ones and the lower common coefficients).
+
+    The column of the inverse normal matrix for A_top is ``s = S^-1 e_top`` on the common block and
+    ``-K_i s`` on plate i's own block; ``J (N^-1 e_top) / (N^-1)_tt`` is the orthogonal column.
+    """
+    q = fit.A_cov[:, -1] / fit.A_cov[-1, -1]
+    _, _, _, blocks, _ = _solve_step(plates, fit.own, fit.A, fit.R_cm)
+    best = 0.0
+    for i, (p, (_, K, _)) in enumerate(zip(plates, blocks)):
+        Jx, Jy = model.jacobian(np.r_[fit.own[i], fit.A], p.obs.e, p.parity, fit.R_cm)
+        coef = np.r_[-K @ q, q]
+        best = max(best, float(np.max(np.hypot(Jx @ coef, Jy @ coef))))
+    return 1000.0 * best
+
+
+def joint_trial(plates, fit: JointFit, lower: JointFit) -> dict:
+    """One degree's trial of the series: I_n over every plate's stars, sigma_I, own term, t, p, criterion."""
+    xn, xl = _computed(plates, fit), _computed(plates, lower)
+    I_um = 1000.0 * max(float(np.max(np.hypot(a[0] - b[0], a[1] - b[1]))) for a, b in zip(xn, xl))
+    jmax = _top_perp_max_um(plates, fit)
+    a, s = float(fit.A[-1]), float(np.sqrt(fit.A_cov[-1, -1]))
+    t = a / s
+    rho = np.concatenate([np.hypot(*model.ideal_coordinates(p.obs.e, *fit.own[i][:4])) / 10.0
+                          for i, p in enumerate(plates)])
+    inf = {"top_influence_um": I_um, "sigma_influence_um": s * jmax, "first_order_influence_um": abs(a) * jmax,
+           "own_term_um": model.top_term_influence_um(rho, fit.R_cm, fit.A), "t": float(t),
+           "p": float(2 * stats.norm.sf(abs(t)))}
+    neg, crit = adjust.negligible(inf)
+    return {"degree": fit.degree, **inf, "negligible": neg, "criterion": crit, "sigma0_um": fit.sigma0_um,
+            "A": fit.A.tolist(), "A_std": np.sqrt(np.diag(fit.A_cov)).tolist(), "iterations": fit.n_iter,
+            "converged": fit.converged}
+
+
+def select_joint_degree(plates: list[PlateData], R_cm: float, max_degree: int) -> tuple[int, list, dict]:
+    """The series' degree by Palman's rule (plate-model.md) on the joint adjustment.
+
+    Degrees 1, 3, 5, ... are adjusted jointly on the same stars (each starting
+    from the one below); for degree n the top coefficient is the one common to
+    all plates. The first negligible degree 2n+1 gives 2n-1; none up to
+    ``max_degree`` gives ``max_degree``. Returns (degree, trial records, the
+    contract's ``selection`` dict).
+    """
+    if max_degree < 3:
+        raise PipelineError(f"joint degree selection: max_degree {max_degree} leaves no distortion to select")
+    lower = joint_adjustment(plates, R_cm, 1)
+    trials, chosen = [], None
+    for degree in range(3, max_degree + 1, 2):
+        fit = joint_adjustment(plates, R_cm, degree, A0=np.r_[lower.A, 0.0])
+        rec = joint_trial(plates, fit, lower)
+        rec["after_stop"] = chosen is not None
+        trials.append(rec)
+        if chosen is None and rec["negligible"]:
+            chosen = degree - 2
+            break
+        lower = fit
+    selection = adjust.selection_of(trials, max_degree)
+    return (max_degree if chosen is None else chosen), trials, selection

@@ -2,7 +2,9 @@
 
 Pooling (docs/series.md):
 
-* a common degree D: the degree selected most often (ties: the higher);
+* a common degree D, chosen once by Palman's rule on the joint adjustment of
+  the series (``series_degree``; the top coefficient common to all plates),
+  or given; ``pool_series`` alone falls back to the degree selected most often;
   each plate contributes its degree-D trial (coefficients and covariance), so
   all plates estimate the same quantities;
 * per coefficient: weighted mean, standard deviation over the plates, standard
@@ -567,12 +569,51 @@ def joint_solution(red_dir, result, solutions) -> dict:
 
     used = {r["plate"] for r in result["plates"] if r["used"]}
     sols = [s for s in solutions if s["plate"] in used]
+    with_terms = [s["plate"] for s in sols if s.get("plate_terms")]
+    if with_terms:
+        raise PipelineError(f"joint adjustment: plate(s) {', '.join(with_terms)} were reduced with plate terms, "
+                            f"which the joint adjustment does not model; pool without --joint")
     p = result["pooled"]
     data = joint.load_plate_data(red_dir, sols)
     fit = joint.joint_adjustment(data, p["R_cm"], p["degree"], A0=p["A"])
     jd = fit.to_dict()
     lo, hi = result.get("rho_range_cm", [0.0, p["curve"]["r_cm"][-1]])
     return {"joint": jd, "comparison": joint.compare_with_pooled(jd, p, lo, hi)}
+
+
+def _free_plates(solutions, camera):
+    cams = {s["camera"] for s in solutions}
+    if camera is None:
+        if len(cams) > 1:
+            raise PipelineError(f"solutions of several cameras ({', '.join(sorted(cams))}): give --camera")
+        camera = next(iter(cams))
+    return [s for s in solutions if s["camera"] == camera and not s["distortion"]["fixed"]]
+
+
+def series_degree(red_dir, solutions, camera=None) -> tuple[int, dict]:
+    """The series' common degree, chosen once by Palman's rule on the joint adjustment of its plates.
+
+    Every plate of the camera with a free distortion enters with the stars its
+    own reduction kept; the search runs up to the highest degree the plates
+    were tried at (the camera's ``max_degree``). Returns (degree, the record
+    for series.json: method, trials, the contract's ``selection``).
+    """
+    from pipeline import joint
+
+    free = _free_plates(solutions, camera)
+    if not free:
+        raise PipelineError("no plate of the series has a free distortion to pool")
+    for s in free:
+        if s.get("plate_terms"):
+            raise PipelineError(f"plate {s['plate']}: plate terms {', '.join(s['plate_terms'])} are switched on, "
+                                f"and the joint adjustment models none; give --degree to pool without it")
+    max_degree = max(t["degree"] for s in free for t in s["distortion"]["trials"])
+    R = free[0]["distortion"]["R_cm"]
+    data = joint.load_plate_data(red_dir, free)
+    D, trials, selection = joint.select_joint_degree(data, R, max_degree)
+    return D, {"method": "Palman's rule on the joint adjustment (plate-model.md)", "degree": D,
+               "n_plates": len(free), "plate_degrees": {s["plate"]: s["distortion"]["degree"] for s in free},
+               "selection": selection, "trials": trials}
 
 
 def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
@@ -596,7 +637,13 @@ def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
         The dict for series.json and the solutions it was made from.
     """
     sols = load_solutions(red_dir)
+    selection = None
+    if degree is None:
+        degree, selection = series_degree(red_dir, sols, camera)
     result = pool_series(sols, camera=camera, degree=degree)
+    result["degree_selection"] = selection or {"method": "given", "degree": degree,
+                                               "selection": {"stopped_by": "fixed_degree", "negligible_degree": None,
+                                                             "max_degree_reached": False}}
     if joint:
         result.update(joint_solution(red_dir, result, sols))
     if compare is not None:
@@ -614,7 +661,11 @@ def cmd_series(args) -> int:
                               compare=getattr(args, "compare", None))
     out = write_series(result, sols, args.out)
     p = result["pooled"]
-    print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}; "
+    sel = result.get("degree_selection", {}).get("selection", {})
+    how = " (joint rule: max_degree reached)" if sel.get("max_degree_reached") else \
+        (f" (joint rule, stopped by {sel['stopped_by']} at {sel['negligible_degree']})"
+         if sel.get("negligible_degree") else "")
+    print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}{how}; "
           f"A = {', '.join(f'{a:.4g}' for a in p['A'])}")
     for t in result["trends"]:
         if t["quantity"] == "c" and t["slope"] is not None:

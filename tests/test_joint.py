@@ -73,6 +73,21 @@ def test_joint_recovers_the_common_distortion_and_each_plate():
     assert "not modelled" in d["note"]
 
 
+@pytest.mark.parametrize("A, degree", [([1.0e-2, -4.0e-5], 5), ([3.0e-2, -3.0e-4, 8.0e-7], 7)])
+def test_series_degree_by_palmans_rule_on_the_joint_adjustment(A, degree):
+    """Five plates of 400 stars at 1.5 um: the joint rule finds the lens's degree, the next one is
+    negligible, and I_n is the first-order |A_top| max|j_perp| of the joint normal equations."""
+    plates, _ = synthetic_plates(5, 400, A=A, noise_um=1.5, seed=7)
+    D, trials, sel = joint.select_joint_degree(plates, 7.0, 9)
+    assert D == degree
+    assert [t["degree"] for t in trials] == list(range(3, degree + 3, 2))
+    assert not any(t["negligible"] for t in trials[:-1]) and trials[-1]["negligible"]
+    assert sel["negligible_degree"] == degree + 2 and not sel["max_degree_reached"]
+    for t in trials:
+        assert t["top_influence_um"] == pytest.approx(t["first_order_influence_um"], rel=0.02, abs=0.003)
+        assert t["sigma_influence_um"] * abs(t["t"]) == pytest.approx(t["first_order_influence_um"], rel=1e-9)
+
+
 # --------------------------------------------------------------------------------------------
 # A simulated series of 20 plates: the issue's measured claims
 # --------------------------------------------------------------------------------------------
@@ -168,6 +183,10 @@ def test_series_with_joint_and_compare_writes_everything(folders):
     assert len(s["trends"]) == 2 * (1 + len(s["pooled"]["A"]))
     j = s["joint"]
     assert j["n_plates"] == s["n_used"] and j["degree"] == s["pooled"]["degree"] and j["converged"]
+    # the series' degree was chosen once by the rule on the joint adjustment, its trials recorded
+    sel = s["degree_selection"]
+    assert sel["degree"] == s["pooled"]["degree"] and sel["trials"][0]["degree"] == 3
+    assert set(sel["selection"]) >= {"stopped_by", "negligible_degree", "max_degree_reached"}
     # the joint distortion agrees with the pooled one within the pooled band
     assert s["comparison"]["max_difference_in_pooled_band"] < 1.0
     # each plate's joint camera constant agrees with its own reduction's

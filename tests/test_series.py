@@ -133,3 +133,10 @@ def test_pool_series_reports_trends_of_c_and_each_coefficient():
     assert c["offset_mm"] == pytest.approx(304.5 + 0.003 * np.mean(np.arange(12) * 2 - 5), abs=1e-3)
     assert got[("c", "date")]["slope_unit"] == "um/yr" and got[("A1", "temperature")]["slope_unit"] == \
         "um/cm^3/degC"
+
+
+def test_series_degree_refuses_plate_terms_the_joint_adjustment_does_not_model(tmp_path):
+    sols = [_sol("p1", [1e-2], np.eye(1) * 1e-8), _sol("p22", [1e-2], np.eye(1) * 1e-8)]
+    sols[1]["plate_terms"] = ["decentering"]
+    with pytest.raises(series.PipelineError, match="p22: plate terms decentering"):
+        series.series_degree(tmp_path, sols)
