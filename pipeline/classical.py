@@ -1,11 +1,19 @@
-"""The classical alternative, for comparison: the free odd polynomial a1 r + a3 r^3 + ... with c.
+"""The classical alternatives, for comparison: the odd polynomial a1 rho + a3 rho^3 + ... with c.
 
 A change of the camera constant is exactly a linear radial distortion
 (dr = (dc/c) r), so with ``a1`` free the normal equations of ``c`` and ``a1``
-are (all but) singular. This module does not solve that form: it builds its
-design matrix at the plate's solution (the same orientation and the same
-curve), and reports its rank, its condition and the correlation of ``c``
-with the distortion unknowns beside those of the decorrelated form.
+are (all but) singular. This module does not solve that *free* form: it
+builds its design matrix at the plate's solution (the same orientation and
+the same curve), and reports its rank, its condition and the correlation of
+``c`` with the distortion unknowns.
+
+The *fair* form is the practice Palman describes: ``a1`` taken from the
+certificate (or, without one, from the plate's decorrelated solution) and
+held, corrections to ``a3, a5, ...`` solved with ``c``. It has as many
+unknowns as the decorrelated form and spans the same model (``c`` takes the
+linear part), so its adjusted coordinates are the same; it is adjusted here
+for real (``fit_fair``) and set beside the decorrelated and the free form:
+sigma(c), the largest |corr(c, .)| and the condition number.
 """
 from __future__ import annotations
 
@@ -55,7 +63,75 @@ def _summary(N, names):
     return out
 
 
-def compare_forms(obs: adjust.Observations, fit: adjust.Fit) -> dict:
+def fair_model(params, e, parity: int, a1_um_per_cm: float):
+    """The fair classical form: (x, y) mm and their Jacobians (N, P) by ``params``.
+
+    ``params`` = azimuth, altitude, swing (rad), c, x0, y0 (mm), a3, a5, ... (um per cm^k);
+    ``dr = a1 rho + a3 rho^3 + ...`` (rho in cm, dr in um) with ``a1`` held, so that
+    ``x = x0 + xi s``, ``y = y0 + p eta s``, ``s = 1 + (a1 + a3 rho^2 + ...) / 1e4``.
+    """
+    base = np.asarray(params[:6], float)
+    a = np.r_[a1_um_per_cm, np.asarray(params[6:], float)]
+    xi, eta = model.ideal_coordinates(e, *base[:4])
+    rho2 = (xi**2 + eta**2) / 100.0
+    s = 1.0 + np.polyval(a[::-1], rho2) / 1e4
+    ds = np.polyval((a[1:] * np.arange(1, len(a)))[::-1], rho2) / 1e4 if len(a) > 1 else 0.0 * rho2
+    x, y = base[4] + xi * s, base[5] + parity * eta * s
+    # d(xi, eta)/d(angles, c) from the model without distortion: x = x0 + xi, y = y0 + p eta
+    Bx, By = model.jacobian(base, e, parity, 1.0)
+    dxi, deta = Bx[:, :4], parity * By[:, :4]
+    g = ds / 50.0  # d s / d xi = g xi
+    x_xi, x_eta = s + g * xi * xi, g * xi * eta
+    y_xi, y_eta = parity * g * eta * xi, parity * (s + g * eta * eta)
+    n, P = len(e), len(params)
+    Jx, Jy = np.zeros((n, P)), np.zeros((n, P))
+    Jx[:, :4] = x_xi[:, None] * dxi + x_eta[:, None] * deta
+    Jy[:, :4] = y_xi[:, None] * dxi + y_eta[:, None] * deta
+    Jx[:, 4], Jy[:, 5] = 1.0, 1.0
+    for k in range(1, len(a)):
+        Jx[:, 5 + k] = xi * rho2**k / 1e4
+        Jy[:, 5 + k] = parity * eta * rho2**k / 1e4
+    return x, y, Jx, Jy
+
+
+def fit_fair(obs: adjust.Observations, fit: adjust.Fit, a1_um_per_cm: float, max_iter: int = 20):
+    """Adjust the fair form on ``fit``'s used stars, starting from the decorrelated solution.
+
+    Returns (params, covariance a-posteriori, computed x, y of the used stars in mm, normal matrix).
+    """
+    u = fit.used
+    e = obs.e[u]
+    a = model.expanded_coefficients(fit.R_cm, fit.A)
+    params = np.r_[fit.params[:6], a[1:]]
+    params[3] *= (1 + a[0] / 1e4) / (1 + a1_um_per_cm / 1e4)  # c takes the linear part the held a1 leaves
+    p = np.r_[1 / (obs.sigma_x_um[u] / 1000) ** 2, 1 / (obs.sigma_y_um[u] / 1000) ** 2]
+    obs_xy = np.r_[obs.x_mm[u], obs.y_mm[u]]
+    for _ in range(max_iter):
+        x, y, Jx, Jy = fair_model(params, e, fit.parity, a1_um_per_cm)
+        J = np.vstack([Jx, Jy])
+        dx, Ninv = adjust._normal_solve(J, p, obs_xy - np.r_[x, y])
+        params = params + dx
+        if np.all(np.abs(dx) <= 1e-12 * np.maximum(1.0, np.abs(params))):
+            break
+    x, y, Jx, Jy = fair_model(params, e, fit.parity, a1_um_per_cm)
+    J = np.vstack([Jx, Jy])
+    _, Ninv = adjust._normal_solve(J, p, np.zeros(len(p)))
+    v = obs_xy - np.r_[x, y]
+    vf = float(v @ (p * v)) / (len(p) - len(params))
+    return params, vf * Ninv, x, y, J, p
+
+
+def _side_by_side(name, N_scaled, names, sigma_c_um):
+    """One row of the three-form table: sigma(c), largest |corr(c, .)| and with what, condition, rank."""
+    summ = _summary(N_scaled, names)
+    corr = summ["correlation_c"]
+    top = max(corr, key=lambda k: abs(corr[k])) if corr else None
+    return {"form": name, "n_unknowns": summ["n_unknowns"], "rank": summ["rank"], "condition": summ["condition"],
+            "sigma_c_um": sigma_c_um if corr else None,
+            "max_abs_corr_c": abs(corr[top]) if corr else None, "max_corr_c_with": top}
+
+
+def compare_forms(obs: adjust.Observations, fit: adjust.Fit, a1_held=None, a1_source=None) -> dict:
     """Rank, condition and correlations of c in the decorrelated and in the classical free form.
 
     The classical form gets as many coefficients as the decorrelated one plus
@@ -77,5 +153,25 @@ def compare_forms(obs: adjust.Observations, fit: adjust.Fit) -> dict:
     deficient = cl["rank"] < cl["n_unknowns"] or (corr_c_a1 is not None and abs(corr_c_a1) > CORRELATION_BOUND)
     verdict = ("rank deficient: c and a1 cannot be separated (a change of c is a linear distortion); "
                "not solved" if deficient else "determinable")
-    return {"available": True, "decorrelated": dec, "classical": cl, "classical_deficient": bool(deficient),
-            "verdict": verdict, "rank_rtol": RANK_RTOL, "correlation_bound": CORRELATION_BOUND}
+    out = {"available": True, "decorrelated": dec, "classical": cl, "classical_deficient": bool(deficient),
+           "verdict": verdict, "rank_rtol": RANK_RTOL, "correlation_bound": CORRELATION_BOUND}
+    rows = [_side_by_side("decorrelated (A1, A3, ... with zero at R)", N_dec, list(fit.names),
+                          fit.stddev("c") * 1000.0)]
+    if not fit.terms:
+        if a1_held is None:
+            a1_held = float(model.expanded_coefficients(fit.R_cm, fit.A)[0])
+            a1_source = "the plate's decorrelated solution"
+        params, cov, x, y, J, p = fit_fair(obs, fit, a1_held)
+        names = list(model.BASE_NAMES) + [f"a{2 * k + 3}" for k in range(len(params) - 6)]
+        N_fair, _ = _scaled_normal(J, p)
+        rows.append(_side_by_side("fair: a1 held, c with a3, a5, ...", N_fair, names,
+                                  float(np.sqrt(cov[3, 3])) * 1000.0))
+        xd, yd = model.project(fit.params, obs.e[u], fit.parity, fit.R_cm, None, fit.terms)
+        out["fair"] = {"a1_held_um_per_cm": a1_held, "a1_source": a1_source, "names": names,
+                       "values": params.tolist(), "std": np.sqrt(np.diag(cov)).tolist(),
+                       "max_coordinate_difference_um": float(1000.0 * np.max(np.hypot(x - xd, y - yd)))}
+    else:
+        out["fair"] = {"available": False, "reason": "the fair form is built without plate terms"}
+    rows.append(_side_by_side("free: a1 free with c (singular)", N_cl, cl["names"], None))
+    out["forms"] = rows
+    return out

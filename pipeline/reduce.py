@@ -194,6 +194,11 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["distortion"]["selection"] = selection
     solution["certificate"] = cert
+    if cert is not None and fit.A_fixed is None and fit.layout.n_distortion:
+        # Palman's practice holds a1 at the certificate's value: the fair classical form
+        a1 = float(model.expanded_coefficients(cam.R_cm, cert["A"])[0])
+        solution["classical_comparison"] = classical.compare_forms(obs, fit, a1_held=a1,
+                                                                   a1_source=f"certificate of {cam.source}")
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
 

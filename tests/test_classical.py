@@ -3,6 +3,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pipeline import adjust, classical
 
@@ -41,3 +42,22 @@ def test_weakest_unknowns_are_ranked():
     assert list(w["vif"])[0] in {"azimuth", "altitude", "x0", "y0"} and max(vif) > 100
     comps = set(w["weakest_direction"]["components"])
     assert comps & {"x0", "y0"} and comps & {"azimuth", "altitude"}
+
+
+def test_fair_form_gives_the_decorrelated_coordinates_and_a_weaker_c():
+    """Palman's practice (a1 held, a3, a5, ... with c) is a full-rank re-parametrisation of the
+    decorrelated form: the same adjusted coordinates; the gain of the decorrelation shows in c, which
+    in the fair form shares its information with a3 (scale at the centre against scale at R)."""
+    obs, fit = _fit(degree=5)
+    cmp = classical.compare_forms(obs, fit, a1_held=-0.3, a1_source="a certificate")
+    fair = cmp["fair"]
+    assert fair["max_coordinate_difference_um"] < 1e-6
+    dec, fr, free = cmp["forms"]
+    assert fr["rank"] == fr["n_unknowns"] == dec["n_unknowns"] == 8 and free["rank"] < free["n_unknowns"]
+    assert dec["sigma_c_um"] < 0.5 * fr["sigma_c_um"]
+    assert dec["max_abs_corr_c"] < 0.5 < 0.9 < fr["max_abs_corr_c"] and fr["max_corr_c_with"] == "a3"
+    assert free["sigma_c_um"] is None and free["condition"] > 1e10
+    # held a1 = -0.3: c takes the linear part, so c (1 + a1/1e4) is the decorrelated c (1 - R^2 A1/1e4)
+    c_fair = fair["values"][3] * (1 - 0.3 / 1e4)
+    c_dec = fit.value("c") * (1 - R_CM**2 * fit.A[0] / 1e4)
+    assert c_fair == pytest.approx(c_dec, rel=1e-10)
