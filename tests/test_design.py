@@ -229,14 +229,60 @@ def test_equation_counts_match_the_paper(result):
 
 
 def test_undetermined_unknowns_per_variant(result):
+    """The paper's table: E-G drop dck and dchi (all distances at x = b/2 = 1.5 m: db ~ dck; none
+    parallel to x: no dchi) and report db, dphi, domega."""
     und = {v["variant"]: set(v["undetermined"]) for v in result["variants"]}
-    for name in "ABCD":
-        assert und[name] == set()
-    for name in "EFG":  # all distances at x = 1.5 m: db ~ dck; no distance parallel to x: dchi
-        assert und[name] == {"db", "dck", "dchi"}
+    assert all(u == set() for u in und.values())
     for v in result["variants"]:
-        for n in v["undetermined"]:
+        if v["variant"] in "EFG":
+            assert v["dropped"] == ["dck", "dchi"]
+            assert set(v["with_all_unknowns"]["undetermined"]) == {"db", "dck", "dchi"}
+            assert "not separable" in v["with_all_unknowns"]["reasons"]["db"]
+            for n in ("db", "dphi", "domega"):
+                assert v["mean_errors"][n] > 0
+        else:
+            assert v["dropped"] == []
+        for n in v["dropped"]:
             assert v["mean_errors"][n] is None and v["ratio_to_reference"][n] is None
+    assert result["options"]["height_differences"] == "tilt_only"       # the printed (5a), (6a)
+    assert {c["options"].get("height_differences") for c in result["comparisons"]} >= {"full"}
+
+
+def test_variant_unknowns_and_drop_are_validated(base_cfg):
+    v = [dict(base_cfg["variants"][0], drop=["dchi"], unknowns=["db"])]
+    with pytest.raises(ConfigError, match="either unknowns or drop"):
+        run_design(dict(base_cfg, variants=v, reference="A"))
+    v = [dict(base_cfg["variants"][0], drop=["dkappa"])]
+    with pytest.raises(ConfigError, match="drop must be a list"):
+        run_design(dict(base_cfg, variants=v, reference="A"))
+    v = [{k: x for k, x in base_cfg["variants"][0].items() if k != "drop"}]
+    r = run_design(dict(base_cfg, variants=[dict(v[0], unknowns=["db", "dphi"])], reference="A"))
+    assert r["variants"][0]["dropped"] == ["dck", "domega", "dchi"] and r["variants"][0]["mean_errors"]["db"] > 0
+
+
+def test_point_weights_from_the_end_points_errors(base_cfg):
+    """Model (8): the diagonal of the full covariance gives the paper's weights; a y distance's length and
+    height equations correlate as the closed form says; without height differences both weightings agree."""
+    d = {e["id"]: e for e in base_cfg["distances"]}
+    dists = [dict(d[i], height_difference=d[i]["axis"] != "z") for i in (3, 7, 13)]
+    C = stereo.equation_covariance(dists, [])
+    _, p, labels = stereo.equations(dists, [], B, C_K := 0.1)
+    assert labels == ["3 (5)", "3 (5a)", "7 (6)", "7 (6a)", "13 (7)"]
+    np.testing.assert_allclose(stereo.K_PAPER / np.diag(C), p, rtol=1e-12)
+    y1, y2, z = 18 - 12, 18 + 12, -2.0
+    corr = C[2, 3] / np.sqrt(C[2, 2] * C[3, 3])
+    assert corr == pytest.approx(z * (y1**3 + y2**3) / np.sqrt((y1**4 + y2**4) * z**2 * (y1**2 + y2**2)))
+    assert abs(corr) > 0.9 and C[0, 2] == 0 and C[4, 0] == 0
+    no_h = [dict(e, height_difference=False) for e in base_cfg["distances"]]
+    a = run_design(dict(base_cfg, distances=no_h, weights="diagonal", variants=[{"name": "A",
+                        "distances": [1, 2, 3, 6, 7, 10, 11, 12, 13, 14], "drop": ["domega", "dchi"]}]))
+    b = run_design(dict(base_cfg, distances=no_h, weights="points", variants=[{"name": "A",
+                        "distances": [1, 2, 3, 6, 7, 10, 11, 12, 13, 14], "drop": ["domega", "dchi"]}]))
+    for n in ("db", "dck", "dphi"):
+        assert a["variants"][0]["mean_errors"][n] == pytest.approx(b["variants"][0]["mean_errors"][n], rel=1e-10)
+    full = run_design(dict(base_cfg, weights="points"))
+    assert full["options"]["weights"] == "points"
+    assert full["comparisons"][1]["options"] == {"weights": "diagonal"}
 
 
 def test_reference_ratio_is_one(result):
@@ -334,13 +380,13 @@ def test_write_design_and_cli(tmp_path, result):
     assert args.func(args) == 0
     data = json.loads((out / "design.json").read_text())
     e = next(v for v in data["variants"] if v["variant"] == "E")
-    assert e["mean_errors"]["db"] is None and e["mean_errors"]["dphi"] > 0
+    assert e["mean_errors"]["dck"] is None and e["mean_errors"]["db"] > 0 and e["mean_errors"]["dphi"] > 0
     assert data["variants"][0]["mean_errors"] == pytest.approx(result["variants"][0]["mean_errors"])
     rows = (out / "design.csv").read_text().splitlines()
     assert rows[0].startswith("variant,equations,rank,m_db_mm,")
-    assert len(rows) == 8 and rows[5].split(",")[3] == "-"
+    assert len(rows) == 8 and rows[5].split(",")[4] == "-" and rows[5].endswith(",dck;dchi")
     md = (out / "design.md").read_text()
-    assert "| E | 6 | - | - |" in md
+    assert "| E | 6 | 5.028 | - |" in md and "## Comparison: height differences full" in md
     assert not list(out.glob(".*.tmp"))
     # writing again replaces the files in place (same content for the same design)
     before = (out / "design.json").read_text()

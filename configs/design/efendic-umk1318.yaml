@@ -12,7 +12,8 @@ weight_k: 813008.1300813008     # 10^6 / 1.23, as in the paper
 m0: {distance: 3}               # the paper: m0 = mean error of distance no. 3 (p = 1.12 ~ 1)
 unknowns: [db, dck, dphi, domega, dchi]
 dphi_image: 2                   # 'dphi' is phi of the right image; phi_1 held (image 1 defines the frame)
-height_differences: full        # (5a), (6a) as (1c) gives them; 'tilt_only' = the printed forms
+height_differences: tilt_only   # (5a), (6a) as printed (-s dchi, s domega); 'full' = as (1c) gives them (shown beside)
+weights: diagonal               # the paper's (5,t)-(7,t); 'points' = full covariance from the end points, model (8)
 distance_forms: derived         # (5), (7) as derived; 'printed' reproduces the misprints (diagnostic)
 undetermined: free              # null-space combinations left free (estimable variances)
 translation_unit: mm
@@ -46,6 +47,8 @@ variants:
   - {name: B, distances: [1, 3, 7, 10, 12, 13, 14], expected_equations: 11}
   - {name: C, distances: [4, 5, 8, 9, 13], expected_equations: 9}
   - {name: D, distances: [3, 4, 7, 8, 10], expected_equations: 10}
-  - {name: E, distances: [7, 8, 10], expected_equations: 6}
-  - {name: F, distances: [7, 10], expected_equations: 4}
-  - {name: G, distances: [7, 10, 13], expected_equations: 5}
+  # E-G: every distance on x = b/2 (db and dck not separable) and none parallel to x (no dchi):
+  # the paper drops dck and dchi there and reports db, dphi, domega
+  - {name: E, distances: [7, 8, 10], expected_equations: 6, drop: [dck, dchi]}
+  - {name: F, distances: [7, 10], expected_equations: 4, drop: [dck, dchi]}
+  - {name: G, distances: [7, 10, 13], expected_equations: 5, drop: [dck, dchi]}

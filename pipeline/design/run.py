@@ -47,6 +47,8 @@ DESIGN_KEYS = {
     "height_differences": ((str,), "full", "(5a)/(6a): 'full' from (1c) or 'tilt_only' as printed"),
     "distance_forms": ((str,), "derived", "(5)/(7): 'derived' from (1a)-(1c) or 'printed' (diagnostic)"),
     "undetermined": ((str,), "free", "'free': null-space combinations left free; 'fixed': undetermined held at 0"),
+    "weights": ((str,), "diagonal", "'diagonal': the paper's (5,t)-(7,t); 'points': the full covariance of the "
+                                    "distance equations from the end points' errors, model (8)"),
     "translation_unit": ((str,), "mm", "output unit of db, dck: m, mm, um"),
     "rotation_unit": ((str,), "cc", "output unit of rotations: rad, mrad, arcsec, cc"),
     "reference": ((str,), None, "variant the ratios refer to (default: the first)"),
@@ -57,7 +59,7 @@ DESIGN_KEYS = {
 DISTANCE_FIXED = {"x": ("y_m", "z_m"), "y": ("x_m", "z_m"), "z": ("x_m", "y_m")}
 DISTANCE_KEYS = {"id", "axis", "s_m", "mid_m", "x_m", "y_m", "z_m", "height_difference"}
 POINT_KEYS = {"name", "x_m", "y_m", "z_m", "control"}
-VARIANT_KEYS = {"name", "distances", "points", "expected_equations", "description"}
+VARIANT_KEYS = {"name", "distances", "points", "expected_equations", "description", "unknowns", "drop"}
 UNKNOWN_VOCAB = {"db": "db", "dck": "dck", "dphi1": "dphi1", "dphi2": "dphi2",
                  "domega": "domega", "dchi": "dchi"}
 ROTATIONS = {"dphi", "dphi1", "dphi2", "domega", "dchi"}
@@ -158,7 +160,8 @@ def validate_design(data: dict, source: str = "<dict>") -> dict:
         if cfg[key] <= 0:
             raise ConfigError(src, f"{key} must be positive")
     choices = {"dphi_image": (1, 2), "height_differences": ("full", "tilt_only"),
-               "distance_forms": ("derived", "printed"), "undetermined": ("free", "fixed")}
+               "distance_forms": ("derived", "printed"), "undetermined": ("free", "fixed"),
+               "weights": ("diagonal", "points")}
     for key, allowed in choices.items():
         if cfg[key] not in allowed:
             raise ConfigError(src, f"{key} must be one of {', '.join(map(str, allowed))}, got {cfg[key]!r}")
@@ -214,8 +217,20 @@ def validate_design(data: dict, source: str = "<dict>") -> dict:
         exp = v.get("expected_equations")
         if exp is not None and (isinstance(exp, bool) or not isinstance(exp, int)):
             raise ConfigError(src, f"variant {name}: expected_equations must be an integer")
+        if "unknowns" in v and "drop" in v:
+            raise ConfigError(src, f"variant {name}: give either unknowns or drop, not both")
+        own = v.get("unknowns", names)
+        drop = v.get("drop", [])
+        for key, lst in (("unknowns", own), ("drop", drop)):
+            if not isinstance(lst, list) or any(u not in names for u in lst):
+                raise ConfigError(src, f"variant {name}: {key} must be a list of the design's unknowns "
+                                       f"({', '.join(names)}), got {lst!r}")
+        active = [u for u in names if u in own and u not in drop]
+        if not active:
+            raise ConfigError(src, f"variant {name}: no unknowns left to solve")
         variants.append({"name": name, "distances": list(dv), "points": pv, "expected_equations": exp,
-                         "description": str(v.get("description", ""))})
+                         "description": str(v.get("description", "")), "unknowns": active,
+                         "dropped": [u for u in names if u not in active]})
     if not variants:
         raise ConfigError(src, "no variants")
     if len({v["name"] for v in variants}) != len(variants):
@@ -285,41 +300,27 @@ def run_design(config) -> dict:
         from pipeline.design import plate
         return plate.run_plate_design(cfg)
     b, c = cfg["b_m"], cfg["c_k_mm"] * 1e-3
-    names, cols = cfg["unknowns"], cfg["columns"]
-    colidx = [stereo.ALL_UNKNOWNS.index(col) for col in cols]
-    tf = core.unit_factor(cfg["translation_unit"])
-    rf = core.unit_factor(cfg["rotation_unit"])
+    names = cfg["unknowns"]
     units = {u: cfg["rotation_unit"] if u in ROTATIONS else cfg["translation_unit"] for u in names}
-    factors = {u: rf if u in ROTATIONS else tf for u in names}
     m0, m0_how = _m0_m(cfg)
     opts = dict(k=cfg["weight_k"], height_full=cfg["height_differences"] == "full",
                 printed=cfg["distance_forms"] == "printed")
 
     _, p_all, lab_all = stereo.equations(cfg["distances"], cfg["points"], b, c, **opts)
-    dist_by_no = {d["id"]: d for d in cfg["distances"]}
-    pt_by_name = {p["name"]: p for p in cfg["points"]}
-
-    out_variants = []
-    for v in cfg["variants"]:
-        A, p, labels = stereo.equations([dist_by_no[n] for n in v["distances"]],
-                                        [pt_by_name[n] for n in v["points"]], b, c, **opts)
-        if v["expected_equations"] is not None and len(labels) != v["expected_equations"]:
-            raise ConfigError(cfg["source"], f"variant {v['name']}: {len(labels)} equations, "
-                                             f"expected_equations says {v['expected_equations']}")
-        cof = core.cofactors(A[:, colidx], p, names, policy=cfg["undetermined"])
-        out_variants.append({
-            "variant": v["name"],
-            "equations": len(labels),
-            "rank": cof.rank,
-            "mean_errors": core.mean_errors(cof, m0, factors),
-            "undetermined": list(cof.undetermined),
-            "reasons": dict(cof.reasons),
-            "distances": list(v["distances"]),
-            "points": list(v["points"]),
-        })
-    ref = next(x for x in out_variants if x["variant"] == cfg["reference"])
-    for x in out_variants:
-        x["ratio_to_reference"] = core.ratios(x["mean_errors"], ref["mean_errors"])
+    out_variants = _solve_variants(cfg, opts, cfg["weights"], m0)
+    _ratios(out_variants, cfg["reference"])
+    # the comparisons the paper's reader needs beside the chosen forms
+    comparisons = []
+    other_height = "full" if cfg["height_differences"] == "tilt_only" else "tilt_only"
+    comparisons.append({"label": f"height differences {other_height}",
+                        "options": {"height_differences": other_height},
+                        "variants": _ratios(_solve_variants(cfg, dict(opts, height_full=other_height == "full"),
+                                                            cfg["weights"], m0), cfg["reference"])})
+    other_w = "diagonal" if cfg["weights"] == "points" else "points"
+    comparisons.append({"label": "the paper's diagonal weights" if other_w == "diagonal"
+                        else "full covariance from the end points (model (8))",
+                        "options": {"weights": other_w},
+                        "variants": _ratios(_solve_variants(cfg, opts, other_w, m0), cfg["reference"])})
     return {
         "design": cfg["name"],
         "description": cfg["description"],
@@ -330,12 +331,69 @@ def run_design(config) -> dict:
         "m0_source": m0_how,
         "options": {
             "dphi": f"dphi{cfg['dphi_image']}", "height_differences": cfg["height_differences"],
-            "distance_forms": cfg["distance_forms"], "undetermined": cfg["undetermined"],
+            "distance_forms": cfg["distance_forms"], "undetermined": cfg["undetermined"], "weights": cfg["weights"],
             "weight_k": cfg["weight_k"], "b_m": b, "c_k_mm": cfg["c_k_mm"], "m_px_um": cfg["m_px_um"],
         },
         "weights": [{"equation": lab, "p": float(w)} for lab, w in zip(lab_all, p_all)],
         "variants": out_variants,
+        "comparisons": comparisons,
     }
+
+
+def _ratios(variants, reference):
+    ref = next(x for x in variants if x["variant"] == reference)
+    for x in variants:
+        x["ratio_to_reference"] = core.ratios(x["mean_errors"], ref["mean_errors"])
+    return variants
+
+
+def _whitened(A, p, distances, points, weights, k):
+    """(A, p) of the adjustment: as they are, or whitened by the full weight matrix ``k C^-1``."""
+    if weights == "diagonal":
+        return A, p
+    W = k * np.linalg.inv(stereo.equation_covariance(distances, points))
+    L = np.linalg.cholesky(W)  # W = L L': the rows L' A have unit weight
+    return L.T @ A, np.ones(len(p))
+
+
+def _solve_variants(cfg, opts, weights, m0) -> list:
+    """Mean errors of every variant for the given equation forms and weights."""
+    b, c = cfg["b_m"], cfg["c_k_mm"] * 1e-3
+    names, cols = cfg["unknowns"], cfg["columns"]
+    tf, rf = core.unit_factor(cfg["translation_unit"]), core.unit_factor(cfg["rotation_unit"])
+    factors = {u: rf if u in ROTATIONS else tf for u in names}
+    dist_by_no = {d["id"]: d for d in cfg["distances"]}
+    pt_by_name = {p["name"]: p for p in cfg["points"]}
+    out = []
+    for v in cfg["variants"]:
+        dists, pts = [dist_by_no[n] for n in v["distances"]], [pt_by_name[n] for n in v["points"]]
+        A, p, labels = stereo.equations(dists, pts, b, c, **opts)
+        if v["expected_equations"] is not None and len(labels) != v["expected_equations"]:
+            raise ConfigError(cfg["source"], f"variant {v['name']}: {len(labels)} equations, "
+                                             f"expected_equations says {v['expected_equations']}")
+        A, p = _whitened(A, p, dists, pts, weights, opts["k"])
+        active = v["unknowns"]
+        idx = [stereo.ALL_UNKNOWNS.index(cols[names.index(u)]) for u in active]
+        cof = core.cofactors(A[:, idx], p, active, policy=cfg["undetermined"])
+        me = core.mean_errors(cof, m0, factors)
+        rec = {
+            "variant": v["name"],
+            "equations": len(labels),
+            "rank": cof.rank,
+            "mean_errors": {u: me.get(u) for u in names},
+            "undetermined": list(cof.undetermined),
+            "dropped": list(v["dropped"]),
+            "reasons": dict(cof.reasons),
+            "distances": list(v["distances"]),
+            "points": list(v["points"]),
+        }
+        if v["dropped"]:
+            # what keeping the dropped unknowns would leave undetermined: the reason they are dropped
+            full_idx = [stereo.ALL_UNKNOWNS.index(col) for col in cols]
+            kept = core.cofactors(A[:, full_idx], p, names, policy=cfg["undetermined"])
+            rec["with_all_unknowns"] = {"undetermined": list(kept.undetermined), "reasons": dict(kept.reasons)}
+        out.append(rec)
+    return out
 
 
 # ---- output ----
@@ -361,13 +419,13 @@ def design_csv(result: dict) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["variant", "equations", "rank"] + [f"m_{n}_{units[n]}" for n in names]
-               + [f"ratio_{n}" for n in names] + ["undetermined"])
+               + [f"ratio_{n}" for n in names] + ["undetermined", "dropped"])
     for v in result["variants"]:
         w.writerow([v["variant"], v["equations"], v["rank"]]
                    + ["-" if v["mean_errors"][n] is None else repr(v["mean_errors"][n]) for n in names]
                    + ["-" if v["ratio_to_reference"][n] is None else repr(v["ratio_to_reference"][n])
                       for n in names]
-                   + [";".join(v["undetermined"])])
+                   + [";".join(v["undetermined"]), ";".join(v.get("dropped", []))])
     return buf.getvalue()
 
 
@@ -381,7 +439,8 @@ def design_markdown(result: dict) -> str:
     lines += [f"b = {o['b_m']:g} m, c_k = {o['c_k_mm']:g} mm, m_px = {o['m_px_um']:g} um, "
               f"k = {o['weight_k']:.6g}; m0 = {result['m0_mm']:.4g} mm ({result['m0_source']}).",
               f"dphi = {o['dphi']}; height differences: {o['height_differences']}; "
-              f"distance forms: {o['distance_forms']}; undetermined: {o['undetermined']}.", "",
+              f"distance forms: {o['distance_forms']}; undetermined: {o['undetermined']}; "
+              f"weights: {o.get('weights', 'diagonal')}.", "",
               "## Mean errors", ""]
     head = "| variant | equations | " + " | ".join(f"m_{n} [{units[n]}]" for n in names) + " |"
     lines += [head, "|" + "---|" * (2 + len(names))]
@@ -393,7 +452,20 @@ def design_markdown(result: dict) -> str:
     for v in result["variants"]:
         lines.append(f"| {v['variant']} | " + " | ".join(_fmt(v["ratio_to_reference"][n], 3)
                                                         for n in names) + " |")
+    dropped = [(v["variant"], v["dropped"], v.get("with_all_unknowns")) for v in result["variants"] if v["dropped"]]
+    if dropped:
+        lines += ["", "## Dropped unknowns (\"-\", as the paper leaves them out)", ""]
+        for var, dr, full in dropped:
+            why = "; ".join(f"{n}: {r}" for n, r in (full or {}).get("reasons", {}).items())
+            lines.append(f"- {var}: {', '.join(dr)} dropped by the config"
+                         + (f"; with every unknown kept, undetermined would be {why}" if why else ""))
     lines += undetermined_markdown(result)
+    for cmp in result.get("comparisons", []):
+        lines += ["", f"## Comparison: {cmp['label']}", "",
+                  "| variant | " + " | ".join(f"m_{n} [{units[n]}]" for n in names) + " |",
+                  "|" + "---|" * (1 + len(names))]
+        for v in cmp["variants"]:
+            lines.append(f"| {v['variant']} | " + " | ".join(_fmt(v["mean_errors"][n]) for n in names) + " |")
     lines.append("")
     return "\n".join(lines)
 

@@ -263,3 +263,53 @@ def equations(distances, points, b_m: float, c_m: float, *, k: float = K_PAPER,
                 labels.append(f"{pt['name']} {axis}")
     A = np.array(rows, dtype=float).reshape(-1, len(ALL_UNKNOWNS))
     return A, np.array(weights, dtype=float), labels
+
+
+# ---- weights: the full covariance from the end points' errors, model (8) ----
+
+def _point_error_vectors(x_m, y_m, z_m) -> np.ndarray:
+    """Model (8) per point: the x, y, z errors are one parallax error times ``(x y, y^2, z y)``
+    (without the common ``m_px/(b c_k)``), so one point's three errors are fully correlated."""
+    return np.array([x_m * y_m, y_m * y_m, z_m * y_m], dtype=float)
+
+
+def equation_covariance(distances, points) -> np.ndarray:
+    """Covariance of the equations of :func:`equations` (same order) from the end points' errors, m^4.
+
+    Without the common factor ``(m_px / (b c_k))^2``, like the weights, so that
+    ``k C^-1`` is their full-matrix counterpart: the paper's diagonal weights
+    are ``k / diag(C)``. A distance's two ends have independent parallax errors;
+    its length (5)/(6)/(7) and its height-difference (5a)/(6a) equation share
+    them, hence correlate (strongly for a distance parallel to y:
+    ``corr = z (y1^3 + y2^3) / sqrt((y1^4 + y2^4) z^2 (y1^2 + y2^2))``).
+    A control point's controlled coordinates share one parallax error: by
+    (8) alone they are fully correlated, so points keep the paper's diagonal
+    weights (their block would be singular).
+    """
+    blocks = []
+    for d in distances:
+        ax, s, mid = d["axis"], d["s_m"], d["mid_m"]
+        if ax == "x":
+            ends = [(mid - s / 2, d["y_m"], d["z_m"]), (mid + s / 2, d["y_m"], d["z_m"])]
+            comps = [0, 2] if d.get("height_difference", True) else [0]
+        elif ax == "y":
+            ends = [(d["x_m"], mid - s / 2, d["z_m"]), (d["x_m"], mid + s / 2, d["z_m"])]
+            comps = [1, 2] if d.get("height_difference", True) else [1]
+        elif ax == "z":
+            ends = [(d["x_m"], d["y_m"], mid - s / 2), (d["x_m"], d["y_m"], mid + s / 2)]
+            comps = [2]
+        else:
+            raise ValueError(f"distance {d['id']}: axis must be x, y or z, got {ax!r}")
+        # equation = coordinate(end 2) - coordinate(end 1): each end's parallax error enters with its sign
+        G = np.array([_point_error_vectors(*e)[comps] for e in ends])    # (2 ends, equations)
+        blocks.append(G.T @ G)
+    for pt in points:
+        var = point_variance_factors(pt["x_m"], pt["y_m"], pt["z_m"])
+        blocks.append(np.diag([var[i] for i, a in enumerate("xyz") if a in pt["control"]]))
+    n = sum(len(b) for b in blocks)
+    C = np.zeros((n, n))
+    i = 0
+    for b in blocks:
+        C[i:i + len(b), i:i + len(b)] = b
+        i += len(b)
+    return C
