@@ -338,6 +338,34 @@ def linearisation_check(obs: Observations, fit: Fit) -> float:
     return float(1000.0 * max(np.abs(dx).max(), np.abs(dy).max()))
 
 
+def systematic_covariance(obs: Observations, fit: Fit, A_cov) -> np.ndarray:
+    """Covariance (internal units) that the error of a fixed distortion adds to ``fit``'s unknowns.
+
+    A distortion held at ``A`` moves the plate's least-squares unknowns by
+    ``G dA`` when ``A`` is off by ``dA``, with ``G = -N_xx^-1 N_xA`` from the
+    normal equations of the used stars with A free (the regression of the
+    plate's unknowns on A). The pooled covariance ``A_cov`` of the series
+    therefore adds ``G A_cov G'``, a systematic part common to every plate
+    reduced with the same distortion.
+    """
+    if fit.A_fixed is None:
+        raise ValueError("the fit has no fixed distortion")
+    A = np.asarray(fit.A_fixed, float)
+    A_cov = np.asarray(A_cov, float)
+    if A_cov.shape != (len(A), len(A)):
+        raise ValueError(f"A_cov of shape {A_cov.shape} for {len(A)} coefficients")
+    u = fit.used
+    full = np.r_[fit.params[:6], A, fit.params[6:]]
+    Jx, Jy = model.jacobian(full, obs.e[u], fit.parity, fit.R_cm, None, fit.terms)
+    J = np.vstack([Jx, Jy])
+    p = np.r_[1 / obs.sigma_x_um[u] ** 2, 1 / obs.sigma_y_um[u] ** 2]
+    a = np.arange(6, 6 + len(A))
+    x = np.r_[np.arange(6), np.arange(6 + len(A), J.shape[1])]
+    N = J.T @ (J * p[:, None])
+    G = -np.linalg.solve(N[np.ix_(x, x)], N[np.ix_(x, a)])
+    return G @ A_cov @ G.T
+
+
 def star_radii_cm(obs: Observations, fit: Fit) -> np.ndarray:
     """Radii rho (cm) of the used stars' ideal images: the radii that carry stars."""
     xi, eta = model.ideal_coordinates(obs.e[fit.used], *fit.params[:4])

@@ -259,6 +259,9 @@ def plate_data_from_stars(solution: dict, stars) -> PlateData:
     """
     from pipeline.places import enu_vectors
 
+    if solution.get("plate_terms"):
+        raise PipelineError(f"plate {solution['plate']}: reduced with plate terms "
+                            f"{', '.join(solution['plate_terms'])}, which the joint adjustment does not model")
     need = ("x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "az_deg", "alt_deg", "used")
     missing = [c for c in need if c not in stars.colnames]
     if missing:

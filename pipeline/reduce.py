@@ -69,7 +69,13 @@ def load_distortion(path, camera: Camera) -> dict:
         raise ConfigError(path, "a distortion file needs keys R_cm and A")
     if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
-    return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
+    A_cov = d.get("A_cov")
+    if A_cov is not None:
+        A_cov = np.asarray(A_cov, float)
+        if A_cov.shape != (len(d["A"]), len(d["A"])) or not np.all(np.isfinite(A_cov)):
+            raise ConfigError(path, f"A_cov must be a {len(d['A'])} x {len(d['A'])} matrix of numbers")
+        A_cov = A_cov.tolist()
+    return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]], "A_cov": A_cov,
             "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
 
 
@@ -193,6 +199,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["distortion"]["selection"] = selection
+    if fixed is not None and fixed.get("A_cov") is not None:
+        _systematic_part(solution, obs, fit, fixed["A_cov"])
     solution["certificate"] = cert
     if cert is not None and fit.A_fixed is None and fit.layout.n_distortion:
         # Palman's practice holds a1 at the certificate's value: the fair classical form
@@ -238,6 +246,26 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
     fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
                                           terms=terms, A0=cert["A"] if cert else None)
     return fit, trials, adjust.selection_of(trials, cam.max_degree)
+
+
+def _systematic_part(solution, obs, fit, A_cov):
+    """A fixed distortion is not free of error: its covariance enters the unknowns as a systematic part.
+
+    ``parameters.std`` stays the plate's own (random) part; ``std_systematic``
+    is what the error of the applied distortion adds (``adjust.systematic_covariance``),
+    ``std_total`` both together; the camera constant and principal point get ``std_total`` too.
+    """
+    C = adjust.systematic_covariance(obs, fit, A_cov)
+    conv = np.array([np.degrees(1.0) if n in model.ANGLE_NAMES else 1.0 for n in fit.names])
+    sys_std = np.sqrt(np.diag(C)) * conv
+    par = solution["parameters"]
+    par["std_systematic"] = sys_std.tolist()
+    par["std_total"] = np.hypot(np.asarray(par["std"], float), sys_std).tolist()
+    tot = dict(zip(fit.names, par["std_total"]))
+    solution["camera_constant_mm"]["std_total"] = tot["c"]
+    solution["principal_point_mm"]["std_total_x"], solution["principal_point_mm"]["std_total_y"] = tot["x0"], tot["y0"]
+    solution["distortion"]["A_cov"] = [list(map(float, r)) for r in A_cov]
+    solution["distortion"]["A_std"] = np.sqrt(np.diag(np.asarray(A_cov, float))).tolist()
 
 
 def _fixed_selection(how: str) -> dict:

@@ -196,3 +196,35 @@ def test_plate_terms_are_recovered_by_name():
         i = layout.index(name)
         assert abs(fit.params[i] - truth[i]) < 4 * fit.std[i], name
     assert fit.rms_um == pytest.approx(1.0, rel=0.05)
+
+
+def test_error_of_a_fixed_distortion_enters_as_a_systematic_part():
+    """Monte Carlo: a distortion held at a pooled value drawn from N(A, A_cov) moves the plate's unknowns
+    as G A_cov G' says; with new stars' noise as well, the total std is the honest one."""
+    rng = np.random.default_rng(31)
+    A = np.array([1.0e-2, -2.0e-5])
+    truth = _truth(A)
+    e = _directions(400, truth[0], truth[1], rng)
+    s1, s3, r = 2.0e-4, 3.0e-7, -0.8
+    A_cov = np.array([[s1 * s1, r * s1 * s3], [r * s1 * s3, s3 * s3]])
+    obs = _observe(truth, e, 1, 1.0, rng)
+    fit0 = adjust.fit_plate(obs, _start(truth, 1), 1, R_CM, A_fixed=A, robust=False)
+    C = adjust.systematic_covariance(obs, fit0, A_cov)
+    sys_std = np.sqrt(np.diag(C))
+    idx = [3, 4, 5, 0, 1]                      # c, x0, y0, azimuth, altitude
+    # the same stars, only the distortion's error: the spread is the systematic part
+    draws = rng.multivariate_normal(A, A_cov, 150)
+    est = np.array([adjust.fit_plate(obs, fit0.params, 1, R_CM, A_fixed=a, robust=False).params for a in draws])
+    ratio = np.std(est, axis=0, ddof=1)[idx] / sys_std[idx]
+    assert np.all(np.abs(ratio - 1) < 0.2), ratio          # 150 draws: the std is known to ~6 %
+    assert sys_std[3] > 0.5 * fit0.std[3]                  # the case matters for c
+    # new noise and a new distortion each time: z by the total std ~ N(0, 1), by the plate's own std wider
+    z_tot, z_own = [], []
+    for a in draws[:120]:
+        o = _observe(truth, e, 1, 1.0, rng)
+        f = adjust.fit_plate(o, fit0.params, 1, R_CM, A_fixed=a, robust=False)
+        tot = np.sqrt(f.std**2 + np.diag(adjust.systematic_covariance(o, f, A_cov)))
+        z_tot.append((f.params[3] - truth[3]) / tot[3])
+        z_own.append((f.params[3] - truth[3]) / f.std[3])
+    assert abs(np.std(z_tot) - 1) < 0.2, np.std(z_tot)
+    assert np.std(z_own) > 1.15

@@ -111,6 +111,17 @@ def test_fixed_distortion_and_fixed_degree(reduced, tmp_path):
     assert abs(fixed["camera_constant_mm"]["value"] - truth["c_mm"]) < 4 * fixed["camera_constant_mm"]["std"] + 0.002
     assert deg3["distortion"]["degree"] == 3 and len(deg3["distortion"]["A"]) == 1
     assert [t["degree"] for t in deg3["distortion"]["trials"]] == [3]
+    # the pooled distortion's own error enters as a systematic part of the standard errors
+    par = fixed["parameters"]
+    assert len(par["std_systematic"]) == len(par["std_total"]) == len(par["names"])
+    assert all(t >= s > 0 for t, s in zip(par["std_total"], par["std"]))
+    assert fixed["camera_constant_mm"]["std_total"] > fixed["camera_constant_mm"]["std"]
+    assert np.shape(fixed["distortion"]["A_cov"]) == (len(fixed["distortion"]["A"]),) * 2
+    assert fixed["distortion"]["selection"]["stopped_by"] == "fixed_distortion"
+    assert deg3["distortion"]["selection"]["stopped_by"] == "fixed_degree"
+    assert set(free["distortion"]["selection"]) >= {"stopped_by", "negligible_degree", "max_degree_reached"}
+    for t in free["distortion"]["trials"][-3:]:
+        assert {"top_influence_um", "sigma_influence_um", "own_term_um", "t", "p", "negligible", "criterion"} <= set(t)
 
 
 def test_bad_plate_fails_alone_with_one_line(reduced, tmp_path, capsys):
