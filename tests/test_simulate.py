@@ -411,7 +411,7 @@ def test_demo_config_is_valid():
     cfg = load_series("demo")
     kinds = [p["kind"] for p in cfg["plates"]]
     assert kinds.count("starlist") == 6 and kinds.count("image") == 2
-    assert cfg["camera"] == "bc4-demo" and cfg["starlist"]["noise_um"] == 0.7
+    assert cfg["camera"] == "bc4-demo" and cfg["starlist"]["noise_um"] == 1.5
     assert cfg["distortion"]["A"] == DEMO_A
 
 

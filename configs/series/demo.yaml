@@ -36,7 +36,7 @@ distortion:
   plate_std: [3.0e-4, 1.0e-6, 0.0]
 exptime_s: 4.0
 starlist:
-  noise_um: 0.7                  # per coordinate; see docs/spec-notes.md on why not 1.5
+  noise_um: 1.5                  # per coordinate, a real comparator (docs/spec-notes.md, item 3)
   noise_slope_um_per_mag: 0.0
   noise_ref_mag: 6.0
   missing_fraction: 0.05
