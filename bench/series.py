@@ -13,6 +13,11 @@ Prints:
   in um and in units of the pooled 1-sigma band; the camera constant's trend
   against temperature (simulated 2.0 um/degC); the joint adjustment of the
   same plates against the pooled mean;
+* rule: Palman's degree rule on ``--plates`` simulated plates of a degree-5
+  and of a degree-7 lens (about 1,000 stars, 1.5 um, no plate-to-plate
+  variation): how often each plate gets its lens's degree, how often its
+  curve is within 0.5 um (or 3 of its band) of the truth, and the degree the
+  rule gives on the joint adjustment of the series;
 * homogeneity: the acceptance rate of the vector homogeneity test (5%) over
   ``--repeat`` series of 10 simulated plates (test-small camera, degree 5,
   fixed degree) without plate-to-plate variation, then with a variation of
@@ -247,6 +252,37 @@ def measure_accuracy(n_plates, noise_um=1.5, seed=1):
     print(f"  joint camera constants: (c - true) / std has rms {np.sqrt(np.mean(dc**2)):.2f} over {len(dc)} plates")
 
 
+RULE_LENSES = {5: [1.0e-2, -4.0e-5], 7: [3.0e-2, -3.0e-4, 8.0e-7]}
+
+
+def measure_rule(n_plates, noise_um=1.5, seed=3):
+    """Palman's rule on the simulator's plates of a degree-5 and of a degree-7 lens, and on their joint adjustment."""
+    for deg, A in RULE_LENSES.items():
+        t0 = time.perf_counter()
+        cfg = series_config(n_plates, seed=20260200 + seed + deg, A=A, plate_std=[0.0] * len(A))
+        sols, data, truths, cam = simulate_direct(cfg, noise_um, mag_limit=8.7, seed=seed)
+        degrees = np.array([s["distortion"]["degree"] for s in sols])
+        errs, inside = [], []
+        for s in sols:
+            d = s["distortion"]
+            tr = next(t for t in d["trials"] if t["degree"] == d["degree"])
+            rho = np.linspace(d["rho_min_cm"], d["rho_max_cm"], 200)
+            e = np.abs(model.radial_distortion_um(rho, cam.R_cm, d["A"]) - geometry.true_distortion_um(rho, cam.R_cm, A))
+            band = distortion_band_um(rho, cam.R_cm, tr["A_cov"]) if d["A"] else np.zeros_like(rho)
+            errs.append(e.max())
+            inside.append(bool(np.all((e <= 0.5) | (e <= 3 * band))))
+        D, trials, sel = joint.select_joint_degree(data, cam.R_cm, cam.max_degree)
+        infl = ", ".join(f"{t['top_influence_um']:.3g}" for t in trials)
+        ts = ", ".join(f"{t['t']:.2f}" for t in trials)
+        n_stars = [s["n_used"] for s in sols]
+        print(f"rule: degree-{deg} lens, {n_plates} plates, {int(np.median(n_stars))} stars (median), {noise_um} um: "
+              f"plate degree == {deg} on {np.mean(degrees == deg):.0%} "
+              f"({', '.join(f'{v}: {c}' for v, c in zip(*np.unique(degrees, return_counts=True)))}); "
+              f"curve <= 0.5 um on {np.mean(np.array(errs) <= 0.5):.0%}, <= 0.5 um or 3 bands on {np.mean(inside):.0%} "
+              f"(max {max(errs):.2f} um); joint rule: degree {D} ({sel['stopped_by']} at "
+              f"{sel['negligible_degree']}; I = {infl} um, t = {ts}) [{time.perf_counter() - t0:.0f} s]")
+
+
 def measure_homogeneity(repeat, n_plates=10, noise_um=1.5, seed=7, factor=1.5):
     """Acceptance rate without variation, then with a variation of ``factor`` times the formal errors."""
     A = [0.15, -2.0e-3]
@@ -298,7 +334,7 @@ def main(argv=None):
     ap.add_argument("--joint-plates", type=int, default=200)
     ap.add_argument("--joint-stars", type=int, default=1000)
     ap.add_argument("--repeat", type=int, default=100)
-    ap.add_argument("--skip", default="", help="comma-separated: accuracy, homogeneity, pool, joint")
+    ap.add_argument("--skip", default="", help="comma-separated: accuracy, rule, homogeneity, pool, joint")
     a = ap.parse_args(argv)
     skip = set(filter(None, a.skip.split(",")))
     if "pool" not in skip:
@@ -307,6 +343,8 @@ def main(argv=None):
         measure_joint(a.joint_plates, a.joint_stars)
     if "accuracy" not in skip:
         measure_accuracy(a.plates)
+    if "rule" not in skip:
+        measure_rule(a.plates)
     if "homogeneity" not in skip:
         measure_homogeneity(a.repeat)
 
