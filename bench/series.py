@@ -267,7 +267,8 @@ def measure_rule(n_plates, noise_um=1.5, seed=3):
             d = s["distortion"]
             tr = next(t for t in d["trials"] if t["degree"] == d["degree"])
             rho = np.linspace(d["rho_min_cm"], d["rho_max_cm"], 200)
-            e = np.abs(model.radial_distortion_um(rho, cam.R_cm, d["A"]) - geometry.true_distortion_um(rho, cam.R_cm, A))
+            e = np.abs(model.radial_distortion_um(rho, cam.R_cm, d["A"])
+                       - geometry.true_distortion_um(rho, cam.R_cm, A))
             band = distortion_band_um(rho, cam.R_cm, tr["A_cov"]) if d["A"] else np.zeros_like(rho)
             errs.append(e.max())
             inside.append(bool(np.all((e <= 0.5) | (e <= 3 * band))))

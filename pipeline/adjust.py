@@ -505,6 +505,8 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
     Returns (chosen Fit, list of trial records, dict of every Fit by degree); the
     selection itself (``selection`` of the contract) is ``selection_of(trials, max_degree)``.
     """
+    if max_degree < 3:
+        raise ValueError(f"max_degree {max_degree}: the search needs degree 3 at least")
     terms = model.normalise_terms(terms)
     fits, trials = {}, []
     A0 = np.zeros(0) if A0 is None else np.asarray(A0, float)

@@ -173,3 +173,12 @@ def test_plate_without_axis_is_identified_blind(reduced, tmp_path):
     assert sol["n_matched"] >= 0.95 * with_axis["n_matched"]
     c = sol["camera_constant_mm"]
     assert abs(c["value"] - truth["c_mm"]) < 3.5 * c["std"]
+
+
+def test_small_series_passes_its_own_truth_check(reduced, capsys):
+    """configs/series/test-small.yaml against pipeline/truth.py: every plate and the pooled curve."""
+    rc = main(["truth", str(reduced / "out"), "--truth", str(reduced / "data" / "truth"),
+               "--series", str(reduced / "series")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "truth checks: all passed" in out and out.count(" yes") >= 5
