@@ -196,15 +196,16 @@ def phase_bias(v_um, sigma_um, phase):
     return a, std, a / std
 
 
-def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | None = None, rounds: int = 2,
+def refit_with_model(obs, result, adjust_fn, *, camera_model: ErrorModel | None = None, rounds: int = 2,
                      phase=None, pixel_um=None, t_phase: float = 3.0):
     """Estimate (or apply) the error model and repeat the adjustment with its errors.
 
     Parameters
     ----------
     obs : adjust.Observations with the formal errors.
-    fit, trials : the adjustment with the formal errors.
-    adjust_fn : ``obs -> (fit, trials)``, the same adjustment the plate had (degree selection included).
+    result : the adjustment with the formal errors: a tuple whose first element is the ``adjust.Fit``
+        (in the reduction ``(fit, trials, selection)``).
+    adjust_fn : ``obs -> result``, the same adjustment the plate had (degree selection included).
     camera_model : a pooled model to apply unchanged (then the global test tests it); default: estimate.
     rounds : estimates at most (each after a repeated adjustment, whose data snooping may change the used
         stars).
@@ -215,8 +216,9 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
 
     Returns
     -------
-    (fit, trials, obs with the modelled errors, block for solution.json ``error_model``)
+    (result of the final adjustment, obs with the modelled errors, block for solution.json ``error_model``)
     """
+    fit = result[0]
     chi2, dof, p = fit.global_test()
     formal = {"variance_factor": fit.variance_factor, "global_test": {"chi2": chi2, "dof": dof, "p": p},
               "rms_standardised": _rms_std(fit), "n_used": fit.n_used}
@@ -234,12 +236,14 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
 
             obs = dataclasses.replace(obs, x_mm=obs.x_mm - a * np.sin(2 * np.pi * px) / 1000.0,
                                       y_mm=obs.y_mm - a * np.sin(2 * np.pi * py) / 1000.0)
-            fit, trials = adjust_fn(obs)
+            result = adjust_fn(obs)
+            fit = result[0]
     em = camera_model
     obs_m = obs
     if em is not None:
         obs_m = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
-        fit, trials = adjust_fn(obs_m)
+        result = adjust_fn(obs_m)
+        fit = result[0]
     else:
         for _ in range(rounds):
             prev = em
@@ -249,7 +253,8 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
             if prev is not None:
                 em.iterations += prev.iterations
             obs_m = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
-            fit, trials = adjust_fn(obs_m)
+            result = adjust_fn(obs_m)
+            fit = result[0]
             if prev is not None and abs(em.k - prev.k) < 0.02 * max(em.k, 1e-9) and \
                     abs(em.s_floor_um - prev.s_floor_um) < 0.02 * max(em.s_floor_um, 1e-3):
                 break
@@ -262,7 +267,7 @@ def refit_with_model(obs, fit, trials, adjust_fn, *, camera_model: ErrorModel | 
                   "pixel_phase": phase_block,
                   "sigma_um_median": float(np.median(np.r_[obs_m.sigma_x_um, obs_m.sigma_y_um])),
                   "sigma_formal_um_median": float(np.median(np.r_[obs.sigma_x_um, obs.sigma_y_um]))})
-    return fit, trials, obs_m, block
+    return result, obs_m, block
 
 
 def _rms_std(fit) -> float:
