@@ -18,6 +18,9 @@ def _cmd_reduce(args) -> int:
             red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
                                catalog_path=args.catalog)
             folder = write_reduction(red, args.out)
+            if args.db is not None:  # results database (pipeline/db)
+                from pipeline.db import ingest_reduction, resolve_url
+                ingest_reduction(resolve_url(args.db, default_dir=args.out), folder)
             s = red.solution
             print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
                   f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
@@ -54,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
     r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
     r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
+    from pipeline.batch import add_db_option
+    add_db_option(r)
     r.set_defaults(func=_cmd_reduce)
 
     s = sub.add_parser("series", help="pool the plates of a series into the systematic distortion")
@@ -65,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--compare", metavar="DIR_FIXED",
                    help="reductions of the same plates made with reduce --distortion: tabulate the gain")
     s.add_argument("--out", required=True, help="output folder of the series")
+    add_db_option(s)  # bare --db: DIR/results.sqlite of the reductions
     s.set_defaults(func=_cmd_series)
 
     from pipeline.design import add_design_parser
@@ -75,6 +81,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_simulate_parser(sub)
     from pipeline.truth import add_truth_parser
     add_truth_parser(sub)
+    from pipeline import batch
+    batch.add_parser(sub)
+    from pipeline.db import cli as db_cli
+    db_cli.add_parser(sub)
     return parser
 
 

@@ -613,6 +613,9 @@ def cmd_series(args) -> int:
     result, sols = run_series(args.dir, camera=camera, degree=args.degree, joint=getattr(args, "joint", False),
                               compare=getattr(args, "compare", None))
     out = write_series(result, sols, args.out)
+    if getattr(args, "db", None) is not None:  # results database (pipeline/db)
+        from pipeline.db import ingest_series, resolve_url
+        ingest_series(resolve_url(args.db, default_dir=args.dir), out)
     p = result["pooled"]
     print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}; "
           f"A = {', '.join(f'{a:.4g}' for a in p['A'])}")

@@ -1,0 +1,79 @@
+"""``python -m pipeline db DIR|URL query SQL | cone RA DEC RADIUS_DEG | plates [...] | export --out FILE | ingest DIR...``.
+
+Results go to stdout as CSV with a header line (a person reads it, a script
+parses it); ``export`` writes Parquet.
+"""
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+from pipeline.errors import PipelineError
+
+
+def add_parser(subparsers):
+    d = subparsers.add_parser("db", help="the results database: query, cone search, plates, export, ingest")
+    d.add_argument("target", metavar="DIR|URL",
+                   help="folder holding results.sqlite, a .sqlite file, or postgresql://user@host/db")
+    sub = d.add_subparsers(dest="db_command", required=True)
+    q = sub.add_parser("query", help="one SQL statement, read-only")
+    q.add_argument("sql")
+    c = sub.add_parser("cone", help="every source of every plate within RADIUS_DEG of RA, DEC (ICRS, deg)")
+    c.add_argument("ra", type=float, metavar="RA")
+    c.add_argument("dec", type=float, metavar="DEC")
+    c.add_argument("radius", type=float, metavar="RADIUS_DEG")
+    p = sub.add_parser("plates", help="list the plates")
+    p.add_argument("--camera")
+    p.add_argument("--from", dest="epoch_from", metavar="DATE", help="epoch from (ISO 8601, UTC)")
+    p.add_argument("--to", dest="epoch_to", metavar="DATE", help="epoch to (ISO 8601, UTC)")
+    p.add_argument("--status", choices=["ok", "suspect", "failed"])
+    e = sub.add_parser("export", help="a table to Parquet, with units in its metadata")
+    e.add_argument("--table", default="sources", choices=["sources", "plates", "series"])
+    e.add_argument("--out", required=True, help="the .parquet file")
+    i = sub.add_parser("ingest", help="put reduction folders (OUT/<plate>/) or series folders into the database")
+    i.add_argument("folders", nargs="+", metavar="FOLDER")
+    d.set_defaults(func=run)
+
+
+def _write_csv(names, rows):
+    w = csv.writer(sys.stdout, lineterminator="\n")
+    w.writerow(names)
+    for r in rows:
+        w.writerow(["" if v is None else (f"{v:.9g}" if isinstance(v, float) else v) for v in r])
+
+
+def _columns(cols: dict):
+    names = list(cols)
+    _write_csv(names, zip(*(cols[n] for n in names)))
+    return len(cols[names[0]]) if names else 0
+
+
+def run(args) -> int:
+    from pipeline import db
+
+    url = db.resolve_url(args.target)
+    cmd = args.db_command
+    if cmd == "query":
+        names, rows = db.query(url, args.sql)
+        _write_csv(names, rows)
+    elif cmd == "cone":
+        n = _columns(db.cone(url, args.ra, args.dec, args.radius))
+        print(f"cone: {n} sources", file=sys.stderr)
+    elif cmd == "plates":
+        _columns(db.list_plates(url, camera=args.camera, epoch_from=args.epoch_from, epoch_to=args.epoch_to,
+                                status=args.status))
+    elif cmd == "export":
+        n = db.export(url, args.table, args.out)
+        print(f"{args.out}: {n} rows of {args.table}", file=sys.stderr)
+    elif cmd == "ingest":
+        for f in args.folders:
+            f = Path(f)
+            if (f / "series.json").is_file():
+                db.ingest_series(url, f)
+                print(f"{f}: series", file=sys.stderr)
+            elif (f / "solution.json").is_file():
+                print(f"{f}: {db.ingest_reduction(url, f)} sources", file=sys.stderr)
+            else:
+                raise PipelineError(f"{f}: neither a reduction (solution.json) nor a series (series.json)")
+    return 0

@@ -1,0 +1,115 @@
+"""Connections to the results database: one SQLAlchemy code path for SQLite and PostgreSQL.
+
+SQLite (the default, ``DIR/results.sqlite``) is opened in WAL mode with a busy
+timeout, and every write transaction starts with ``BEGIN IMMEDIATE``: the write
+lock is taken at the start, so two workers never deadlock upgrading a read lock
+(SQLite then answers "database is locked" without waiting). A transaction that
+still meets a lock, or a PostgreSQL serialisation failure or deadlock, is
+retried whole (:func:`transact`). Read-only access is the database's own:
+SQLite opened with ``mode=ro``, PostgreSQL with ``default_transaction_read_only``.
+"""
+from __future__ import annotations
+
+import random
+import time
+from pathlib import Path
+
+from sqlalchemy import create_engine, event
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from pipeline.errors import PipelineError
+
+DEFAULT_NAME = "results.sqlite"
+SQLITE_BUSY_TIMEOUT_MS = 60_000
+RETRIES = 8
+_RETRY_SQLSTATES = {"40001", "40P01", "23505"}   # serialisation failure, deadlock, a racing insert of a key
+_ENGINES: dict[tuple[str, bool], Engine] = {}
+
+
+def resolve_url(target, *, default_dir=None) -> str:
+    """The SQLAlchemy URL of a ``--db`` value or of ``db DIR|URL``.
+
+    ``postgresql://`` / ``postgres://`` map to psycopg 3 (``postgresql+psycopg://``);
+    another URL passes as it is; a path ending in .sqlite/.sqlite3/.db is that
+    file; any other path is a folder holding ``results.sqlite``; an empty value
+    is ``default_dir/results.sqlite``.
+    """
+    target = "" if target is None else str(target)
+    if "://" in target:
+        scheme, rest = target.split("://", 1)
+        if scheme in ("postgresql", "postgres"):
+            return f"postgresql+psycopg://{rest}"
+        return target
+    if not target:
+        if default_dir is None:
+            raise PipelineError("--db without a value needs --out (the database goes to OUT/results.sqlite)")
+        target = Path(default_dir) / DEFAULT_NAME
+    path = Path(target)
+    if path.suffix.lower() not in (".sqlite", ".sqlite3", ".db"):
+        path = path / DEFAULT_NAME
+    return f"sqlite:///{path.resolve()}"
+
+
+def describe(url: str) -> str:
+    """The URL for a message: without its password."""
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def engine(url: str, *, readonly: bool = False) -> Engine:
+    """A cached engine for ``url`` (one per process: a worker reuses its connections)."""
+    key = (url, readonly)
+    if key in _ENGINES:
+        return _ENGINES[key]
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite":
+        path = Path(u.database or "")
+        if readonly:
+            if not path.is_file():
+                raise PipelineError(f"{path}: no results database there")
+            eng = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            eng = create_engine(u)
+        _sqlite_setup(eng, readonly)
+    elif u.get_backend_name() == "postgresql":
+        args = {"options": "-c default_transaction_read_only=on"} if readonly else {}
+        eng = create_engine(u, connect_args=args, pool_pre_ping=True)
+    else:
+        raise PipelineError(f"{describe(url)}: unsupported database (SQLite or PostgreSQL)")
+    _ENGINES[key] = eng
+    return eng
+
+
+def _sqlite_setup(eng: Engine, readonly: bool):
+    @event.listens_for(eng, "connect")
+    def _connect(dbapi_conn, _record):
+        dbapi_conn.isolation_level = None          # pysqlite's own BEGIN off: we issue ours below
+        cur = dbapi_conn.cursor()
+        cur.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
+        if not readonly:
+            cur.execute("PRAGMA journal_mode = WAL")   # readers never block the writer, nor it them
+            cur.execute("PRAGMA synchronous = NORMAL")  # durable at each checkpoint; WAL keeps it consistent
+        cur.close()
+
+    @event.listens_for(eng, "begin")
+    def _begin(conn):
+        conn.exec_driver_sql("BEGIN" if readonly else "BEGIN IMMEDIATE")
+
+
+def _retryable(exc: DBAPIError) -> bool:
+    if isinstance(exc, OperationalError) and any(w in str(exc.orig).lower() for w in ("locked", "busy")):
+        return True
+    return getattr(exc.orig, "sqlstate", None) in _RETRY_SQLSTATES
+
+
+def transact(eng: Engine, fn):
+    """Run ``fn(conn)`` in one transaction; retried whole on a lock, deadlock or serialisation failure."""
+    for attempt in range(RETRIES):
+        try:
+            with eng.begin() as conn:
+                return fn(conn)
+        except DBAPIError as exc:
+            if attempt == RETRIES - 1 or not _retryable(exc):
+                raise
+            time.sleep(min(2.0, 0.05 * 2 ** attempt) * (0.5 + random.random()))

@@ -1,0 +1,212 @@
+"""The results database, the same assertions on SQLite and on a real PostgreSQL server started here.
+
+Reduction folders are written synthetically with known sky positions (the
+columns ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec of stars.ecsv), so the cone
+search is checked against a brute-force separation from astropy.
+"""
+import glob
+import json
+import os
+import pwd
+import shutil
+import socket
+import subprocess
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import astropy.units as u
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from astropy.coordinates import SkyCoord
+from astropy.table import Table
+
+from pipeline import db
+from pipeline.cli import main
+from pipeline.errors import PipelineError
+
+FIELDS = [(83.6, 22.0), (359.7, -10.0), (15.0, 89.4)]   # an ordinary field, one across ra = 0, one at the pole
+
+
+# ------------------------------------------------------------------------------------------ servers
+def _pg_bin():
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/pg_ctl"))
+    return Path(found[-1]).parent if found else None
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def postgres_url():
+    """A PostgreSQL server of Debian's postgresql package on a free loopback port, for this module."""
+    bin_dir = _pg_bin()
+    if bin_dir is None:
+        pytest.skip("PostgreSQL binaries absent (/usr/lib/postgresql/*/bin): apt-get install postgresql")
+    root = Path(tempfile.mkdtemp(prefix="w14-pg-"))
+    as_user = []
+    if os.geteuid() == 0:  # postgres refuses to run as root: its own user runs it
+        pw = pwd.getpwnam("postgres")
+        os.chown(root, pw.pw_uid, pw.pw_gid)
+        as_user = ["runuser", "-u", "postgres", "--"]
+    data, port = root / "data", _free_port()
+    run = lambda *cmd: subprocess.run([*as_user, *map(str, cmd)], check=True, capture_output=True, text=True)
+    run(bin_dir / "initdb", "-D", data, "-A", "trust", "-U", "test", "--no-sync")
+    run(bin_dir / "pg_ctl", "-D", data, "-l", root / "log", "-w", "-o",
+        f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off", "start")
+    try:
+        yield f"postgresql://test@127.0.0.1:{port}/postgres"
+    finally:
+        run(bin_dir / "pg_ctl", "-D", data, "-m", "immediate", "-w", "stop")
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def url(request, tmp_path):
+    if request.param == "sqlite":
+        return db.resolve_url(str(tmp_path / "dbdir"))
+    u = db.resolve_url(request.getfixturevalue("postgres_url"))
+    from sqlalchemy import text
+    with db.engine(u).begin() as conn:  # a clean database per test
+        conn.execute(text("DROP TABLE IF EXISTS sources, plates, series, schema_version CASCADE"))
+    db.ingest._schema_done.discard(u)
+    return u
+
+
+# ------------------------------------------------------------------------------------------ synthetic reductions
+def make_reduction(root, name, *, field, epoch, camera="cam-a", n=300, seed=0, status="ok"):
+    rng = np.random.default_rng(seed)
+    ra0, dec0 = field
+    c = SkyCoord(ra0 * u.deg, dec0 * u.deg)
+    pos = c.directional_offset_by(rng.uniform(0, 360, n) * u.deg, np.sqrt(rng.uniform(0, 1, n)) * 4.0 * u.deg)
+    folder = Path(root) / name
+    folder.mkdir(parents=True, exist_ok=True)
+    t = Table()
+    t["x_mm"], t["y_mm"] = rng.normal(0, 30, n), rng.normal(0, 30, n)
+    t["sigma_x_um"] = t["sigma_y_um"] = np.full(n, 1.5)
+    t["ra_deg"], t["dec_deg"] = pos.ra.deg, pos.dec.deg
+    t["sigma_ra_cosdec"], t["sigma_dec"] = rng.uniform(0.1, 0.3, n), rng.uniform(0.1, 0.3, n)
+    t["catalog_id"] = np.where(rng.uniform(size=n) < 0.8, np.arange(n) + 1000, -1)
+    t["matched"] = t["catalog_id"] >= 0
+    t["used"] = t["matched"]
+    t["rejected"] = np.zeros(n, bool)
+    t["ra_deg"][5] = np.nan                       # a source without a sky position: stored as NULL
+    t.write(folder / "stars.ecsv", format="ascii.ecsv", overwrite=True)
+    sol = {"plate": name, "camera": camera, "epoch_utc": epoch, "source": str(folder / f"{name}.csv"),
+           "kind": "starlist", "n_detected": n, "n_matched": int(t["matched"].sum()), "n_used": int(t["used"].sum()),
+           "rms_um": 1.5, "sigma0_um": 1.0, "camera_constant_mm": {"value": 100.0, "std": 0.001},
+           "principal_point_mm": {"x": 0.01, "y": -0.02}, "axis": {"azimuth_deg": 10, "altitude_deg": 60,
+                                                                   "swing_deg": 3, "parity": 1},
+           "distortion": {"R_cm": 2.5, "degree": 5, "A": [0.15, -0.002]},
+           "status": {"value": status, "reasons": [] if status == "ok" else ["global test failed"]}}
+    (folder / "solution.json").write_text(json.dumps(sol))
+    return folder, t
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reductions")
+    out = []
+    for i in range(6):
+        f, t = make_reduction(root, f"p{i:02d}", field=FIELDS[i % 3], epoch=f"19{50 + 5 * i}-03-0{1 + i}T21:00:00",
+                              camera="cam-a" if i < 4 else "cam-b", seed=i, status="suspect" if i == 5 else "ok")
+        out.append((f, t))
+    return out
+
+
+def _truth(folders, ra, dec, radius):
+    hits = set()
+    for f, t in folders:
+        ok = np.isfinite(t["ra_deg"])
+        sep = SkyCoord(t["ra_deg"][ok] * u.deg, t["dec_deg"][ok] * u.deg).separation(SkyCoord(ra * u.deg, dec * u.deg))
+        hits |= {(f.name, i) for i in np.flatnonzero(ok)[sep.deg <= radius]}
+    return hits
+
+
+# ------------------------------------------------------------------------------------------ tests
+def test_ingest_cone_and_replace(url, folders):
+    for f, _ in folders:
+        db.ingest_reduction(url, f)
+    names, rows = db.query(url, "SELECT count(*), count(ra_deg), count(hpx) FROM sources")
+    assert rows[0] == (1800, 1794, 1794)          # the NaN positions stored as NULL, without a cell
+    for (ra, dec), radius in [(FIELDS[0], 1.0), (FIELDS[0], 0.05), ((0.1, -10.3), 0.8), ((200.0, 89.9), 1.5),
+                              ((83.6 + 3.5, 22.0), 2.0)]:
+        got = db.cone(url, ra, dec, radius)
+        # the x_mm of a source is unique here: it names the row
+        xs = {(f.name, i) for f, t in folders for i in range(len(t))}
+        lookup = {(p, round(x, 9)): (p, i) for f, t in folders for i, x in enumerate(t["x_mm"]) for p in [f.name]}
+        found = {lookup[(p, round(x, 9))] for p, x in zip(got["plate"], got["x_mm"])}
+        assert found == _truth(folders, ra, dec, radius) and found <= xs
+        assert len(got["plate"]) == len(found)
+        d = np.asarray(got["distance_arcsec"])
+        assert np.all(np.diff(d) >= 0) and np.all(d <= radius * 3600 + 1e-6)
+        assert all(e.startswith("19") for e in got["epoch_utc"])
+        assert all(0.1 <= s <= 0.3 for s in got["sigma_dec_arcsec"])
+    # a re-run replaces the plate's rows: 100 rows now, still one plate row
+    f, t = folders[0]
+    t2 = t[:100]
+    t2.write(f / "stars.ecsv", format="ascii.ecsv", overwrite=True)
+    try:
+        db.ingest_reduction(url, f)
+    finally:
+        t.write(f / "stars.ecsv", format="ascii.ecsv", overwrite=True)
+    _, rows = db.query(url, "SELECT count(*) FROM sources s JOIN plates p ON s.plate_id = p.id "
+                            "WHERE p.plate = 'p00'")
+    assert rows == [(100,)]
+    _, rows = db.query(url, "SELECT count(*), count(DISTINCT folder) FROM plates")
+    assert rows == [(6, 6)]
+
+
+def test_plates_filters_readonly_and_export(url, folders, tmp_path, capsys):
+    for f, _ in folders:
+        db.ingest_reduction(url, f)
+    db.record_failure(url, "plates/bad.csv", folders[0][0].parent, "plates/bad.csv: file not found")
+    assert db.list_plates(url, camera="cam-b")["plate"] == ["p04", "p05"]
+    assert db.list_plates(url, epoch_from="1955-01-01", epoch_to="1965-12-31")["plate"] == ["p01", "p02", "p03"]
+    assert db.list_plates(url, status="suspect")["plate"] == ["p05"]
+    assert db.list_plates(url, status="failed")["reason"] == ["plates/bad.csv: file not found"]
+    with pytest.raises(PipelineError, match="query refused"):
+        db.query(url, "DELETE FROM sources")
+    assert db.query(url, "SELECT count(*) FROM sources")[1] == [(1800,)]
+    out = tmp_path / "sources.parquet"
+    assert db.export(url, "sources", out) == 1800
+    pt = pq.read_table(out)
+    assert pt.num_rows == 1800
+    assert pt.schema.field("ra_deg").metadata[b"unit"] == b"deg"
+    assert pt.schema.field("sigma_dec_arcsec").metadata[b"unit"] == b"arcsec"
+    assert np.isnan(np.asarray(pt["ra_deg"].to_numpy(zero_copy_only=False), float)).sum() == 6
+    # the command line: CSV on stdout, one line on stderr for a refused write
+    assert main(["db", url, "cone", str(FIELDS[1][0]), str(FIELDS[1][1]), "0.5"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("plate,camera,epoch_utc,ra_deg,dec_deg")
+    assert len(lines) - 1 == len(_truth(folders, *FIELDS[1], 0.5))
+    assert main(["db", url, "query", "DROP TABLE sources"]) == 2
+    assert "query refused" in capsys.readouterr().err
+
+
+def _ingest_many(url, paths):
+    from pipeline import db as d
+    return sum(d.ingest_reduction(url, p) for p in paths)
+
+
+def test_concurrent_writers_never_corrupt(url, tmp_path):
+    """Two processes write 12 plates at once, each also re-writing the same two plates: exact counts after."""
+    fs = [make_reduction(tmp_path / "r", f"c{i:02d}", field=FIELDS[0], epoch="1970-01-01T00:00:00", n=400,
+                         seed=100 + i)[0] for i in range(12)]
+    jobs = [[str(f) for f in fs[:6]] + [str(fs[11]), str(fs[10])], [str(f) for f in fs[6:]] + [str(fs[0])]]
+    db.create_schema(url)
+    with ProcessPoolExecutor(2, mp_context=get_context("spawn")) as pool:
+        sums = list(pool.map(_ingest_many, [url, url], jobs))
+    assert sums == [8 * 400, 7 * 400]
+    assert db.query(url, "SELECT count(*) FROM plates")[1] == [(12,)]
+    assert db.query(url, "SELECT count(*) FROM sources")[1] == [(12 * 400,)]
+    _, rows = db.query(url, "SELECT p.plate, count(*) FROM sources s JOIN plates p ON s.plate_id = p.id "
+                            "GROUP BY p.plate")
+    assert sorted(n for _, n in rows) == [400] * 12
+    if url.startswith("sqlite"):
+        assert db.query(url, "PRAGMA integrity_check")[1] == [("ok",)]
