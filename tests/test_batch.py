@@ -1,0 +1,96 @@
+"""batch on a real LocalCluster of two workers on loopback: the same folders as serial reduce, make's staleness,
+a bad plate listed while the others go on, the database filled by the workers."""
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from astropy.table import Table
+
+from pipeline import db
+from pipeline.batch import is_stale, reduction_inputs
+from pipeline.cli import main
+from pipeline.simulate import simulate_series
+
+PLATES = ["ts-002", "ts-003"]   # two parities, the smallest lists of the series
+# timing fields differ run to run (and move to run.json, issue 13); provenance names the run itself
+IGNORED = {"seconds", "timings", "provenance"}
+
+
+def _strip(o):
+    if isinstance(o, dict):
+        return {k: _strip(v) for k, v in o.items() if k not in IGNORED}
+    if isinstance(o, list):
+        return [_strip(v) for v in o]
+    return o
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("batch")
+    simulate_series("configs/series/test-small.yaml", root / "data", only=PLATES)
+    plates = [str(root / "data" / "plates" / f"{p}.csv") for p in PLATES]
+    bad = root / "data" / "plates" / "broken.csv"
+    bad.write_text("x_mm,y_mm\n1,2\n3,4\n")
+    shutil.copy(root / "data" / "plates" / "ts-002.yaml", root / "data" / "plates" / "broken.yaml")
+    assert main(["reduce", *plates, "--out", str(root / "serial")]) == 0
+    rc = main(["batch", *plates, str(bad), "--workers", "2", "--out", str(root / "dask"), "--db"])
+    return root, plates, str(bad), rc
+
+
+def test_outputs_equal_serial_reduce(runs):
+    root, plates, bad, rc = runs
+    assert rc == 1                                  # the broken plate failed ...
+    assert not (root / "dask" / "broken").exists()  # ... without a folder
+    for p in PLATES:
+        a = json.loads((root / "serial" / p / "solution.json").read_text())
+        b = json.loads((root / "dask" / p / "solution.json").read_text())
+        assert _strip(a) == _strip(b)
+        ta = Table.read(root / "serial" / p / "stars.ecsv")
+        tb = Table.read(root / "dask" / p / "stars.ecsv")
+        assert ta.colnames == tb.colnames and len(ta) == len(tb) > 100
+        for c in ta.colnames:
+            assert np.array_equal(np.asarray(ta[c]), np.asarray(tb[c]), equal_nan=ta[c].dtype.kind == "f"), c
+        assert sorted(x.name for x in (root / "dask" / p).iterdir()) == \
+            sorted(x.name for x in (root / "serial" / p).iterdir())
+
+
+def test_database_filled_by_workers(runs):
+    root, plates, bad, rc = runs
+    url = db.resolve_url(str(root / "dask"))
+    got = db.list_plates(url)
+    assert sorted(got["plate"]) == ["broken", *PLATES]
+    failed = db.list_plates(url, status="failed")
+    assert failed["plate"] == ["broken"] and failed["reason"][0].startswith(bad)
+    n = {p: json.loads((root / "dask" / p / "solution.json").read_text())["n_detected"] for p in PLATES}
+    _, rows = db.query(url, "SELECT p.plate, count(*) FROM sources s JOIN plates p ON p.id = s.plate_id "
+                            "GROUP BY p.plate ORDER BY p.plate")
+    assert dict(rows) == n
+
+
+def test_rerun_skips_up_to_date_and_redoes_stale(runs, capsys):
+    root, plates, bad, rc = runs
+    out = root / "dask"
+    assert [is_stale(p, out) for p in plates] == [False, False]
+    assert is_stale(bad, out)                       # never reduced: stale
+    sol = out / PLATES[0] / "solution.json"
+    t = sol.stat().st_mtime
+    # each kind of input newer than the solution makes it stale, as in make's rule
+    side = root / "data" / "plates" / f"{PLATES[0]}.yaml"
+    cam = root / "cam.yaml"
+    shutil.copy("configs/cameras/test-small.yaml", cam)
+    dist = root / "distortion.yaml"
+    dist.write_text("R_cm: 2.5\n")
+    for f, kw in [(plates[0], {}), (side, {}), (cam, {"camera": str(cam)}), (dist, {"distortion": str(dist)})]:
+        os.utime(f, (t - 10, t - 10))
+        assert not is_stale(plates[0], out, **kw)
+        os.utime(f, (t + 10, t + 10))
+        assert is_stale(plates[0], out, **kw), f
+        os.utime(f, (t - 10, t - 10))
+    assert str(side) in map(str, reduction_inputs(plates[0]))
+    # a re-run with only the good plates: nothing to do, no cluster started
+    capsys.readouterr()
+    assert main(["batch", *plates, "--workers", "2", "--out", str(out)]) == 0
+    assert "0 reduced, 0 failed, 2 up to date" in capsys.readouterr().err
+    assert sol.stat().st_mtime == t
