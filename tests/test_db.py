@@ -4,14 +4,7 @@ Reduction folders are written synthetically with known sky positions (the
 columns ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec of stars.ecsv), so the cone
 search is checked against a brute-force separation from astropy.
 """
-import glob
 import json
-import os
-import pwd
-import shutil
-import socket
-import subprocess
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -25,45 +18,20 @@ from astropy.table import Table
 
 from pipeline import db
 from pipeline.cli import main
+from pipeline.db import server
 from pipeline.errors import PipelineError
 
 FIELDS = [(83.6, 22.0), (359.7, -10.0), (15.0, 89.4)]   # an ordinary field, one across ra = 0, one at the pole
 
 
 # ------------------------------------------------------------------------------------------ servers
-def _pg_bin():
-    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/pg_ctl"))
-    return Path(found[-1]).parent if found else None
-
-
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def postgres_url():
     """A PostgreSQL server of Debian's postgresql package on a free loopback port, for this module."""
-    bin_dir = _pg_bin()
-    if bin_dir is None:
+    if server.binaries() is None:
         pytest.skip("PostgreSQL binaries absent (/usr/lib/postgresql/*/bin): apt-get install postgresql")
-    root = Path(tempfile.mkdtemp(prefix="w14-pg-"))
-    as_user = []
-    if os.geteuid() == 0:  # postgres refuses to run as root: its own user runs it
-        pw = pwd.getpwnam("postgres")
-        os.chown(root, pw.pw_uid, pw.pw_gid)
-        as_user = ["runuser", "-u", "postgres", "--"]
-    data, port = root / "data", _free_port()
-    run = lambda *cmd: subprocess.run([*as_user, *map(str, cmd)], check=True, capture_output=True, text=True)
-    run(bin_dir / "initdb", "-D", data, "-A", "trust", "-U", "test", "--no-sync")
-    run(bin_dir / "pg_ctl", "-D", data, "-l", root / "log", "-w", "-o",
-        f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off", "start")
-    try:
-        yield f"postgresql://test@127.0.0.1:{port}/postgres"
-    finally:
-        run(bin_dir / "pg_ctl", "-D", data, "-m", "immediate", "-w", "stop")
-        shutil.rmtree(root, ignore_errors=True)
+    with server.temporary_server() as url:
+        yield url
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
