@@ -34,7 +34,7 @@ def runs(tmp_path_factory):
     bad = root / "data" / "plates" / "broken.csv"
     bad.write_text("x_mm,y_mm\n1,2\n3,4\n")
     shutil.copy(root / "data" / "plates" / "ts-002.yaml", root / "data" / "plates" / "broken.yaml")
-    assert main(["reduce", *plates, "--out", str(root / "serial")]) == 0
+    assert main(["reduce", *plates, "--out", str(root / "serial"), "--db"]) == 0
     rc = main(["batch", *plates, str(bad), "--workers", "2", "--out", str(root / "dask"), "--db"])
     return root, plates, str(bad), rc
 
@@ -94,3 +94,18 @@ def test_rerun_skips_up_to_date_and_redoes_stale(runs, capsys):
     assert main(["batch", *plates, "--workers", "2", "--out", str(out)]) == 0
     assert "0 reduced, 0 failed, 2 up to date" in capsys.readouterr().err
     assert sol.stat().st_mtime == t
+
+
+def test_reduce_and_series_fill_the_database(runs):
+    root, plates, bad, rc = runs
+    url = db.resolve_url(str(root / "serial"))
+    assert main(["series", str(root / "serial"), "--out", str(root / "series"), "--db"]) == 0
+    assert sorted(db.list_plates(url)["plate"]) == PLATES
+    s = json.loads((root / "series" / "series.json").read_text())
+    _, rows = db.query(url, "SELECT camera, n_plates, degree, A FROM series")
+    assert len(rows) == 1 and rows[0][:3] == (s["camera"], s["n_plates"], s["pooled"]["degree"])
+    assert json.loads(rows[0][3]) == s["pooled"]["A"]
+    # the same rows from the serial reduce and from the workers, plate by plate
+    q = ("SELECT p.plate, count(*), sum(s.x_mm), p.rms_um FROM sources s JOIN plates p ON p.id = s.plate_id "
+         "WHERE p.status IS NULL OR p.status <> 'failed' GROUP BY p.plate, p.rms_um ORDER BY p.plate")
+    assert db.query(url, q)[1] == db.query(db.resolve_url(str(root / "dask")), q)[1]

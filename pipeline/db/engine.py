@@ -87,6 +87,9 @@ def _sqlite_setup(eng: Engine, readonly: bool):
         dbapi_conn.isolation_level = None          # pysqlite's own BEGIN off: we issue ours below
         cur = dbapi_conn.cursor()
         cur.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
+        # a cone search reads pages all over the table: memory-map it, and cache more than the default 2 MB
+        cur.execute("PRAGMA mmap_size = 1073741824")
+        cur.execute("PRAGMA cache_size = -131072")
         if not readonly:
             cur.execute("PRAGMA journal_mode = WAL")   # readers never block the writer, nor it them
             cur.execute("PRAGMA synchronous = NORMAL")  # durable at each checkpoint; WAL keeps it consistent

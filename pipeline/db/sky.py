@@ -2,7 +2,7 @@
 
 At ``ORDER`` = 10 a cell is 3.4 arcmin across (astropy-healpix ``pixel_resolution``),
 so an arcminute cone touches a few cells. A cone of any radius is searched at a
-coarser order where it covers a few dozen cells; in the nested scheme a cell of
+coarser order where it covers some fifty cells; in the nested scheme a cell of
 order k is the contiguous range of ``4**(ORDER - k)`` cells of order ``ORDER``,
 so the query is a handful of ``hpx BETWEEN a AND b`` ranges on the index, and the
 exact angular distance then filters the candidates.
@@ -35,8 +35,11 @@ def cells(ra_deg, dec_deg) -> np.ndarray:
 
 
 def search_order(radius_deg: float) -> int:
-    """The coarsest order whose cells are about half the radius: a few dozen cells per cone."""
-    k = int(np.floor(np.log2(_CELL0_DEG / max(radius_deg, 1e-6)))) + 1
+    """The order whose cells are a quarter to a half of the radius: some fifty cells, under ten ranges, per cone.
+
+    Coarser cells fetch more candidates outside the cone; finer ones give more ranges to look up.
+    """
+    k = int(np.floor(np.log2(_CELL0_DEG / max(radius_deg, 1e-6)))) + 2
     return int(np.clip(k, 0, ORDER))
 
 
