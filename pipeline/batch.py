@@ -161,9 +161,14 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     todo = plates if force else [p for p in plates if is_stale(p, out_dir, camera=camera, distortion=distortion)]
     skipped = [p for p in plates if p not in set(todo)]
     if db is not None:
+        from sqlalchemy.exc import SQLAlchemyError
+
         from pipeline import db as results
 
-        results.create_schema(db)
+        try:
+            results.create_schema(db)
+        except SQLAlchemyError as exc:  # before any plate: the database is unreachable or refuses
+            raise PipelineError(f"{results.describe(db)}: {results.first_line(exc)}") from None
     if not todo:
         return [], skipped
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -178,3 +178,22 @@ def test_concurrent_writers_never_corrupt(url, tmp_path):
     assert sorted(n for _, n in rows) == [400] * 12
     if url.startswith("sqlite"):
         assert db.query(url, "PRAGMA integrity_check")[1] == [("ok",)]
+
+
+def test_unreachable_or_missing_database_is_one_line(tmp_path, capsys):
+    assert main(["db", str(tmp_path), "plates"]) == 2
+    assert capsys.readouterr().err.strip() == f"{tmp_path / 'results.sqlite'}: no results database there"
+    port = server._free_port()   # nothing listens there
+    assert main(["db", f"postgresql://nobody@127.0.0.1:{port}/none", "plates"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"postgresql+psycopg://nobody@127.0.0.1:{port}/none: ")
+
+
+def test_resolve_url():
+    assert db.resolve_url("postgresql://u:p@h:5/d") == "postgresql+psycopg://u:p@h:5/d"
+    assert db.resolve_url("postgres://h/d") == "postgresql+psycopg://h/d"
+    assert db.resolve_url("/a/b") == "sqlite:////a/b/results.sqlite"
+    assert db.resolve_url("/a/b/x.sqlite") == "sqlite:////a/b/x.sqlite"
+    assert db.resolve_url("", default_dir="/o") == "sqlite:////o/results.sqlite"
+    with pytest.raises(PipelineError):
+        db.resolve_url("")

@@ -50,9 +50,20 @@ def _columns(cols: dict):
 
 
 def run(args) -> int:
+    from sqlalchemy.exc import SQLAlchemyError
+
     from pipeline import db
 
     url = db.resolve_url(args.target)
+    try:
+        return _run(args, url)
+    except SQLAlchemyError as exc:  # unreachable server, wrong credentials, ...: one line
+        raise PipelineError(f"{db.describe(url)}: {db.first_line(exc)}") from None
+
+
+def _run(args, url) -> int:
+    from pipeline import db
+
     cmd = args.db_command
     if cmd == "query":
         names, rows = db.query(url, args.sql)

@@ -51,6 +51,12 @@ def resolve_url(target, *, default_dir=None) -> str:
     return f"sqlite:///{path.resolve()}"
 
 
+def first_line(exc: Exception) -> str:
+    """The driver's message of a database error, first line only."""
+    orig = getattr(exc, "orig", None) or exc
+    return (str(orig).strip().splitlines() or [type(orig).__name__])[0]
+
+
 def describe(url: str) -> str:
     """The URL for a message: without its password."""
     return make_url(url).render_as_string(hide_password=True)

@@ -10,7 +10,7 @@ from sqlalchemy import and_, between, or_, select, text
 from sqlalchemy.exc import DBAPIError
 
 from pipeline.db import sky
-from pipeline.db.engine import describe, engine
+from pipeline.db.engine import describe, engine, first_line
 from pipeline.db.schema import metadata, plates, sources, units
 from pipeline.errors import PipelineError
 
@@ -77,8 +77,7 @@ def query(url: str, sql: str) -> tuple[list[str], list[tuple]]:
                 return [], []
             return list(res.keys()), [tuple(r) for r in res.all()]
     except DBAPIError as exc:
-        first = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
-        raise PipelineError(f"{describe(url)}: query refused: {first}") from None
+        raise PipelineError(f"{describe(url)}: query refused: {first_line(exc)}") from None
 
 
 def export(url: str, table: str, out_path, *, batch_rows: int = 200_000) -> int:
