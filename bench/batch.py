@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline import db  # noqa: E402
 from pipeline.db import server, sky  # noqa: E402
-from pipeline.db.schema import plates as plates_t, sources as sources_t  # noqa: E402
+from pipeline.db.schema import plates as plates_t  # noqa: E402
 
 PY = str(ROOT / ".venv" / "bin" / "python")
 

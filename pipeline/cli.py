@@ -18,7 +18,7 @@ def _cmd_reduce(args) -> int:
             red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
                                catalog_path=args.catalog)
             folder = write_reduction(red, args.out)
-            if args.db is not None:  # results database (pipeline/db)
+            if getattr(args, "db", None) is not None:  # results database (pipeline/db)
                 from pipeline.db import ingest_reduction, resolve_url
                 ingest_reduction(resolve_url(args.db, default_dir=args.out), folder)
             s = red.solution
