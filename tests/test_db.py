@@ -197,3 +197,11 @@ def test_resolve_url():
     assert db.resolve_url("", default_dir="/o") == "sqlite:////o/results.sqlite"
     with pytest.raises(PipelineError):
         db.resolve_url("")
+
+
+def test_ingest_command(tmp_path, capsys):
+    f, t = make_reduction(tmp_path / "r", "q01", field=FIELDS[0], epoch="1971-05-05T01:00:00", n=50)
+    assert main(["db", str(tmp_path), "ingest", str(f)]) == 0
+    assert db.query(db.resolve_url(str(tmp_path)), "SELECT count(*) FROM sources")[1] == [(50,)]
+    assert main(["db", str(tmp_path), "ingest", str(tmp_path / "r")]) == 2
+    assert "neither a reduction" in capsys.readouterr().err
