@@ -91,14 +91,18 @@ class PlateResult:
 
 
 def reduce_one(plate, out_dir, *, camera=None, degree=None, distortion=None, catalog=None, db=None,
-               debug=False) -> PlateResult:
-    """Reduce one plate into ``out_dir`` as ``reduce`` does (and fill the database); never raises."""
+               options=None, debug=False) -> PlateResult:
+    """Reduce one plate into ``out_dir`` as ``reduce`` does (and fill the database); never raises.
+
+    ``options``: further keyword arguments of ``reduce_plate`` (the WCS options, :func:`pipeline.wcs.reduce_options`).
+    """
     from pipeline.reduce import reduce_plate, write_reduction
 
     t0 = time.perf_counter()
     plate = str(plate)
     try:
-        red = reduce_plate(plate, camera=camera, degree=degree, distortion=distortion, catalog_path=catalog)
+        red = reduce_plate(plate, camera=camera, degree=degree, distortion=distortion, catalog_path=catalog,
+                           **(options or {}))
         folder = write_reduction(red, out_dir)
         s = red.solution
         summary = (f"{s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
@@ -147,7 +151,8 @@ def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT):
 
 
 def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT, camera=None,
-              degree=None, distortion=None, catalog=None, db=None, force=False, progress=None, debug=False):
+              degree=None, distortion=None, catalog=None, db=None, options=None, force=False, progress=None,
+              debug=False):
     """Reduce ``plates`` on a cluster; returns (results of the plates run, plates skipped as up to date).
 
     ``db`` is a database URL (see :func:`pipeline.db.resolve_url`); the schema is
@@ -176,7 +181,8 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     results_ = []
     try:
         futures = [client.submit(reduce_one, p, str(out_dir), camera=camera, degree=degree, distortion=distortion,
-                                 catalog=catalog, db=db, debug=debug, key=f"reduce-{i}-{Path(p).name}",
+                                 catalog=catalog, db=db, options=options, debug=debug,
+                                 key=f"reduce-{i}-{Path(p).name}",
                                  pure=False, retries=1)
                    for i, p in enumerate(todo)]
         if progress is None:
@@ -214,6 +220,8 @@ def add_parser(subparsers):
     b.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
     b.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
     b.add_argument("--force", action="store_true", help="reduce every plate, also those up to date")
+    from pipeline.wcs import add_reduce_options
+    add_reduce_options(b)   # the same reduction options as reduce
     add_db_option(b)
     b.set_defaults(func=run)
 
@@ -228,12 +236,14 @@ def add_db_option(parser):
 
 def run(args) -> int:
     from pipeline import db as results
+    from pipeline.wcs import reduce_options
 
     db = results.resolve_url(args.db, default_dir=args.out) if args.db is not None else None
     t0 = time.perf_counter()
     done, skipped = run_batch(args.plates, args.out, scheduler=args.scheduler, workers=args.workers,
                               memory_limit=args.memory_limit, camera=args.camera, degree=args.degree,
-                              distortion=args.distortion, catalog=args.catalog, db=db, force=args.force,
+                              distortion=args.distortion, catalog=args.catalog, db=db,
+                              options=reduce_options(args), force=args.force,
                               debug=getattr(args, "debug", False))
     failed = [r for r in done if r.error]
     for r in done:

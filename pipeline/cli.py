@@ -10,13 +10,14 @@ from pipeline.errors import PipelineError
 
 
 def _cmd_reduce(args) -> int:
+    from pipeline import wcs
     from pipeline.reduce import reduce_plate, write_reduction
 
     failed = 0
     for plate in args.plates:
         try:
             red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
-                               catalog_path=args.catalog)
+                               catalog_path=args.catalog, **wcs.reduce_options(args))
             folder = write_reduction(red, args.out)
             if getattr(args, "db", None) is not None:  # results database (pipeline/db)
                 from pipeline.db import ingest_reduction, resolve_url
@@ -57,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
     r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
     r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
+    from pipeline.wcs import add_reduce_options
+    add_reduce_options(r)
     from pipeline.batch import add_db_option
     add_db_option(r)
     r.set_defaults(func=_cmd_reduce)
@@ -81,6 +84,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_simulate_parser(sub)
     from pipeline.truth import add_truth_parser
     add_truth_parser(sub)
+    from pipeline import measure
+    measure.add_parser(sub)
+    from pipeline import wcs
+    wcs.add_parser(sub)
     from pipeline import batch
     batch.add_parser(sub)
     from pipeline.db import cli as db_cli

@@ -6,13 +6,13 @@ together and owns the layout of a reduction folder (``PlateDir``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, certificate, classical, identify, model, places
+from pipeline import adjust, certificate, classical, directions, identify, model, places, wcs
 from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
 from pipeline.errors import ConfigError, PipelineError, PlateError
@@ -33,6 +33,7 @@ class Reduction:
     obs: adjust.Observations
     solution: dict
     fixed_distortion: dict | None = None
+    files: dict = field(default_factory=dict)  # more outputs {name: bytes | text}: plate.wcs, stars.reg
 
 
 class PlateDir:
@@ -70,7 +71,8 @@ def load_distortion(path, camera: Camera) -> dict:
     if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
     return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
-            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera"),
+            "A_cov": d.get("A_cov")}
 
 
 def _certificate(cam: Camera) -> dict | None:
@@ -140,7 +142,8 @@ def _usable(t: Table) -> np.ndarray:
     return ok
 
 
-def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_path=None) -> Reduction:
+def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_path=None, wcs_kind="tpv",
+                 wcs_header=False) -> Reduction:
     """Reduce one plate file; raises PlateError (or PipelineError) naming the file on any failure."""
     t0 = time.perf_counter()
     plate = read_plate(path)
@@ -193,7 +196,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["certificate"] = cert
-    return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
+    solution.update(directions.solution_blocks(fit, obs, fixed, plate))
+    directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
+    files = wcs.reduction_files(solution, table, kind=wcs_kind, scan_header_too=wcs_header)
+    return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
@@ -340,4 +346,6 @@ def write_reduction(red: Reduction, out_dir) -> Path:
         (tmp / d.solution.name).write_text(dump_json(red.solution))
         red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)
         (tmp / d.report.name).write_text(plate_report(red))
+        for name, data in red.files.items():
+            (tmp / name).write_bytes(data if isinstance(data, bytes) else data.encode())
     return d.root

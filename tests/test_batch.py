@@ -109,3 +109,22 @@ def test_reduce_and_series_fill_the_database(runs):
     q = ("SELECT p.plate, count(*), sum(s.x_mm), p.rms_um FROM sources s JOIN plates p ON p.id = s.plate_id "
          "WHERE p.status IS NULL OR p.status <> 'failed' GROUP BY p.plate, p.rms_um ORDER BY p.plate")
     assert db.query(url, q)[1] == db.query(db.resolve_url(str(root / "dask")), q)[1]
+
+
+def test_cone_finds_the_reduced_stars(runs):
+    """Sources carry the reduction's ICRS places: a cone round one matched star finds it on its plate."""
+    root, plates, bad, rc = runs
+    url = db.resolve_url(str(root / "dask"))
+    t = Table.read(root / "dask" / PLATES[0] / "stars.ecsv")
+    if "ra_deg" not in t.colnames:
+        pytest.skip("stars.ecsv without ra_deg (issue 11 not merged)")
+    i = int(np.flatnonzero(np.asarray(t["used"]))[0])
+    got = db.cone(url, float(t["ra_deg"][i]), float(t["dec_deg"][i]), 1.0 / 3600)
+    k = [j for j, p in enumerate(got["plate"]) if p == PLATES[0]]
+    assert len(k) == 1 and got["distance_arcsec"][k[0]] < 1e-6
+    assert got["x_mm"][k[0]] == pytest.approx(float(t["x_mm"][i]), abs=1e-12)
+    assert got["sigma_dec_arcsec"][k[0]] == pytest.approx(float(t["sigma_dec"][i]))
+    n_sky = int(np.isfinite(np.asarray(t["ra_deg"], float)).sum())
+    _, rows = db.query(url, f"SELECT count(ra_deg) FROM sources s JOIN plates p ON p.id = s.plate_id "
+                            f"WHERE p.plate = '{PLATES[0]}'")
+    assert rows == [(n_sky,)] and n_sky > 100
