@@ -273,7 +273,7 @@ def test_sidecar_keywords_describe_the_truth(small):
         assert key in meta
     assert abs(meta["c_mm"] - 100.0) < 0.1 and abs(meta["x0_mm"]) < 0.1
     series = json.loads((out / "truth" / "series.json").read_text())
-    assert series["A"] == [0.15, -0.002] and series["R_cm"] == 2.5 and series["degree"] == 5
+    assert series["A"] == [0.2, -0.006] and series["R_cm"] == 2.5 and series["degree"] == 5
 
 
 def test_deterministic_and_only_remakes_one_plate(small, tmp_path):
@@ -411,7 +411,7 @@ def test_demo_config_is_valid():
     cfg = load_series("demo")
     kinds = [p["kind"] for p in cfg["plates"]]
     assert kinds.count("starlist") == 6 and kinds.count("image") == 2
-    assert cfg["camera"] == "bc4-demo" and cfg["starlist"]["noise_um"] == 0.7
+    assert cfg["camera"] == "bc4-demo" and cfg["starlist"]["noise_um"] == 1.5
     assert cfg["distortion"]["A"] == DEMO_A
 
 
