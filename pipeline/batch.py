@@ -146,7 +146,8 @@ def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT):
     if workers < 1:
         raise PipelineError(f"--workers must be >= 1, got {workers}")
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
-                           host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR)
+                           host="127.0.0.1", dashboard_address="127.0.0.1:0",  # loopback only, any free port
+                           silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
