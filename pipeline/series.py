@@ -667,6 +667,9 @@ def cmd_series(args) -> int:
     result, sols = run_series(args.dir, camera=camera, degree=args.degree, joint=getattr(args, "joint", False),
                               compare=getattr(args, "compare", None))
     out = write_series(result, sols, args.out)
+    if getattr(args, "db", None) is not None:  # results database (pipeline/db)
+        from pipeline.db import ingest_series, resolve_url
+        ingest_series(resolve_url(args.db, default_dir=args.dir), out)
     p = result["pooled"]
     sel = result.get("degree_selection", {}).get("selection", {})
     how = " (joint rule: max_degree reached)" if sel.get("max_degree_reached") else \
