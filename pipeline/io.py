@@ -22,7 +22,8 @@ LIST_SUFFIXES = (".csv", ".ecsv")
 PLATE_SUFFIXES = IMAGE_SUFFIXES + LIST_SUFFIXES
 KEYWORDS = ("DATE-OBS", "SITELAT", "SITELONG", "SITEELEV", "PIXSIZE1", "PIXSIZE2", "SCANRES1", "SCANRES2",
             "PLATENUM", "TELESCOP", "OBJCTAZ", "OBJCTALT", "RA", "DEC", "PRESSURE", "TEMPERAT", "HUMIDITY",
-            "EXPTIME")
+            "EXPTIME", "TRACKING")
+TRACKING_MODES = ("sidereal", "fixed")
 DEFAULT_TEMPERATURE_C = 10.0
 DEFAULT_HUMIDITY_PCT = 50.0
 
@@ -47,6 +48,8 @@ class PlateMeta:
     temperature_c: float = DEFAULT_TEMPERATURE_C
     humidity_pct: float = DEFAULT_HUMIDITY_PCT
     exptime_s: float | None = None
+    tracking: str = "sidereal"     # "fixed": a ballistic camera, stars trail (plate-io.md)
+    shutter_s: np.ndarray | None = None  # (K, 2) openings [open, close], s after DATE-OBS
 
     def to_dict(self) -> dict:
         return {
@@ -57,7 +60,8 @@ class PlateMeta:
                             "ra_deg": self.ra_deg, "dec_deg": self.dec_deg},
             "weather": {"pressure_hpa": self.pressure_hpa, "temperature_c": self.temperature_c,
                         "humidity_pct": self.humidity_pct},
-            "exptime_s": self.exptime_s,
+            "exptime_s": self.exptime_s, "tracking": self.tracking,
+            "shutter_s": self.shutter_s.tolist() if self.shutter_s is not None else None,
         }
 
 
@@ -135,7 +139,51 @@ def parse_keywords(keys: dict, source, *, image: bool) -> PlateMeta:
         meta.humidity_pct = _number(src, "HUMIDITY", k["HUMIDITY"], 0, 100)
     if "EXPTIME" in k:
         meta.exptime_s = _number(src, "EXPTIME", k["EXPTIME"], 0)
+    if "TRACKING" in k:
+        mode = str(k["TRACKING"]).strip().lower()
+        if mode not in TRACKING_MODES:
+            raise PlateError(src, f"keyword TRACKING must be one of {', '.join(TRACKING_MODES)}, got "
+                                  f"{k['TRACKING']!r}")
+        meta.tracking = mode
+    if "SHUTTER" in k:
+        meta.shutter_s = parse_shutter(k["SHUTTER"], src)
     return meta
+
+
+def parse_shutter(openings, source) -> np.ndarray:
+    """Validate shutter openings ``[[open_s, close_s], ...]`` (s after DATE-OBS) into a (K, 2) array.
+
+    Each opening must close after it opens, and the openings must follow one
+    another without overlap (the order is the order of time).
+    """
+    src = str(source)
+    try:
+        a = np.asarray(openings, dtype=float)
+    except (TypeError, ValueError):
+        raise PlateError(src, "shutter must be a list of [open_s, close_s] pairs of numbers") from None
+    if a.ndim != 2 or a.shape[1] != 2 or len(a) == 0:
+        raise PlateError(src, f"shutter must be a non-empty list of [open_s, close_s] pairs, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise PlateError(src, "shutter has non-finite times")
+    bad = np.flatnonzero(~(a[:, 1] > a[:, 0]))
+    if bad.size:
+        raise PlateError(src, f"shutter opening {bad[0] + 1} closes before it opens: {a[bad[0]].tolist()}")
+    bad = np.flatnonzero(a[1:, 0] < a[:-1, 1])
+    if bad.size:
+        raise PlateError(src, f"shutter openings {bad[0] + 1} and {bad[0] + 2} overlap or are out of order")
+    return a
+
+
+def _fits_shutter(hdul, path):
+    """The openings of a FITS binary-table HDU ``SHUTTER`` (columns OPEN, CLOSE), or None."""
+    try:
+        hdu = hdul["SHUTTER"]
+    except KeyError:
+        return None
+    names = [n.upper() for n in (hdu.columns.names if hasattr(hdu, "columns") else [])]
+    if "OPEN" not in names or "CLOSE" not in names:
+        raise PlateError(path, "HDU SHUTTER needs columns OPEN and CLOSE")
+    return np.c_[np.asarray(hdu.data["OPEN"], float), np.asarray(hdu.data["CLOSE"], float)]
 
 
 def _sidecar(path: Path, required: bool) -> dict:
@@ -244,6 +292,9 @@ def read_plate(path) -> Plate:
     if suffix in (".fits", ".fit", ".fts"):
         data, header = open_fits_memmap(path)  # memory-mapped: detection reads it tile by tile
         keys = {**{k: header[k] for k in KEYWORDS if k in header}, **_sidecar(path, required=False)}
+        shutter = _fits_shutter(data._hdul, path)
+        if shutter is not None and not any(str(k).upper() == "SHUTTER" for k in keys):
+            keys["SHUTTER"] = shutter.tolist()
         return Plate(meta=parse_keywords(keys, path, image=True), kind="image", image=data)
     if suffix in (".tif", ".tiff"):
         import tifffile
@@ -260,8 +311,11 @@ def read_plate(path) -> Plate:
             table = Table.read(path, format="ascii.ecsv" if suffix == ".ecsv" else "ascii.csv")
         except Exception as exc:
             raise PlateError(path, f"cannot read star list ({str(exc).splitlines()[0]})") from None
-        return Plate(meta=parse_keywords({**dict(table.meta), **_sidecar(path, required=False)}, path,
-                                         image=False), kind="starlist", stars=validate_star_list(table, path))
+        meta = parse_keywords({**dict(table.meta), **_sidecar(path, required=False)}, path, image=False)
+        stars = validate_star_list(table, path)
+        if meta.tracking == "fixed" and "t_s" not in stars.colnames:
+            raise PlateError(path, "TRACKING is fixed but the star list has no column t_s (each image's epoch)")
+        return Plate(meta=meta, kind="starlist", stars=stars)
     raise PlateError(path, f"unknown plate format '{suffix}' (expected one of {', '.join(PLATE_SUFFIXES)})")
 
 
@@ -283,4 +337,29 @@ def validate_star_list(table: Table, source) -> Table:
             if col.startswith("sigma") and np.any(~(values > 0)):
                 raise PlateError(source, f"column {col} must be positive")
             table[col] = values
+    if "t_s" in table.colnames:
+        try:
+            t_s = np.asarray(table["t_s"], dtype=float)
+        except (TypeError, ValueError):
+            raise PlateError(source, "column t_s is not numeric") from None
+        if not np.all(np.isfinite(t_s)) or np.any(np.ma.getmaskarray(table["t_s"])):
+            raise PlateError(source, "column t_s has missing or non-finite values")
+        if np.any(np.abs(t_s) > 86400.0):
+            raise PlateError(source, "column t_s has epochs more than a day from DATE-OBS (seconds expected)")
+        table["t_s"] = t_s
+    if "trail" in table.colnames:
+        if "t_s" not in table.colnames:
+            raise PlateError(source, "column trail needs column t_s (the epoch of each image)")
+        try:
+            raw = np.asarray(table["trail"], dtype=float)
+        except (TypeError, ValueError):
+            raise PlateError(source, "column trail is not an integer") from None
+        if (not np.all(np.isfinite(raw)) or np.any(raw != np.round(raw))
+                or np.any(np.ma.getmaskarray(table["trail"]))):
+            raise PlateError(source, "column trail must be an integer on every row")
+        table["trail"] = raw.astype(np.int64)
+        for tr in np.unique(table["trail"]):
+            ts = t_s[np.asarray(table["trail"]) == tr]
+            if len(np.unique(ts)) != len(ts):
+                raise PlateError(source, f"trail {tr} has two images at the same t_s")
     return table
