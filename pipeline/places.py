@@ -326,6 +326,66 @@ def observed_places(cat, epoch_utc, site: Site, weather: Weather) -> ObservedPla
                           enu=enu_vectors(az, alt), mag=np.asarray(cat.mag))
 
 
+def observed_places_at(cat, star_index, epochs_utc, site: Site, weather: Weather) -> ObservedPlaces:
+    """Observed places of catalogue stars each at its own epoch (the images of a fixed camera).
+
+    Row ``k`` is star ``star_index[k]`` at ``epochs_utc[k]``: the same chain as
+    :func:`observed_places` (space motion to that epoch, then one ERFA
+    context per distinct epoch), vectorised over the rows. A chopped trail has
+    a few dozen distinct epochs, so the contexts cost little; the star
+    transformations are one ``pmsafe``, ``atciq`` and ``atioq`` call for all
+    rows. Identical to calling :func:`observed_places` once per epoch.
+
+    Parameters
+    ----------
+    cat : Catalog
+    star_index : (N,) int
+        Rows of ``cat``; a star may appear many times (once per image).
+    epochs_utc : astropy Time, shape (N,) (or a scalar for all rows)
+        Epoch of each row (the middle of its shutter opening).
+    site : Site
+    weather : Weather
+
+    Returns
+    -------
+    ObservedPlaces
+        One entry per row of ``star_index``, in that order.
+    """
+    idx = np.asarray(star_index, dtype=np.int64).ravel()
+    t = epochs_utc if isinstance(epochs_utc, Time) else Time(epochs_utc, scale="utc")
+    t = t.utc
+    if t.isscalar:
+        t = Time(np.full(len(idx), t.jd1), np.full(len(idx), t.jd2), format="jd", scale="utc")
+    if t.shape != idx.shape:
+        raise ValueError(f"{len(idx)} star indices but epochs of shape {t.shape}")
+    sub = cat.subset(idx)
+    if len(idx) == 0:
+        z = np.zeros(0)
+        return ObservedPlaces(id=np.asarray(sub.id), az_deg=z, alt_deg=z, enu=np.zeros((0, 3)),
+                              mag=np.asarray(sub.mag))
+    # distinct epochs to the microsecond: one Earth-orientation look-up and one context each
+    key = np.round((t.jd1 - 2451545.0) * 86400e6 + t.jd2 * 86400e6).astype(np.int64)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    astrom = np.empty(len(first), dtype=erfa.dt_eraASTROM)
+    for k, i in enumerate(first):
+        astrom[k], _ = astrometry_context(t[i], site, weather)
+    tdb = t.tdb
+    ra1 = np.radians(sub.ra_deg)
+    dec1 = np.radians(sub.dec_deg)
+    pmr = sub.pmra_masyr * _MAS2RAD / np.cos(dec1)
+    pmd = sub.pmdec_masyr * _MAS2RAD
+    plx_ok = sub.plx_mas > 0
+    px1 = np.where(plx_ok, sub.plx_mas, 0.0) / 1000.0
+    ep1b = (np.asarray(sub.epoch_jyear, dtype=np.float64) - 2000.0) * 365.25
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*distance overridden.*", category=erfa.ErfaWarning)
+        ra2, dec2, _, _, px2, _ = erfa.pmsafe(ra1, dec1, pmr, pmd, px1, sub.rv_kms, _DJ00, ep1b,
+                                              tdb.jd1, tdb.jd2)
+    az, alt = _observe(ra2, dec2, np.where(plx_ok, px2, 0.0), astrom[inverse])
+    return ObservedPlaces(id=np.asarray(sub.id), az_deg=az, alt_deg=alt, enu=enu_vectors(az, alt),
+                          mag=np.asarray(sub.mag))
+
+
 def icrs_to_observed(ra_deg, dec_deg, epoch_utc, site: Site, weather: Weather):
     """Observed az, alt (degrees) of ICRS astrometric directions at infinity at an epoch.
 
