@@ -160,11 +160,19 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     half = np.asarray(cam.plate_size_mm) / 2
     axis = _approximate_axis(meta, site, weather)
     if axis is None:
+        if "t_s" in stars.colnames:
+            raise PlateError(meta.source, "per-image epochs (t_s) need an approximate axis: OBJCTAZ/OBJCTALT or "
+                                          "RA/DEC")
         sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather)
     else:
         az0, alt0, ra0, dec0 = axis
         radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
+        if "t_s" in stars.colnames:  # a fixed camera: the sky turns under it during the exposure
+            radius += 15.05 / 3600.0 * float(np.max(np.abs(np.asarray(stars["t_s"], float))))
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
+    if axis is not None and "t_s" in stars.colnames:
+        sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
+    elif axis is not None:
         obs_places = places.observed_places(sub, meta.epoch, site, weather)
         keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
         sub, obs_places = sub.subset(keep), obs_places.subset(keep)
@@ -192,8 +200,41 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
 
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
+    if "t_s" in stars.colnames:
+        _epoch_columns(table, meta, solution)
     solution["certificate"] = cert
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
+
+
+def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):
+    """Per-image epochs (a fixed camera): identification on the trails, each image at its own t_s."""
+    from pipeline.trails import epochs
+
+    t = stars[usable]
+    trail = np.asarray(t["trail"]) if "trail" in t.colnames else None
+    try:
+        m = epochs.identify_images(np.c_[np.asarray(t["x_mm"], float), np.asarray(t["y_mm"], float)],
+                                   np.asarray(t["t_s"], float), trail,
+                                   np.asarray(t["flux"]) if "flux" in t.colnames else None, field=field,
+                                   epoch=meta.epoch, site=site, weather=weather, camera=cam, half_mm=half,
+                                   axis=axis[:2], min_alt_deg=MIN_ALTITUDE_DEG)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"identification failed: {exc}") from None
+    return m.catalog, m.places, m.ident
+
+
+def _epoch_columns(table, meta, solution):
+    """t_s, trail, opening in stars.ecsv and the per-trail summary in the solution (issue 12)."""
+    from pipeline.trails import epochs
+
+    if "trail" not in table.colnames:  # one trail per catalogue star, -1 unmatched
+        table["trail"] = np.where(np.asarray(table["catalog_id"]) >= 0, table["catalog_id"], -1)
+    table["opening"] = epochs.opening_index(table["t_s"], meta.shutter_s)
+    table["t_s"].unit = "s"
+    solution["trails"] = epochs.trail_summary(table)
+    solution["epochs"] = {"tracking": meta.tracking, "reference": "DATE-OBS", "t_s_min": float(np.min(table["t_s"])),
+                          "t_s_max": float(np.max(table["t_s"])), "n_openings": int(len(np.unique(table["t_s"]))),
+                          "shutter_s": meta.shutter_s.tolist() if meta.shutter_s is not None else None}
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):

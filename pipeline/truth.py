@@ -58,7 +58,7 @@ def compare_plate(plate_dir, truth_dir) -> dict:
     noise = simulated_noise_um(truth, stars, tstars)
     # identifications against the truth: every matched star must be the right catalogue star
     wrong = 0
-    if truth["kind"] == "starlist":
+    if truth["kind"] in ("starlist", "trails"):  # trails: every image of a fixed camera's list
         true_cat = {int(a): int(b) for a, b in zip(tstars["list_id"], tstars["catalog_id"])}
         matched = np.asarray(stars["catalog_id"]) >= 0
         wrong = int(sum(true_cat.get(int(i), -2) != int(cid)

@@ -94,13 +94,15 @@ DEFAULTS = {
     "image": {"pixel_size_um": 25.0, "polarity": "negative", "fwhm_px": [2.0, 4.0], "bright_mag": 2.0,
               "faint_density": 0.3, "fog_density": [0.35, 0.12], "density_limit": 2.2,
               "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1},
+    # fixed-camera plates (kind: trails), pipeline/simulate/trails.py
+    "trails": {"n_openings": 25, "period_s": 2.0, "open_s": 0.2, "skip": [7], "give_trail": True},
     "plates": None,
 }
 
 PLATE_KEYS = ("name", "kind", "epoch", "az_deg", "alt_deg", "swing_deg", "parity", "pressure_hpa",
               "temperature_c", "humidity_pct", "c_mm", "x0_mm", "y0_mm", "A",
               "approx_az_deg", "approx_alt_deg")
-KINDS = ("starlist", "image")
+KINDS = ("starlist", "image", "trails")  # trails: a fixed camera's chopped star trails (star list)
 
 
 def _is_number(v) -> bool:
@@ -236,6 +238,11 @@ def series_from_dict(data: dict, source="<dict>") -> dict:
         raise ConfigError(source, "'image.polarity' must be negative or positive")
     if im["pixel_size_um"] <= 0 or len(im["fwhm_px"]) != 2 or len(im["fog_density"]) != 2:
         raise ConfigError(source, "'image.pixel_size_um' must be positive, 'fwhm_px' and 'fog_density' pairs")
+    tr = cfg["trails"]
+    if tr["n_openings"] < 3 or not 0.0 < tr["open_s"] < tr["period_s"]:
+        raise ConfigError(source, "'trails' needs n_openings >= 3 and 0 < open_s < period_s")
+    if any(not (isinstance(k, int) and 0 < k < tr["n_openings"] - 1) for k in tr["skip"]):
+        raise ConfigError(source, "'trails.skip' must list inner opening indices (1 .. n_openings - 2)")
     if len(cfg["epochs"]["local_hours"]) != 2:
         raise ConfigError(source, "'epochs.local_hours' must be [from, to]")
     cfg["source"] = str(source)

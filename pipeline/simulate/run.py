@@ -287,6 +287,61 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
     return f"{name}.fits"
 
 
+def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
+    """A fixed-camera star list (columns t_s, trail) with its truth (pipeline/simulate/trails.py)."""
+    from pipeline.simulate import trails
+
+    rng = np.random.default_rng([int(cfg["seed"]), index, 3])
+    tc, sl = cfg["trails"], cfg["starlist"]
+    openings, regular = trails.shutter_openings(tc)
+    t_mid = openings.mean(axis=1)
+    images = trails.trail_stars(truth, _catalog_spec(cfg), camera, t_mid)
+    rows = trails.trail_starlist(images, camera.plate_size_mm, camera.mag_limit, sl, len(t_mid), rng,
+                                 make_starlist=starlist.make_starlist)
+    name = truth["plate"]
+    t_s = t_mid[rows["opening"]]
+    cols = [rows["x_mm"], rows["y_mm"], rows["flux"], rows["sigma_um"], rows["sigma_um"], rows["id"], t_s]
+    header, fmt = "x_mm,y_mm,flux,sigma_x_um,sigma_y_um,id,t_s", ["%.5f", "%.5f", "%.2f", "%.3f", "%.3f", "%d",
+                                                                  "%.4f"]
+    if tc["give_trail"]:
+        cols.append(rows["trail"])
+        header += ",trail"
+        fmt.append("%d")
+    np.savetxt(tmp / "plates" / f"{name}.csv", np.column_stack(cols), delimiter=",", fmt=fmt, header=header,
+               comments="")
+    sidecar = {k.lower(): v for k, v in keywords(truth).items()}
+    sidecar.update({"tracking": "fixed", "shutter": [[round(float(a), 4), round(float(b), 4)] for a, b in openings],
+                    "exptime": round(float(openings[-1, 1] - openings[0, 0]), 4)})
+    (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
+
+    real = rows["image"] >= 0
+    pick = np.where(real, rows["image"], 0)
+
+    def from_img(col, fill):
+        return np.where(real, images[col][pick], fill)
+
+    cols = {
+        "list_id": rows["id"], "catalog_id": from_img("catalog_id", -1),
+        "x_true_mm": rows["x_true_mm"], "y_true_mm": rows["y_true_mm"], "x_mm": rows["x_mm"], "y_mm": rows["y_mm"],
+        "t_s": t_s, "opening": rows["opening"], "regular_opening": regular[rows["opening"]], "trail": rows["trail"],
+        "tau_deg": from_img("tau_deg", np.nan), "az_deg": from_img("az_deg", np.nan),
+        "alt_deg": from_img("alt_deg", np.nan), "mag": rows["mag"],
+        "sigma_um": rows["sigma_um"], "displacement_um": rows["displacement_um"],
+        "spurious": rows["spurious"], "outlier": rows["outlier"], "saturated": np.zeros(len(real), bool),
+    }
+    truth.update({
+        "noise_um": sl["noise_um"], "noise_slope_um_per_mag": sl["noise_slope_um_per_mag"],
+        "noise_ref_mag": sl["noise_ref_mag"], "pixel_size_um": None, "tracking": "fixed",
+        "exptime_s": sidecar["exptime"],
+        "shutter_s": openings.tolist(), "shutter_regular_index": regular.tolist(),
+        "n_trails": int(len(np.unique(images["star"]))), "n_on_plate": int(len(images["x_mm"])),
+        "n_entries": int(len(real)), "n_missing": int(len(rows["missing"])),
+        "n_spurious": int(rows["spurious"].sum()), "n_outliers": int(rows["outlier"].sum()),
+    })
+    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trails"})
+    return f"{name}.csv"
+
+
 def _catalog_spec(cfg: dict) -> str:
     return sky.resolve_catalog_spec(cfg["catalog"], cfg.get("base_dir"))
 
@@ -332,12 +387,13 @@ def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = No
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     truth = draw_plate_truth(cfg, camera, index)
-    stars = plate_stars(truth, _catalog_spec(cfg), camera)
+    # a fixed camera's images are computed per opening by its writer
+    stars = None if truth["kind"] == "trails" else plate_stars(truth, _catalog_spec(cfg), camera)
     tmp = out / f".tmp-simulate-{truth['plate']}-{uuid.uuid4().hex[:8]}"
     try:
         (tmp / "plates").mkdir(parents=True)
         (tmp / "truth").mkdir()
-        writer = _write_image if truth["kind"] == "image" else _write_starlist
+        writer = {"image": _write_image, "trails": _write_trails}.get(truth["kind"], _write_starlist)
         fname = writer(tmp, truth, stars, cfg, camera, index)
         (tmp / "truth" / f"{truth['plate']}.json").write_text(json.dumps(truth, indent=1, default=_jsonable))
         name = truth["plate"]

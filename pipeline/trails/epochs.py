@@ -1,0 +1,217 @@
+"""Star lists with per-image epochs: identify the trails, give every image its star and its epoch.
+
+A fixed camera images each star once per shutter opening; between openings
+the sky turns by 15 arcsec/s. The identification works at one reference
+epoch ``t_ref`` (s after DATE-OBS):
+
+* with the measurer's ``trail`` column, each trail is reduced to its
+  position at ``t_ref`` (a straight line x(t), y(t) fitted to its images: over
+  a minute the diurnal arc departs from its chord by well under a micrometre
+  per millimetre of trail, far inside the identification's tolerance), and the
+  trails are identified like the stars of a point-image plate; one catalogue
+  star per trail;
+* without it, the images of the best-filled opening (one epoch) are
+  identified like a point-image plate.
+
+Then the orientation found is fixed (the camera did not move), the catalogue
+stars are placed at every opening's epoch, and every image is matched at its
+own epoch (mutual nearest neighbours within the identification's final
+tolerance). With ``trail`` given, a trail's images all get the star most of
+its matched images agree on. The adjustment afterwards needs nothing new:
+each row's observed direction is that of its star at its own epoch
+(:func:`pipeline.places.observed_places_at`).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from astropy.table import Table
+from astropy.time import TimeDelta
+
+from pipeline import identify, model, places
+
+
+def reference_epoch_s(t_s) -> float:
+    """The reference epoch of a plate's images, s after DATE-OBS: the median of their epochs."""
+    return float(np.median(np.asarray(t_s, float)))
+
+
+def trail_points(x_mm, y_mm, t_s, trail, t_ref_s, flux=None):
+    """Each trail's position at ``t_ref_s``: a straight line in time fitted to its images.
+
+    Parameters
+    ----------
+    x_mm, y_mm, t_s : (N,) arrays
+        Image positions (mm) and epochs (s after DATE-OBS).
+    trail : (N,) int
+        The trail of each image.
+    t_ref_s : float
+        Epoch to place the trails at, s.
+    flux : (N,) array, optional
+        Image brightness; a trail's is the median of its images'.
+
+    Returns
+    -------
+    ids : (M,) int      the trails
+    xy : (M, 2) mm      their positions at ``t_ref_s`` (a one-image trail: that image)
+    flux : (M,) or None
+    n : (M,) int        images per trail
+    """
+    trail = np.asarray(trail)
+    ids, inv, n = np.unique(trail, return_inverse=True, return_counts=True)
+    t = np.asarray(t_s, float) - t_ref_s
+    x, y = np.asarray(x_mm, float), np.asarray(y_mm, float)
+    m = len(ids)
+    # per-trail least-squares line by sums (vectorised over all trails)
+    s1 = np.bincount(inv, minlength=m).astype(float)
+    st = np.bincount(inv, t, m)
+    stt = np.bincount(inv, t * t, m)
+    det = s1 * stt - st**2
+    xy = np.empty((m, 2))
+    for k, v in enumerate((x, y)):
+        sv = np.bincount(inv, v, m)
+        stv = np.bincount(inv, t * v, m)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            a = (stt * sv - st * stv) / det          # the line's value at t = 0 (= t_ref)
+        xy[:, k] = np.where(det > 1e-12 * np.maximum(stt, 1.0) * s1, a, sv / s1)
+    f = None
+    if flux is not None:
+        fl = np.asarray(flux, float)
+        order = np.argsort(inv, kind="stable")
+        f = np.array([np.median(g) for g in np.split(fl[order], np.cumsum(n)[:-1])])
+    return ids, xy, f, n
+
+
+def opening_index(t_s, shutter_s=None) -> np.ndarray:
+    """The shutter opening (0-based) of each image: the opening its epoch falls in (or the nearest
+    middle); without a shutter list, the rank of its epoch among the distinct epochs."""
+    t = np.asarray(t_s, float)
+    if shutter_s is None:
+        return np.unique(t, return_inverse=True)[1].astype(np.int64)
+    mid = np.asarray(shutter_s, float).mean(axis=1)
+    return np.argmin(np.abs(t[:, None] - mid[None, :]), axis=1).astype(np.int64)
+
+
+@dataclasses.dataclass
+class ImageMatch:
+    """Every matched image with its catalogue star, at its own epoch."""
+
+    ident: identify.Identification  # det_index: matched rows of the usable images; cat_index: 0..n-1
+    catalog: object                  # the catalogue rows of the matched images (one per image)
+    places: places.ObservedPlaces    # each image's star at the image's epoch
+    star_index: np.ndarray           # index into the field catalogue of each matched image
+    t_ref_s: float
+    method: str
+
+
+def identify_images(xy_mm, t_s, trail, flux, *, field, epoch, site, weather, camera, half_mm, axis,
+                    min_alt_deg=5.0) -> ImageMatch:
+    """Identify a fixed camera's images and give each its star (see the module docstring).
+
+    Parameters
+    ----------
+    xy_mm : (N, 2) usable images, mm;  t_s : (N,) their epochs, s after ``epoch``;
+    trail : (N,) int or None;  flux : (N,) or None
+    field : Catalog of the field (the cone around the axis);  epoch : astropy Time (DATE-OBS)
+    site, weather : pipeline.places;  camera : Camera;  half_mm : half the plate size
+    axis : (az, alt) degrees of the approximate axis
+
+    Raises
+    ------
+    identify.IdentificationError
+    """
+    t_s = np.asarray(t_s, float)
+    xy = np.asarray(xy_mm, float)
+    if trail is not None:
+        t_ref = reference_epoch_s(t_s)
+        ids, pts, pflux, _ = trail_points(xy[:, 0], xy[:, 1], t_s, trail, t_ref, flux)
+        method = "trail positions at the reference epoch"
+    else:
+        vals, counts = np.unique(t_s, return_counts=True)
+        t_ref = float(vals[np.argmax(counts)])
+        sel = np.flatnonzero(t_s == t_ref)
+        pts, pflux = xy[sel], (None if flux is None else np.asarray(flux)[sel])
+        method = "images of the best-filled opening"
+    t0 = epoch + TimeDelta(t_ref, format="sec")
+    ref_places = places.observed_places(field, t0, site, weather)
+    keep = np.flatnonzero(ref_places.alt_deg >= min_alt_deg)
+    if len(keep) < 6:
+        raise identify.IdentificationError(f"only {len(keep)} catalogue stars above {min_alt_deg} deg")
+    ident = identify.identify(pts, ref_places.enu[keep], ref_places.mag[keep], c_mm=camera.c_mm,
+                              half_plate_mm=half_mm, axis_az_deg=axis[0], axis_alt_deg=axis[1], det_flux=pflux,
+                              axis_uncertainty_deg=camera.axis_uncertainty_deg, R_cm=camera.R_cm)
+    # the camera is fixed: predict every catalogue star at every epoch with this orientation
+    # (the identification's orientation without its distortion: hence the tolerance's floor)
+    p = ident.params[:6]
+    tol = max(ident.tolerance_mm, 0.1)
+    star = np.full(len(xy), -1, np.int64)
+    for tk in np.unique(t_s):
+        rows = np.flatnonzero(t_s == tk)
+        pl = places.observed_places(field.subset(keep), epoch + TimeDelta(float(tk), format="sec"), site, weather)
+        xs, ys = model.project(p, pl.enu, ident.parity, camera.R_cm)
+        i, j = identify.mutual_matches(xy[rows], np.c_[xs, ys], tol)
+        star[rows[i]] = keep[j]
+    if trail is not None:
+        star = _one_star_per_trail(np.asarray(trail), star)
+    det = np.flatnonzero(star >= 0)
+    if len(det) < 6:
+        raise identify.IdentificationError(f"only {len(det)} images matched at their own epochs")
+    img_places = places.observed_places_at(field, star[det], epoch + TimeDelta(t_s[det], format="sec"), site,
+                                           weather)
+    ident = dataclasses.replace(ident, det_index=det, cat_index=np.arange(len(det)),
+                                method=f"{ident.method}; per-image epochs ({method})")
+    return ImageMatch(ident, field.subset(star[det]), img_places, star[det], t_ref, method)
+
+
+def _one_star_per_trail(trail, star):
+    """Every image of a trail gets the star most of its matched images agree on (-1: none)."""
+    out = np.full(len(star), -1, np.int64)
+    ok = star >= 0
+    if not ok.any():
+        return out
+    pairs, counts = np.unique(np.c_[trail[ok], star[ok]], axis=0, return_counts=True)
+    best = {}
+    for (tr, s), c in zip(pairs.tolist(), counts.tolist()):
+        if c > best.get(tr, (0, -1))[0]:
+            best[tr] = (c, s)
+    # a star claimed by two trails belongs to the one with more agreeing images; the other is left out
+    owner = {}
+    for tr, (c, s) in best.items():
+        if s not in owner or c > best[owner[s]][0]:
+            owner[s] = tr
+    for tr, (c, s) in best.items():
+        if owner[s] == tr:
+            out[trail == tr] = s
+    return out
+
+
+def trail_summary(stars: Table) -> dict:
+    """Residuals per trail of a reduced fixed-camera plate (the report renders it).
+
+    ``stars`` is the result table (columns ``trail``, ``t_s``, ``opening``,
+    ``catalog_id``, ``vx_um``, ``vy_um``, ``used``).
+    """
+    matched = np.asarray(stars["catalog_id"]) >= 0
+    trail = np.asarray(stars["trail"])
+    used = np.asarray(stars["used"], bool)
+    vx, vy = np.asarray(stars["vx_um"], float), np.asarray(stars["vy_um"], float)
+    t = np.asarray(stars["t_s"], float)
+    rows = []
+    for tr in np.unique(trail[matched]):
+        sel = matched & (trail == tr)
+        u = sel & used
+        rms = float(np.sqrt(np.mean(np.r_[vx[u], vy[u]] ** 2))) if u.any() else None
+        rows.append({"trail": int(tr), "catalog_id": int(np.asarray(stars["catalog_id"])[sel][0]),
+                     "n_images": int(sel.sum()), "n_used": int(u.sum()),
+                     "t_first_s": float(t[sel].min()), "t_last_s": float(t[sel].max()),
+                     "rms_um": rms,
+                     "mean_vx_um": float(vx[u].mean()) if u.any() else None,
+                     "mean_vy_um": float(vy[u].mean()) if u.any() else None})
+    n_img = np.array([r["n_used"] for r in rows]) if rows else np.zeros(0)
+    return {"n_trails": len(rows), "n_images_matched": int(matched.sum()), "n_images_used": int(used.sum()),
+            "images_per_trail_median": float(np.median(n_img)) if len(n_img) else 0.0,
+            "per_trail": rows,
+            "columns": {"trail": "trail number (the list's, or one per catalogue star)",
+                        "rms_um": "residual RMS per coordinate of the trail's used images",
+                        "mean_vx_um": "mean residual, observed - computed"}}
