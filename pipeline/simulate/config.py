@@ -102,7 +102,8 @@ DEFAULTS = {
 PLATE_KEYS = ("name", "kind", "epoch", "az_deg", "alt_deg", "swing_deg", "parity", "pressure_hpa",
               "temperature_c", "humidity_pct", "c_mm", "x0_mm", "y0_mm", "A",
               "approx_az_deg", "approx_alt_deg")
-KINDS = ("starlist", "image", "trails")  # trails: a fixed camera's chopped star trails (star list)
+# trails / trail_scan: a fixed camera's chopped star trails as a star list / a scan (simulate/trails.py)
+KINDS = ("starlist", "image", "trails", "trail_scan")
 
 
 def _is_number(v) -> bool:

@@ -342,6 +342,61 @@ def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, ind
     return f"{name}.csv"
 
 
+def _write_trail_scan(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
+    """A fixed-camera scan: chopped trails of dashes, the shutter in a SHUTTER binary-table HDU."""
+    from astropy.io import fits
+
+    from pipeline.simulate import trails
+
+    rng = np.random.default_rng([int(cfg["seed"]), index, 4])
+    tc, im = cfg["trails"], cfg["image"]
+    openings, regular = trails.shutter_openings(tc)
+    t_mid = openings.mean(axis=1)
+    epochs = np.r_[openings[:, 0], t_mid, openings[:, 1]]
+    cat, pos = trails.field_positions(truth, _catalog_spec(cfg), camera, epochs)
+    kk = len(t_mid)
+    # a dash is on the scan when its whole opening is (those cut by the edge are not rendered: flagged edge
+    # images in a real scan)
+    on = trails.on_plate(pos, camera, margin_mm=0.1)
+    whole = on[:kk] & on[kk:2 * kk] & on[2 * kk:]
+    k, i = np.nonzero(whole)
+    shape = image.image_shape(camera.plate_size_mm, im["pixel_size_um"])
+    px = [np.c_[image.mm_to_pixel(pos["x_mm"][o + k, i], pos["y_mm"][o + k, i], shape, im["pixel_size_um"])]
+          for o in (0, kk, 2 * kk)]
+    mag = np.asarray(cat.mag)[i]
+    counts, info = trails.render_trail_scan(px, mag, camera.plate_size_mm, camera.mag_limit, im, rng)
+    name = truth["plate"]
+    hdu = fits.PrimaryHDU(counts)
+    for key, value in keywords(truth, im["pixel_size_um"]).items():
+        hdu.header[key] = (value, KEYWORD_COMMENTS[key])
+    hdu.header["EXPTIME"] = (round(float(openings[-1, 1] - openings[0, 0]), 4), "s, first opening to last closing")
+    hdu.header["TRACKING"] = ("fixed", "a ballistic camera: stars trail")
+    hdu.header["POLARITY"] = (im["polarity"], "stars dark (negative) or bright (positive)")
+    hdu.header["COMMENT"] = "Simulated fixed-camera plate (pipeline.simulate.trails); truth in ../truth/"
+    shut = fits.BinTableHDU.from_columns([fits.Column("OPEN", "D", unit="s", array=openings[:, 0]),
+                                          fits.Column("CLOSE", "D", unit="s", array=openings[:, 1])], name="SHUTTER")
+    fits.HDUList([hdu, shut]).writeto(tmp / "plates" / f"{name}.fits", overwrite=True)
+    stars = np.unique(i)
+    number = dict(zip(stars.tolist(), (np.arange(len(stars)) + 1).tolist()))
+    cols = {
+        "list_id": np.full(len(i), -1), "catalog_id": np.asarray(cat.id)[i],
+        "x_true_mm": pos["x_mm"][kk + k, i], "y_true_mm": pos["y_mm"][kk + k, i],
+        "t_s": t_mid[k], "opening": k, "regular_opening": regular[k], "trail": [number[s] for s in i.tolist()],
+        "tau_deg": pos["tau_deg"][kk + k, i], "az_deg": pos["az_deg"][kk + k, i], "alt_deg": pos["alt_deg"][kk + k, i],
+        "mag": mag, "length_px": info["length_px"], "fwhm_px": info["sigma_px"] * image.FWHM_PER_SIGMA,
+        "spurious": np.zeros(len(i), bool), "outlier": np.zeros(len(i), bool), "saturated": np.zeros(len(i), bool),
+    }
+    truth.update({
+        "noise_um": None, "pixel_size_um": im["pixel_size_um"], "polarity": im["polarity"],
+        "image_shape": [int(v) for v in info["shape"]], "tracking": "fixed", "exptime_s": hdu.header["EXPTIME"],
+        "shutter_s": openings.tolist(), "shutter_regular_index": regular.tolist(),
+        "n_trails": int(len(stars)), "n_on_plate": int(len(i)), "fog": info["fog"],
+        "artefacts": {"dust": info["dust"], "hairs": []}, "density_limit": im["density_limit"],
+    })
+    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trail_scan"})
+    return f"{name}.fits"
+
+
 def _catalog_spec(cfg: dict) -> str:
     return sky.resolve_catalog_spec(cfg["catalog"], cfg.get("base_dir"))
 
@@ -388,16 +443,17 @@ def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = No
     out.mkdir(parents=True, exist_ok=True)
     truth = draw_plate_truth(cfg, camera, index)
     # a fixed camera's images are computed per opening by its writer
-    stars = None if truth["kind"] == "trails" else plate_stars(truth, _catalog_spec(cfg), camera)
+    stars = None if truth["kind"] in ("trails", "trail_scan") else plate_stars(truth, _catalog_spec(cfg), camera)
     tmp = out / f".tmp-simulate-{truth['plate']}-{uuid.uuid4().hex[:8]}"
     try:
         (tmp / "plates").mkdir(parents=True)
         (tmp / "truth").mkdir()
-        writer = {"image": _write_image, "trails": _write_trails}.get(truth["kind"], _write_starlist)
+        writer = {"image": _write_image, "trails": _write_trails,
+                  "trail_scan": _write_trail_scan}.get(truth["kind"], _write_starlist)
         fname = writer(tmp, truth, stars, cfg, camera, index)
         (tmp / "truth" / f"{truth['plate']}.json").write_text(json.dumps(truth, indent=1, default=_jsonable))
         name = truth["plate"]
-        other = [".csv", ".yaml"] if truth["kind"] == "image" else [".fits"]
+        other = [".csv", ".yaml"] if truth["kind"] in ("image", "trail_scan") else [".fits"]
         _move_into(tmp, out, [out / "plates" / f"{name}{ext}" for ext in other])
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -447,7 +503,7 @@ def simulate_series(series_config_path_or_dict, out_dir, *, only=None) -> list[P
         "A": dist["A"], "A_plate_std": dist["plate_std"],
         "a": [float(v) for v in geometry.expanded_coefficients(camera.R_cm, dist["A"])],
         "plates": [{"plate": p["name"], "kind": p["kind"],
-                    "file": f"plates/{p['name']}.{'fits' if p['kind'] == 'image' else 'csv'}"}
+                    "file": f"plates/{p['name']}.{'fits' if p['kind'] in ('image', 'trail_scan') else 'csv'}"}
                    for p in cfg["plates"]],
         "config": {k: v for k, v in cfg.items() if k not in ("source", "base_dir")},
     }

@@ -44,8 +44,45 @@ def shutter_openings(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.c_[start, start + length], k
 
 
+def field_positions(truth: dict, catalog_spec: str, camera, t_s, turn_s=None):
+    """True plate positions of the field's stars at each epoch ``t_s`` (s after the truth's epoch).
+
+    Returns ``(cat, pos)`` with ``pos`` a dict of (K, N) arrays ``az_deg, alt_deg, tau_deg, x_mm, y_mm``
+    for the K epochs and the N stars of the field (not cut to the plate).
+    """
+    site, wx = truth["site"], truth["weather"]
+    t0 = Time(truth["epoch_utc"], scale="utc")
+    ra, dec = sky.axis_radec(truth["axis_az_deg"], truth["axis_alt_deg"], truth["epoch_utc"], site, wx,
+                             camera.wavelength_um)
+    half_diag = 0.5 * math.hypot(*camera.plate_size_mm)
+    # the sky turns under the fixed camera: widen the cone by the turn over the exposure
+    turn_deg = 15.05 / 3600.0 * float(np.max(np.abs(t_s)) if turn_s is None else turn_s)
+    radius = min(math.degrees(math.atan2(half_diag, truth["c_mm"])) + 1.5 + turn_deg, 180.0)
+    cat = sky.field_catalog(catalog_spec, ra, dec, radius, camera, t0.jyear)
+    pos = {k: [] for k in ("az_deg", "alt_deg", "tau_deg", "x_mm", "y_mm")}
+    for dt in np.asarray(t_s, float):
+        az, alt = sky.observed_az_alt(cat, t0 + TimeDelta(dt, format="sec"), site, wx, camera.wavelength_um)
+        e = geometry.enu_vectors(az, alt)
+        x, y, tau = geometry.project(
+            e, az0_deg=truth["axis_az_deg"], alt0_deg=truth["axis_alt_deg"], swing_deg=truth["swing_deg"],
+            c_mm=truth["c_mm"], x0_mm=truth["x0_mm"], y0_mm=truth["y0_mm"], parity=truth["parity"],
+            R_cm=truth["R_cm"], A=truth["A"], terms=truth.get("plate_terms"))
+        for k, v in (("az_deg", az), ("alt_deg", alt), ("tau_deg", tau), ("x_mm", x), ("y_mm", y)):
+            pos[k].append(v)
+    return cat, {k: np.array(v).reshape(len(np.atleast_1d(t_s)), len(cat)) for k, v in pos.items()}
+
+
+def on_plate(pos: dict, camera, margin_mm: float = 0.0) -> np.ndarray:
+    """(K, N) bool: the image is on the plate (in front of the lens, above the horizon)."""
+    hx, hy = 0.5 * camera.plate_size_mm[0] - margin_mm, 0.5 * camera.plate_size_mm[1] - margin_mm
+    x, y = pos["x_mm"], pos["y_mm"]
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(x) & np.isfinite(y) & (pos["tau_deg"] < 90.0) & (pos["alt_deg"] > 0.0)
+                & (np.abs(x) < hx) & (np.abs(y) < hy))
+
+
 def trail_stars(truth: dict, catalog_spec: str, camera, t_s) -> dict:
-    """True images of the field's stars at each epoch ``t_s`` (s after the truth's epoch).
+    """True images of the field's stars at each epoch ``t_s`` (s after the truth's epoch), on the plate.
 
     Returns
     -------
@@ -54,34 +91,11 @@ def trail_stars(truth: dict, catalog_spec: str, camera, t_s) -> dict:
         ``opening`` (index into ``t_s``), ``t_s``, ``az_deg``, ``alt_deg``,
         ``tau_deg``, ``x_mm``, ``y_mm`` (noise-free, per the plate model).
     """
-    site, wx = truth["site"], truth["weather"]
-    t0 = Time(truth["epoch_utc"], scale="utc")
-    ra, dec = sky.axis_radec(truth["axis_az_deg"], truth["axis_alt_deg"], truth["epoch_utc"], site, wx,
-                             camera.wavelength_um)
-    half_diag = 0.5 * math.hypot(*camera.plate_size_mm)
-    # the sky turns under the fixed camera: widen the cone by the turn over the exposure
-    turn_deg = 15.05 / 3600.0 * float(np.max(np.abs(t_s)))
-    radius = min(math.degrees(math.atan2(half_diag, truth["c_mm"])) + 1.5 + turn_deg, 180.0)
-    cat = sky.field_catalog(catalog_spec, ra, dec, radius, camera, t0.jyear)
-    hx, hy = 0.5 * camera.plate_size_mm[0], 0.5 * camera.plate_size_mm[1]
-    out = {k: [] for k in ("star", "opening", "t_s", "az_deg", "alt_deg", "tau_deg", "x_mm", "y_mm")}
-    for k, dt in enumerate(np.asarray(t_s, float)):
-        az, alt = sky.observed_az_alt(cat, t0 + TimeDelta(dt, format="sec"), site, wx, camera.wavelength_um)
-        e = geometry.enu_vectors(az, alt)
-        x, y, tau = geometry.project(
-            e, az0_deg=truth["axis_az_deg"], alt0_deg=truth["axis_alt_deg"], swing_deg=truth["swing_deg"],
-            c_mm=truth["c_mm"], x0_mm=truth["x0_mm"], y0_mm=truth["y0_mm"], parity=truth["parity"],
-            R_cm=truth["R_cm"], A=truth["A"], terms=truth.get("plate_terms"))
-        with np.errstate(invalid="ignore"):
-            on = np.isfinite(x) & np.isfinite(y) & (tau < 90.0) & (alt > 0.0) & (np.abs(x) < hx) & (np.abs(y) < hy)
-        i = np.flatnonzero(on)
-        for name, v in (("star", i), ("opening", np.full(i.size, k)), ("t_s", np.full(i.size, dt)),
-                        ("az_deg", az[i]), ("alt_deg", alt[i]), ("tau_deg", tau[i]), ("x_mm", x[i]),
-                        ("y_mm", y[i])):
-            out[name].append(v)
-    res = {k: np.concatenate(v) for k, v in out.items()}
-    res["catalog_id"] = np.asarray(cat.id)[res["star"]]
-    res["mag"] = np.asarray(cat.mag)[res["star"]]
+    cat, pos = field_positions(truth, catalog_spec, camera, t_s)
+    k, i = np.nonzero(on_plate(pos, camera))
+    res = {name: pos[name][k, i] for name in pos}
+    res.update({"star": i, "opening": k, "t_s": np.asarray(t_s, float)[k],
+                "catalog_id": np.asarray(cat.id)[i], "mag": np.asarray(cat.mag)[i]})
     return res
 
 
@@ -112,3 +126,67 @@ def trail_starlist(images: dict, size_mm, mag_limit, sl_cfg: dict, n_openings: i
     trail[~real] = len(stars) + 1 + np.arange(n_sp)
     rows.update({"image": img, "opening": opening, "trail": trail})
     return rows
+
+
+def dash_samples(p_open, p_mid, p_close, step_px: float = 0.25):
+    """Points along each dash: the quadratic through its positions at opening, middle and closing.
+
+    Parameters
+    ----------
+    p_open, p_mid, p_close : (N, 2) positions in pixels (col, row)
+
+    Returns
+    -------
+    index : (M,) int  the dash of each sample;  pts : (M, 2) px;  weight : (M,) each sample's share (sums to 1
+    per dash: the star spends equal time at each sample, the shutter being open at full aperture)
+    """
+    p0, p1, p2 = (np.asarray(p, float) for p in (p_open, p_mid, p_close))
+    length = np.hypot(*(p2 - p0).T)
+    n = np.maximum(np.ceil(length / step_px).astype(int) + 1, 2)
+    index = np.repeat(np.arange(len(p0)), n)
+    start = np.cumsum(n) - n
+    u = (np.arange(index.size) - start[index]) / (n[index] - 1.0)   # 0..1 in time over the opening
+    u = u[:, None]
+    # Lagrange quadratic through u = 0, 1/2, 1
+    pts = (2 * (u - 0.5) * (u - 1)) * p0[index] + (-4 * u * (u - 1)) * p1[index] + (2 * u * (u - 0.5)) * p2[index]
+    # trapezoid weights in time: the end samples half
+    w = np.ones(index.size)
+    w[start] = w[start + n - 1] = 0.5
+    w /= (n - 1.0)[index]
+    return index, pts, w
+
+
+def render_trail_scan(cols_rows, mag, size_mm, mag_limit, cfg: dict, rng, chunk: int = 20000):
+    """The scan of a fixed-camera plate: fog, grain, each dash a moving Gaussian, dust, clipped density.
+
+    ``cols_rows`` is ``(p_open, p_mid, p_close)`` of every dash in pixels; the
+    dash's line density equals the peak density a point image of its star
+    would have (``image.star_peak_density``), its width that star's FWHM.
+    Returns ``(counts uint16, info)``.
+    """
+    from pipeline.simulate import image
+
+    pixel_um = cfg["pixel_size_um"]
+    shape = image.image_shape(size_mm, pixel_um)
+    density, fog = image.fog_and_grain(shape, cfg, rng)
+    sigma = image.star_fwhm_px(mag, mag_limit, cfg) / image.FWHM_PER_SIGMA
+    peak = image.star_peak_density(mag, mag_limit, cfg)
+    idx, pts, w = dash_samples(*cols_rows)
+    length = np.hypot(*(np.asarray(cols_rows[2]) - np.asarray(cols_rows[0])).T)
+    half = int(np.ceil(5.0 * (max(cfg["fwhm_px"]) / image.FWHM_PER_SIGMA)))
+    # a sample carries its time share of the dash: the sum along the dash is a line of the star's peak density
+    amp = peak[idx] * w * np.maximum(length[idx], 1e-9) / (np.sqrt(2 * np.pi) * sigma[idx])
+    amp = np.where(length[idx] > 2 * sigma[idx], amp, peak[idx] * w)   # short dashes: the point image's peak
+    for s in range(0, idx.size, chunk):
+        sl = slice(s, s + chunk)
+        image.add_gaussians(density, pts[sl, 0], pts[sl, 1], sigma[idx[sl]], amp[sl], half)
+    dc, dr, ds, dp, specks = image._dust(shape, pixel_um, cfg["dust"], rng)
+    image.add_gaussians(density, dc, dr, ds, dp, 3)
+    counts = np.empty(shape, np.uint16)
+    top = np.float32(cfg["max_counts"])
+    for r0 in range(0, shape[0], 512):
+        block = np.clip(density[r0:r0 + 512], 0.0, cfg["density_limit"])
+        trans = np.power(np.float32(10.0), -block)
+        value = top * trans if cfg["polarity"] == "negative" else top * (1.0 - trans)
+        counts[r0:r0 + 512] = np.clip(np.rint(value), 0, 65535).astype(np.uint16)
+    return counts, {"shape": shape, "fog": fog, "dust": specks, "length_px": length, "sigma_px": sigma}
