@@ -93,6 +93,9 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
     """The measured stars of a plate: its star list, or the detections on its scan."""
     if plate.kind == "starlist":
         t = plate.stars.copy()
+    elif plate.meta.tracking == "fixed":  # a ballistic camera's scan: dashes, trails, openings (issue 12)
+        from pipeline.trails import scan_dashes
+        t = scan_dashes(plate, camera)
     else:
         from pipeline.detect import detect_stars
         t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity)
@@ -134,7 +137,7 @@ def _identify_blind(meta, cam, cat, index, xy, flux, site, weather):
 def _usable(t: Table) -> np.ndarray:
     """Detections that may be stars (artefacts and edge images left out of the identification)."""
     ok = np.ones(len(t), bool)
-    for col in ("artefact", "edge"):
+    for col in ("artefact", "edge", "left_out"):  # left_out: a dash without a confident opening
         if col in t.colnames:
             ok &= ~np.asarray(t[col], bool)
     return ok
@@ -168,7 +171,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         az0, alt0, ra0, dec0 = axis
         radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
         if "t_s" in stars.colnames:  # a fixed camera: the sky turns under it during the exposure
-            radius += 15.05 / 3600.0 * float(np.max(np.abs(np.asarray(stars["t_s"], float))))
+            radius += 15.05 / 3600.0 * float(np.nanmax(np.abs(np.asarray(stars["t_s"], float))))
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
     if axis is not None and "t_s" in stars.colnames:
         sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
@@ -229,11 +232,16 @@ def _epoch_columns(table, meta, solution):
 
     if "trail" not in table.colnames:  # one trail per catalogue star, -1 unmatched
         table["trail"] = np.where(np.asarray(table["catalog_id"]) >= 0, table["catalog_id"], -1)
-    table["opening"] = epochs.opening_index(table["t_s"], meta.shutter_s)
+    if "opening" not in table.colnames:
+        table["opening"] = epochs.opening_index(table["t_s"], meta.shutter_s)
     table["t_s"].unit = "s"
     solution["trails"] = epochs.trail_summary(table)
-    solution["epochs"] = {"tracking": meta.tracking, "reference": "DATE-OBS", "t_s_min": float(np.min(table["t_s"])),
-                          "t_s_max": float(np.max(table["t_s"])), "n_openings": int(len(np.unique(table["t_s"]))),
+    if "assignment" in table.colnames:  # a scan: how many dashes got their opening
+        st, n = np.unique(np.asarray(table["assignment"]), return_counts=True)
+        solution["trails"]["dashes"] = {str(k): int(v) for k, v in zip(st, n)}
+    solution["epochs"] = {"tracking": meta.tracking, "reference": "DATE-OBS", "t_s_min": float(np.nanmin(table["t_s"])),
+                          "t_s_max": float(np.nanmax(table["t_s"])),
+                          "n_openings": int(len(np.unique(np.asarray(table["t_s"])[np.isfinite(table["t_s"])]))),
                           "shutter_s": meta.shutter_s.tolist() if meta.shutter_s is not None else None}
 
 

@@ -38,8 +38,13 @@ def simulated_noise_um(truth: dict, stars: Table, truth_stars: Table) -> float:
     if truth.get("noise_um") is not None:
         return float(truth["noise_um"])
     used = np.asarray(stars["used"], bool)
-    by_id = {int(c): i for i, c in enumerate(truth_stars["catalog_id"]) if c >= 0}
-    rows = [(k, by_id[int(c)]) for k, c in enumerate(stars["catalog_id"]) if used[k] and int(c) in by_id]
+    if "opening" in truth_stars.colnames and "opening" in stars.colnames:  # a fixed camera: one image per opening
+        by_id = {(int(c), int(o)): i for i, (c, o) in enumerate(zip(truth_stars["catalog_id"], truth_stars["opening"]))}
+        key = list(zip(np.asarray(stars["catalog_id"]).tolist(), np.asarray(stars["opening"]).tolist()))
+    else:
+        by_id = {int(c): i for i, c in enumerate(truth_stars["catalog_id"]) if c >= 0}
+        key = np.asarray(stars["catalog_id"]).tolist()
+    rows = [(k, by_id[c]) for k, c in enumerate(key) if used[k] and c in by_id]
     k, i = np.array(rows).T
     dx = (np.asarray(stars["x_mm"])[k] - np.asarray(truth_stars["x_true_mm"])[i]) * 1000
     dy = (np.asarray(stars["y_mm"])[k] - np.asarray(truth_stars["y_true_mm"])[i]) * 1000

@@ -44,7 +44,7 @@ image:
   hairs: 1
 trails:
   n_openings: 11
-  period_s: 30.0
+  period_s: 40.0
   open_s: 12.0
   skip: [3]
 plates:

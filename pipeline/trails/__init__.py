@@ -7,6 +7,53 @@ any plate; only each image's observed direction is computed at its own epoch
 ``epochs``   star lists with ``t_s`` (and ``trail``): identification on the
              trails at one reference epoch, each image's star and epoch, the
              per-trail summary of the residuals.
+``dashes``   a scan's dashes: mid-opening centroids, an error model for an elongated image.
+``assign``   dashes into trails, the shutter opening of every dash (or left out).
 ``passfit``  a satellite pass: a polynomial in time fitted to its directions,
              degree by significance, interpolated at requested epochs.
 """
+
+
+def scan_dashes(plate, camera):
+    """The dashes of a fixed camera's scan as a star table with ``t_s``, ``trail``, ``opening``.
+
+    Dashes whose opening is not told with confidence stay in the table with
+    ``left_out`` set (the reduction leaves them out); ``assignment`` says why.
+    """
+    import numpy as np
+
+    from pipeline.errors import PlateError
+    from pipeline.trails.assign import assign_openings, group_dashes, local_length
+    from pipeline.trails.dashes import detect_dashes
+
+    meta = plate.meta
+    if meta.shutter_s is None:
+        raise PlateError(meta.source, "TRACKING is fixed but the scan has no shutter openings (sidecar 'shutter' "
+                                      "or a SHUTTER binary-table HDU)")
+    if len(meta.shutter_s) < 3:
+        raise PlateError(meta.source, "a fixed camera's scan needs at least 3 shutter openings")
+    t = detect_dashes(plate.image, pixsize_um=meta.pixsize_um, polarity=camera.polarity)
+    if len(t) == 0:
+        raise PlateError(meta.source, "no dashes detected on the scan")
+    sh = meta.shutter_s
+    good = ~(np.asarray(t["artefact"]) | np.asarray(t["edge"]))
+    period = float(np.min(np.diff(sh.mean(axis=1))))
+    open_s = float(np.median(sh[:, 1] - sh[:, 0]))
+    trail = np.full(len(t), -1)
+    length = np.full(len(t), np.nan)
+    length[good] = local_length(t["x_mm"][good], t["y_mm"][good], np.asarray(t["length_um"])[good] / 1000.0)
+    # two dashes of a bright star merged into one image: far longer than its neighbours' (left out)
+    t["blend"] = np.zeros(len(t), bool)
+    t["blend"][good] = np.asarray(t["length_um"])[good] / 1000.0 > 1.6 * length[good]
+    good &= ~np.asarray(t["blend"])
+    length[good] = local_length(t["x_mm"][good], t["y_mm"][good], np.asarray(t["length_um"])[good] / 1000.0)
+    trail[good] = group_dashes(t["x_mm"][good], t["y_mm"][good], t["angle_deg"][good], length[good],
+                               period_s=period, open_s=open_s)
+    a = assign_openings(t["x_mm"], t["y_mm"], length, trail, sh,
+                        half_plate_mm=np.asarray(camera.plate_size_mm) / 2)
+    t["trail"] = a.trail
+    t["opening"] = a.opening
+    t["t_s"] = a.t_s
+    t["assignment"] = a.status
+    t["left_out"] = a.status != "assigned"
+    return t

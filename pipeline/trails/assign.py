@@ -1,0 +1,262 @@
+"""Dashes into trails, and the shutter opening of every dash.
+
+Grouping. A dash is elongated along the diurnal motion; its length is the
+motion during one opening, so the distance to the next dash of its trail is
+about ``length * period / open`` (the *spacing*, one regular step of the
+shutter). Two dashes are linked when each is the other's nearest dash on that
+side along its own axis, their separation lies along both their axes (within
+``max_angle_deg``) and spans one or two steps (two: a skipped opening or a
+dash lost in detection). The linked chains are the trails.
+
+Openings. The dashes of a trail, in order along it, lie at ``s = a + b t_k``
+(``t_k`` the middle of opening ``k``, ``b`` the trail's speed on the plate,
+signed). Every alignment of the first two dashes with two openings one or
+two list entries apart, in both directions, fixes ``a, b``; it is admissible
+when every dash then falls within ``time_tolerance`` (a fraction of the
+shortest interval between openings) of a distinct opening and the speed
+agrees with the dashes' length (``|b| open_s`` within ``length_tolerance`` of
+their median length), every dash lies on the fitted motion (a quadratic in
+time from four dashes on: the projection's scale changes along a long trail)
+and the speed from one dash to the next changes smoothly (within
+``speed_tolerance``: two collinear trails joined, or a blend, break it). Each admissible alignment predicts where the trail's
+other openings would have left dashes; those that fall inside the format
+without a dash count against it. The alignment with the fewest such missing
+dashes wins when the next best has at least ``margin`` more; the skipped
+opening, a trail entering or leaving the format and the order along the
+trail make that so for most trails. A trail left ambiguous in its direction
+alone takes the direction of motion of its nearest resolved neighbours (the
+diurnal motion varies smoothly over the plate). Any other trail is flagged
+and left out, never guessed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class Assignment:
+    """Per dash: ``trail`` (-1 none), ``opening`` (-1 left out), ``t_s`` (nan left out), ``status``."""
+
+    trail: np.ndarray
+    opening: np.ndarray
+    t_s: np.ndarray
+    status: np.ndarray      # "assigned", "no trail", "ambiguous", "inconsistent"
+    velocity_mm_s: np.ndarray  # (n_trails, 2) motion of each trail on the plate (nan unresolved)
+
+    def counts(self) -> dict:
+        s, c = np.unique(self.status, return_counts=True)
+        return {str(k): int(v) for k, v in zip(s, c)}
+
+
+def local_length(x_mm, y_mm, length_mm, k=25) -> np.ndarray:
+    """Each dash's length as the median of its ``k`` nearest dashes' (the speed on the plate varies
+    slowly; a saturated or blended dash alone would mislead the spacing)."""
+    p = np.c_[x_mm, y_mm].astype(float)
+    L = np.asarray(length_mm, float)
+    if len(p) == 0:
+        return L.copy()
+    _, nb = cKDTree(p).query(p, k=min(k, len(p)))
+    return np.median(L[np.atleast_2d(nb.T).T], axis=1) if len(p) > 1 else L.copy()
+
+
+def _union_find(n, pairs):
+    parent = np.arange(n)
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in pairs:
+        ri, rj = find(i), find(j)
+        if ri != rj:
+            parent[max(ri, rj)] = min(ri, rj)
+    return np.array([find(i) for i in range(n)])
+
+
+def group_dashes(x_mm, y_mm, angle_deg, length_mm, *, period_s, open_s, max_angle_deg=12.0,
+                 max_steps=2.5, max_offset_mm=0.03) -> np.ndarray:
+    """Trail number of each dash (0, 1, ...; -1 for a dash with no partner).
+
+    Parameters
+    ----------
+    x_mm, y_mm, angle_deg, length_mm : (N,) dash centroids, long-axis angle (from +x to +y) and length
+    period_s, open_s : the shutter's regular step and opening length, s (the spacing is
+        ``length * period_s / open_s``)
+    max_angle_deg : the separation must lie along both dashes' axes within this angle
+    max_steps : largest separation, in spacings (2 steps: one opening skipped or lost)
+    max_offset_mm : largest offset across the axis, beyond the angle allowance
+    """
+    p = np.c_[x_mm, y_mm].astype(float)
+    n = len(p)
+    if n < 2:
+        return np.full(n, -1)
+    # the local direction of motion: the axial mean (doubled angles) of the nearest dashes' axes, so that a
+    # round (saturated, or slow near the pole) dash takes its neighbours' direction
+    th2 = 2 * np.radians(np.asarray(angle_deg, float))
+    _, nb = cKDTree(p).query(p, k=min(15, n))
+    th = 0.5 * np.arctan2(np.median(np.sin(th2)[nb], axis=1), np.median(np.cos(th2)[nb], axis=1))
+    ax = np.c_[np.cos(th), np.sin(th)]
+    spacing = np.asarray(length_mm, float) * period_s / open_s
+    tree = cKDTree(p)
+    sin_max = np.sin(np.radians(max_angle_deg))
+    best = np.full((n, 2), -1)
+    best_d = np.full((n, 2), np.inf)
+    cand = tree.query_ball_point(p, r=max_steps * spacing * 1.3)
+    for i, js in enumerate(cand):
+        if len(js) < 2:
+            continue
+        js = np.asarray(js)
+        js = js[js != i]
+        d = p[js] - p[i]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        sp = 0.5 * (spacing[i] + spacing[js])
+        along_i = d @ ax[i]
+        cross_i = np.abs(d[:, 0] * ax[i, 1] - d[:, 1] * ax[i, 0])
+        cross_j = np.abs(d[:, 0] * ax[js, 1] - d[:, 1] * ax[js, 0])
+        ok = ((dist > 0.75 * sp) & (dist < max_steps * sp) & (cross_i < sin_max * dist + max_offset_mm)
+              & (cross_j < sin_max * dist + max_offset_mm))
+        for side, sel in ((0, ok & (along_i > 0)), (1, ok & (along_i < 0))):
+            if sel.any():
+                k = np.argmin(np.where(sel, dist, np.inf))
+                best[i, side], best_d[i, side] = js[k], dist[k]
+    pairs = []
+    for i in range(n):
+        for side in (0, 1):
+            j = best[i, side]
+            if j < 0:
+                continue
+            # mutual: i is j's nearest on the side facing i
+            back = 0 if (p[i] - p[j]) @ ax[j] > 0 else 1
+            if best[j, back] == i and i < j:
+                pairs.append((i, j))
+    root = _union_find(n, pairs)
+    linked = np.zeros(n, bool)
+    for i, j in pairs:
+        linked[i] = linked[j] = True
+    out = np.full(n, -1)
+    roots = np.unique(root[linked])
+    out[linked] = np.searchsorted(roots, root[linked])
+    return out
+
+
+def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, speed_tolerance=0.04):
+    """Admissible (openings (n,), a, b) of dashes at sorted positions ``s`` along a trail."""
+    K = len(t_mid)
+    dt_min = np.min(np.diff(t_mid)) if K > 1 else 1.0
+    out, seen = [], set()
+    for sign in (1, -1):
+        order = np.arange(len(s)) if sign > 0 else np.arange(len(s))[::-1]
+        s0, s1 = s[order[0]], s[order[1]]
+        for k0 in range(K):
+            for k1 in (k0 + 1, k0 + 2):
+                if k1 >= K:
+                    continue
+                b = (s1 - s0) / (t_mid[k1] - t_mid[k0])
+                if b == 0 or abs(abs(b) * open_s - length) > length_tolerance * length:
+                    continue
+                a = s0 - b * t_mid[k0]
+                t_pred = (s - a) / b
+                k = np.argmin(np.abs(t_pred[:, None] - t_mid[None, :]), axis=1)
+                if np.any(np.abs(t_pred - t_mid[k]) > time_tolerance * dt_min) or len(np.unique(k)) != len(k):
+                    continue
+                # refit a, b to all dashes; every dash must then sit on its opening (the speed along a
+                # trail is constant to a part in a thousand: two collinear trails joined would not)
+                tk = t_mid[k]
+                A = np.c_[np.ones(len(s)), tk] if len(s) < 4 else np.c_[np.ones(len(s)), tk, tk**2]
+                coef = np.linalg.lstsq(A, s, rcond=None)[0]
+                a, b = coef[0], coef[1]
+                if np.any(np.abs(s - A @ coef) > 0.5 * time_tolerance * abs(b) * dt_min):
+                    continue
+                # the speed between consecutive dashes changes smoothly (the scale of the projection
+                # across the trail): a step out of line is two trails joined, or a blend
+                order_t = np.argsort(tk)
+                r = np.diff(s[order_t]) / np.diff(tk[order_t])
+                if len(r) >= 2:
+                    tc = 0.5 * (tk[order_t][1:] + tk[order_t][:-1])
+                    fit = np.polyval(np.polyfit(tc, r, 1 if len(r) >= 3 else 0), tc)
+                    if np.any(np.abs(r - fit) > speed_tolerance * abs(np.median(r))):
+                        continue
+                key = tuple(k.tolist())
+                if key not in seen:
+                    seen.add(key)
+                    out.append((k, a, b))
+    return out
+
+
+def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, time_tolerance=0.2,
+                    length_tolerance=0.35, margin=2, edge_margin_mm=0.2) -> Assignment:
+    """The opening of every dash of every trail (see the module docstring), or the reason it is left out.
+
+    Parameters
+    ----------
+    x_mm, y_mm, length_mm : (N,) the dashes
+    trail : (N,) trail of each dash (``group_dashes``), -1 none
+    shutter_s : (K, 2) openings [open, close], s after DATE-OBS
+    half_plate_mm : (2,) half the format: predicted dashes outside it (within ``edge_margin_mm``) are not missed
+    """
+    x, y = np.asarray(x_mm, float), np.asarray(y_mm, float)
+    L = np.asarray(length_mm, float)
+    trail = np.asarray(trail)
+    sh = np.asarray(shutter_s, float)
+    t_mid = sh.mean(axis=1)
+    open_s = float(np.median(sh[:, 1] - sh[:, 0]))
+    half = np.asarray(half_plate_mm, float) - edge_margin_mm
+    n = len(x)
+    opening = np.full(n, -1)
+    status = np.where(trail < 0, "no trail", "ambiguous").astype(object)
+    ids = np.unique(trail[trail >= 0])
+    vel = np.full((len(ids), 2), np.nan)
+    centre = np.zeros((len(ids), 2))
+    pending = {}
+    for ti in ids:
+        sel = np.flatnonzero(trail == ti)
+        p = np.c_[x[sel], y[sel]]
+        c = p.mean(axis=0)
+        centre[ti] = c
+        u, sv, vt = np.linalg.svd(p - c, full_matrices=False)
+        axis = vt[0]
+        s = (p - c) @ axis
+        order = np.argsort(s)
+        sel, s = sel[order], s[order]
+        cands = _alignments(s, t_mid, float(np.median(L[sel])), open_s, time_tolerance=time_tolerance,
+                            length_tolerance=length_tolerance)
+        if not cands:
+            status[sel] = "inconsistent"
+            continue
+        scored = []
+        for k, a, b in cands:
+            others = np.setdiff1d(np.arange(len(t_mid)), k)
+            pos = c + np.outer(a + b * t_mid[others], axis)
+            missing = int(np.sum((np.abs(pos[:, 0]) < half[0]) & (np.abs(pos[:, 1]) < half[1])))
+            scored.append((missing, k, b * axis))
+        scored.sort(key=lambda r: r[0])
+        pending[ti] = (sel, scored)
+    # pass 1: trails whose best alignment is clear; pass 2: direction from the resolved neighbours
+    resolved = {}
+    for ti, (sel, scored) in pending.items():
+        if len(scored) == 1 or scored[1][0] >= scored[0][0] + margin:
+            resolved[ti] = scored[0]
+    if resolved:
+        keys = np.array(list(resolved))
+        tree = cKDTree(centre[keys])
+        vref = np.array([resolved[k][2] for k in keys])
+        for ti, (sel, scored) in pending.items():
+            if ti in resolved:
+                continue
+            _, nb = tree.query(centre[ti], k=min(3, len(keys)))
+            v = np.mean(vref[np.atleast_1d(nb)], axis=0)
+            same = [r for r in scored if r[2] @ v > 0 and 0.75 < np.linalg.norm(r[2]) / np.linalg.norm(v) < 1.33]
+            if same and (len(same) == 1 or same[1][0] >= same[0][0] + margin):
+                resolved[ti] = same[0]
+    for ti, (missing, k, v) in resolved.items():
+        sel = pending[ti][0]
+        opening[sel] = k
+        status[sel] = "assigned"
+        vel[ti] = v
+    t_s = np.where(opening >= 0, t_mid[np.maximum(opening, 0)], np.nan)
+    return Assignment(trail=trail.copy(), opening=opening, t_s=t_s, status=status.astype(str), velocity_mm_s=vel)
