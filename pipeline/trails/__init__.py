@@ -50,7 +50,8 @@ def scan_dashes(plate, camera):
     trail[good] = group_dashes(t["x_mm"][good], t["y_mm"][good], t["angle_deg"][good], length[good],
                                period_s=period, open_s=open_s)
     a = assign_openings(t["x_mm"], t["y_mm"], length, trail, sh,
-                        half_plate_mm=np.asarray(camera.plate_size_mm) / 2)
+                        half_plate_mm=np.asarray(camera.plate_size_mm) / 2,
+                        sigma_mm=float(np.median(np.hypot(t["sigma_x_um"], t["sigma_y_um"]))) / 1000 / np.sqrt(2))
     t["trail"] = a.trail
     t["opening"] = a.opening
     t["t_s"] = a.t_s

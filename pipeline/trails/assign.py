@@ -144,7 +144,8 @@ def group_dashes(x_mm, y_mm, angle_deg, length_mm, *, period_s, open_s, max_angl
     return out
 
 
-def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, speed_tolerance=0.04):
+def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, speed_tolerance=0.04,
+                sigma_mm=0.002):
     """Admissible (openings (n,), a, b) of dashes at sorted positions ``s`` along a trail."""
     K = len(t_mid)
     dt_min = np.min(np.diff(t_mid)) if K > 1 else 1.0
@@ -160,9 +161,22 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                 if b == 0 or abs(abs(b) * open_s - length) > length_tolerance * length:
                     continue
                 a = s0 - b * t_mid[k0]
-                t_pred = (s - a) / b
-                k = np.argmin(np.abs(t_pred[:, None] - t_mid[None, :]), axis=1)
-                if np.any(np.abs(t_pred - t_mid[k]) > time_tolerance * dt_min) or len(np.unique(k)) != len(k):
+                # grow the alignment dash by dash along the motion, refitting a, b as it goes (one pair's
+                # speed alone is too rough for the far end of a long trail)
+                k = np.full(len(s), -1)
+                k[order[0]], k[order[1]] = k0, k1
+                good = True
+                for m in range(2, len(s)):
+                    i = order[m]
+                    t_pred = (s[i] - a) / b
+                    kn = int(np.argmin(np.abs(t_mid - t_pred)))
+                    if abs(t_pred - t_mid[kn]) > time_tolerance * dt_min or kn in k:
+                        good = False
+                        break
+                    k[i] = kn
+                    done = order[: m + 1]
+                    b, a = np.polyfit(t_mid[k[done]], s[done], 1)
+                if not good:
                     continue
                 # refit a, b to all dashes; every dash must then sit on its opening (the speed along a
                 # trail is constant to a part in a thousand: two collinear trails joined would not)
@@ -179,7 +193,9 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                 if len(r) >= 2:
                     tc = 0.5 * (tk[order_t][1:] + tk[order_t][:-1])
                     fit = np.polyval(np.polyfit(tc, r, 1 if len(r) >= 3 else 0), tc)
-                    if np.any(np.abs(r - fit) > speed_tolerance * abs(np.median(r))):
+                    # allowance: the trend's tolerance plus 4 sigma of a step's measured length
+                    allow = speed_tolerance * abs(np.median(r)) + 4 * np.sqrt(2) * sigma_mm / np.diff(tk[order_t])
+                    if np.any(np.abs(r - fit) > allow):
                         continue
                 key = tuple(k.tolist())
                 if key not in seen:
@@ -189,7 +205,7 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
 
 
 def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, time_tolerance=0.2,
-                    length_tolerance=0.35, margin=2, edge_margin_mm=0.2) -> Assignment:
+                    length_tolerance=0.35, margin=2, edge_margin_mm=0.2, sigma_mm=0.002) -> Assignment:
     """The opening of every dash of every trail (see the module docstring), or the reason it is left out.
 
     Parameters
@@ -198,6 +214,7 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
     trail : (N,) trail of each dash (``group_dashes``), -1 none
     shutter_s : (K, 2) openings [open, close], s after DATE-OBS
     half_plate_mm : (2,) half the format: predicted dashes outside it (within ``edge_margin_mm``) are not missed
+    sigma_mm : a dash position's standard error, mm (the allowance of the speed check)
     """
     x, y = np.asarray(x_mm, float), np.asarray(y_mm, float)
     L = np.asarray(length_mm, float)
@@ -224,7 +241,7 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
         order = np.argsort(s)
         sel, s = sel[order], s[order]
         cands = _alignments(s, t_mid, float(np.median(L[sel])), open_s, time_tolerance=time_tolerance,
-                            length_tolerance=length_tolerance)
+                            length_tolerance=length_tolerance, sigma_mm=sigma_mm)
         if not cands:
             status[sel] = "inconsistent"
             continue

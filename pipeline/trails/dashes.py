@@ -12,9 +12,12 @@ Error model of an elongated image: the centroid is a linear function of the
 pixel values over the image's footprint, so with background (grain and scan)
 noise ``sigma_b`` per pixel its covariance is, exactly,
 
-    C = sigma_b^2 / F^2  sum over the footprint of (r - c)(r - c)^T
+    C = sigma_b^2 / F^2  sum over the footprint of v_p (r - c)(r - c)^T
 
-(``F`` the image's signal, ``c`` its centroid): along a dash it grows with the
+(``F`` the image's signal, ``c`` its centroid; ``v_p = 1`` where the image
+stands above the detection threshold, ``1/2 - 1/(2 pi)`` in the wings, where
+the moments clip negative noise at zero, which lets through only that share of
+the noise variance): along a dash it grows with the
 length, across it stays that of a point image. A floor ``sigma_floor_um``
 (emulsion, scanner) is added in quadrature. The table carries
 ``sigma_x_um, sigma_y_um`` and their correlation ``corr_xy``.
@@ -113,7 +116,10 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     ccy = np.r_[0.0, cy][lab]
     dx, dy = cols - ccx, rows - ccy
     mxx, myy, mxy = S(w * dx * dx) / F, S(w * dy * dy) / F, S(w * dx * dy) / F
-    gxx, gyy, gxy = S(dx * dx), S(dy * dy), S(dx * dy)   # geometric sums of the footprint: the error model
+    # the error model: each pixel's noise variance, in units of sigma_b^2: 1 where the image stands clear of
+    # the noise, 1/2 - 1/(2 pi) in the wings, where the clip at zero (w above) halves what noise gets through
+    vp = np.where(sm > threshold_sigma * noise_sm, 1.0, 0.5 - 0.5 / np.pi).astype(np.float32)
+    gxx, gyy, gxy = S(vp * dx * dx), S(vp * dy * dy), S(vp * dx * dy)
     npix = S(np.ones_like(w))
     # principal axes
     tr, dt = mxx + myy, np.sqrt(np.maximum((mxx - myy) ** 2 / 4 + mxy**2, 0.0))

@@ -1,0 +1,118 @@
+"""Fixed-camera scans: dashes detected, grouped into trails, each assigned its shutter opening or left out;
+the scan reduced with per-image epochs against the simulator's truth."""
+import json
+
+import numpy as np
+import pytest
+from astropy.table import Table
+from scipy.spatial import cKDTree
+
+from pipeline.cli import main
+from pipeline.simulate import simulate_series
+from pipeline.simulate.config import SERIES_DIR
+from pipeline.trails.assign import assign_openings, group_dashes
+from pipeline.truth import compare_plate
+
+# 10 openings of 2 s, every 5 s, the regular sequence's 4th (index 3) closed: a time mark
+SHUTTER = np.array([[t - 1.0, t + 1.0] for t in (-25.0, -20.0, -15.0, -5.0, 0.0, 5.0, 10.0, 15.0, 20.0, 25.0)])
+T_MID = SHUTTER.mean(axis=1)
+
+
+def _trail(p0, v, openings, rng, noise_mm=0.001):
+    """Dashes of one trail: position p0 + v t at the given openings; length |v| * 2 s along v."""
+    t = T_MID[openings]
+    xy = np.asarray(p0) + np.outer(t, v) + rng.normal(0, noise_mm, (len(t), 2))
+    ang = np.degrees(np.arctan2(v[1], v[0])) % 180
+    return xy, np.full(len(t), ang), np.full(len(t), 2.0 * np.hypot(*v))
+
+
+def _assign(trails, half=(10.0, 10.0)):
+    xy = np.concatenate([t[0] for t in trails])
+    ang = np.concatenate([t[1] for t in trails])
+    L = np.concatenate([t[2] for t in trails])
+    truth = np.concatenate([np.asarray(o) for o in (t[3] for t in trails)])
+    tr = group_dashes(xy[:, 0], xy[:, 1], ang, L, period_s=5.0, open_s=2.0)
+    a = assign_openings(xy[:, 0], xy[:, 1], L, tr, SHUTTER, half_plate_mm=half)
+    return a, truth, tr
+
+
+def test_full_partial_and_reversed_trails(rng=np.random.default_rng(5)):
+    v = np.array([0.02, 0.005])              # mm/s: 0.1 mm between openings, dashes 0.04 mm long
+    trails = []
+    # full trails inside the format: the skipped opening fixes the sense and the offset
+    for y in (-6.0, -2.0, 2.0, 6.0):
+        ops = list(range(10))
+        trails.append((*_trail((0.0, y), v, ops, rng), ops))
+    # a trail leaving the format on the right after opening 5 (its later dashes would be off the plate)
+    ops = list(range(6))
+    trails.append((*_trail((10.0 - 0.05 - v[0] * T_MID[5] - 0.05, 0.0), v, ops, rng), ops))
+    a, truth, tr = _assign(trails)
+    assert len(np.unique(tr)) == 5
+    assert np.all(a.status == "assigned")
+    assert np.array_equal(a.opening, truth)
+    assert np.allclose(a.t_s, T_MID[truth])
+    assert np.allclose(a.velocity_mm_s[~np.isnan(a.velocity_mm_s[:, 0])], v, atol=2e-4)
+
+
+def test_a_piece_of_trail_that_could_be_anywhere_is_left_out(rng=np.random.default_rng(6)):
+    v = np.array([0.02, 0.0])
+    trails = [(*_trail((0.0, y), v, list(range(10)), rng), list(range(10))) for y in (-5.0, 5.0)]
+    # three dashes in mid-plate without the gap and with no format edge near: its openings are not told
+    ops = [5, 6, 7]
+    trails.append((*_trail((-3.0, 0.0), v, ops, rng), ops))
+    a, truth, tr = _assign(trails)
+    lone = np.arange(len(truth)) >= 20
+    assert np.all(a.status[~lone] == "assigned") and np.array_equal(a.opening[~lone], truth[~lone])
+    assert np.all(a.status[lone] == "ambiguous") and np.all(a.opening[lone] == -1)
+    assert np.all(np.isnan(a.t_s[lone]))
+
+
+def test_two_collinear_trails_are_not_joined_into_a_wrong_one(rng=np.random.default_rng(7)):
+    v = np.array([0.02, 0.0])
+    # star A's last three openings right before star B's first four, 1.3 steps apart
+    a_ops, b_ops = [7, 8, 9], [0, 1, 2, 3]
+    xa = _trail((0.0, 0.0), v, a_ops, rng)
+    xb = _trail((xa[0][-1, 0] + 0.13 - v[0] * T_MID[0], 0.0), v, b_ops, rng)
+    a, truth, tr = _assign([(*xa, a_ops), (*xb, b_ops)])
+    # whatever the grouping, no dash gets a wrong opening
+    ok = a.opening >= 0
+    assert np.array_equal(a.opening[ok], truth[ok])
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    root = tmp_path_factory.mktemp("trailscan")
+    simulate_series(SERIES_DIR / "test-trail-scan.yaml", root / "data")
+    # the plate's true distortion has degree 5: fixed here so that the check is of the trails, not of the
+    # degree rule (which on ~2000 images tries up to the camera's maximum)
+    assert main(["reduce", str(root / "data" / "plates" / "tts-001.fits"), "--degree", "5",
+                 "--out", str(root / "out")]) == 0
+    return root
+
+
+def test_every_assigned_dash_has_its_true_opening(scan):
+    stars = Table.read(scan / "out" / "tts-001" / "stars.ecsv")
+    truth = Table.read(scan / "data" / "truth" / "tts-001_stars.ecsv")
+    d, j = cKDTree(np.c_[truth["x_true_mm"], truth["y_true_mm"]]).query(np.c_[stars["x_mm"], stars["y_mm"]])
+    assigned = np.asarray(stars["assignment"]) == "assigned"
+    real = d < 0.05                               # (a dash blended with another star may sit 25 um off)
+    n_ok = np.sum(assigned & real & (np.asarray(stars["opening"]) == np.asarray(truth["opening"])[j]))
+    print(f"dashes detected {len(stars)}, assigned {assigned.sum()}, right {n_ok}, "
+          f"left out {np.sum(np.asarray(stars['left_out']))}, true dashes {len(truth)}")
+    assert n_ok == assigned.sum()                 # every assigned dash is a real one with its right opening
+    assert assigned.sum() >= 0.8 * len(stars)
+    assert np.allclose(np.asarray(stars["t_s"])[assigned], np.asarray(truth["t_s"])[j][assigned])
+    sol = json.loads((scan / "out" / "tts-001" / "solution.json").read_text())
+    assert sol["trails"]["dashes"]["assigned"] == assigned.sum()
+
+
+def test_scan_reduces_to_the_truth(scan):
+    row = compare_plate(scan / "out" / "tts-001", scan / "data" / "truth")
+    assert row["parity_ok"]
+    assert max(abs(row["c_err_sigma"]), abs(row["x0_err_sigma"]), abs(row["y0_err_sigma"])) <= 3.5
+    assert row["curve_err_um"] <= 0.5
+    assert abs(row["rms_ratio"] - 1) <= 0.15
+    # the error model of the dashes: standardised residuals of about unit scatter
+    stars = Table.read(scan / "out" / "tts-001" / "stars.ecsv")
+    sol = json.loads((scan / "out" / "tts-001" / "solution.json").read_text())
+    assert 0.7 < np.sqrt(sol["variance_factor"]) < 1.4
