@@ -110,3 +110,22 @@ def test_table_interface_and_epochs():
         parse_epochs("a:b")
     with pytest.raises(ValueError, match="columns sigma_dec"):
         fit_pass_table(Table({"t_s": t, "ra_deg": ra, "dec_deg": dec, "sigma_ra_cosdec": s}), [0.0])
+
+
+def test_simulated_pass_images_lie_on_the_plate_model():
+    """The simulator's satellite: its true directions give its true plate positions through pipeline.model."""
+    from pipeline import model
+    from pipeline.config import load_camera
+    from pipeline.places import enu_vectors
+    from pipeline.simulate.trails import satellite_pass
+
+    cam = load_camera("test-small")
+    truth = {"axis_az_deg": 200.0, "axis_alt_deg": 55.0, "swing_deg": 30.0, "c_mm": 100.01, "x0_mm": 0.01,
+             "y0_mm": -0.02, "parity": -1, "R_cm": 2.5, "A": [0.15, -2e-3]}
+    sat = satellite_pass(truth, cam, np.linspace(-60, 60, 40), np.random.default_rng(1), sigma_um=2.0)
+    assert len(sat["t_s"]) >= 30
+    p = np.r_[model.pack(np.radians(200.0), np.radians(55.0), np.radians(30.0), 100.01, 0.01, -0.02), 0.15, -2e-3]
+    x, y = model.project(p, enu_vectors(sat["az_deg"], sat["alt_deg"]), -1, 2.5)
+    assert np.allclose(x, sat["x_true_mm"], atol=1e-9) and np.allclose(y, sat["y_true_mm"], atol=1e-9)
+    d = np.r_[sat["x_mm"] - sat["x_true_mm"], sat["y_mm"] - sat["y_true_mm"]] * 1000
+    assert 1.4 < np.std(d) < 2.8

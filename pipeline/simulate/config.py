@@ -95,7 +95,8 @@ DEFAULTS = {
               "faint_density": 0.3, "fog_density": [0.35, 0.12], "density_limit": 2.2,
               "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1},
     # fixed-camera plates (kind: trails), pipeline/simulate/trails.py
-    "trails": {"n_openings": 25, "period_s": 2.0, "open_s": 0.2, "skip": [7], "give_trail": True},
+    "trails": {"n_openings": 25, "period_s": 2.0, "open_s": 0.2, "skip": [7], "give_trail": True,
+               "pass_images": 0, "pass_sigma_um": 2.0},
     "plates": None,
 }
 

@@ -287,6 +287,36 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
     return f"{name}.fits"
 
 
+def _write_pass(tmp: Path, truth: dict, cfg: dict, camera: Camera, index: int, openings) -> None:
+    """A satellite pass across a fixed-camera plate (config ``trails.pass_images``), with its truth."""
+    from astropy.time import Time, TimeDelta
+
+    from pipeline.simulate import trails
+
+    tc = cfg["trails"]
+    if tc["pass_images"] <= 0:
+        return
+    rng = np.random.default_rng([int(cfg["seed"]), index, 5])
+    t = np.round(np.linspace(openings[0, 0], openings[-1, 1], int(tc["pass_images"])), 4)
+    sat = trails.satellite_pass(truth, camera, t, rng, sigma_um=tc["pass_sigma_um"])
+    name = truth["plate"]
+    n = len(sat["t_s"])
+    (tmp / "targets").mkdir(exist_ok=True)
+    np.savetxt(tmp / "targets" / f"{name}.csv",
+               np.column_stack([sat["x_mm"], sat["y_mm"], sat["t_s"], sat["sigma_um"], sat["sigma_um"],
+                                np.arange(1, n + 1)]),
+               delimiter=",", fmt=["%.5f", "%.5f", "%.4f", "%.3f", "%.3f", "%d"],
+               header="x_mm,y_mm,t_s,sigma_x_um,sigma_y_um,id", comments="")
+    t0 = Time(truth["epoch_utc"], scale="utc")
+    radec = [sky.axis_radec(a, h, (t0 + TimeDelta(dt, format="sec")).isot, truth["site"], truth["weather"],
+                            camera.wavelength_um) for a, h, dt in zip(sat["az_deg"], sat["alt_deg"], sat["t_s"])]
+    cols = {"id": np.arange(1, n + 1), **{k: sat[k] for k in ("t_s", "x_true_mm", "y_true_mm", "x_mm", "y_mm",
+                                                              "az_deg", "alt_deg")},
+            "ra_deg": np.array([r[0] for r in radec]), "dec_deg": np.array([r[1] for r in radec])}
+    _write_stars_ecsv(tmp / "truth" / f"{name}_pass.ecsv", cols, {"plate": name, "kind": "satellite pass"})
+    truth["satellite_pass"] = {"n_images": n, "sigma_um": tc["pass_sigma_um"], "targets": f"targets/{name}.csv"}
+
+
 def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
     """A fixed-camera star list (columns t_s, trail) with its truth (pipeline/simulate/trails.py)."""
     from pipeline.simulate import trails
@@ -339,6 +369,7 @@ def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, ind
         "n_spurious": int(rows["spurious"].sum()), "n_outliers": int(rows["outlier"].sum()),
     })
     _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trails"})
+    _write_pass(tmp, truth, cfg, camera, index, openings)
     return f"{name}.csv"
 
 
@@ -394,6 +425,7 @@ def _write_trail_scan(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera,
         "artefacts": {"dust": info["dust"], "hairs": []}, "density_limit": im["density_limit"],
     })
     _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trail_scan"})
+    _write_pass(tmp, truth, cfg, camera, index, openings)
     return f"{name}.fits"
 
 
@@ -403,7 +435,9 @@ def _catalog_spec(cfg: dict) -> str:
 
 def _move_into(tmp: Path, out: Path, stale: list[Path]) -> None:
     """Move every file of ``tmp`` into ``out`` (same file system: atomic per file)."""
-    for sub in ("plates", "truth"):
+    for sub in ("plates", "truth", "targets"):  # targets: a fixed camera's satellite pass
+        if sub == "targets" and not (tmp / sub).is_dir():
+            continue
         (out / sub).mkdir(parents=True, exist_ok=True)
         for f in sorted((tmp / sub).iterdir()):
             os.replace(f, out / sub / f.name)

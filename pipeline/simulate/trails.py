@@ -16,6 +16,13 @@ The series config's section ``trails`` (defaults in :data:`DEFAULTS`)::
       open_s: 0.2          # each opening's length
       skip: [7]            # indices (0-based) of the regular sequence left closed
       give_trail: true     # the star list carries the measurer's ``trail`` column
+      pass_images: 0       # > 0: a satellite crosses the field, this many images over the exposure
+      pass_sigma_um: 2.0   # their measuring error per coordinate
+
+The pass goes to ``DIR/targets/<plate>.csv`` (a ``measure`` targets file:
+``x_mm, y_mm, t_s, sigma_x_um, sigma_y_um, id``) and its truth to
+``DIR/truth/<plate>_pass.ecsv`` (true observed ``az_deg, alt_deg`` and the
+ICRS ``ra_deg, dec_deg`` a star seen there would have, from astropy).
 
 ``DATE-OBS`` is the middle of the sequence (the reference epoch); ``t_s`` is
 seconds after it.
@@ -29,7 +36,8 @@ from astropy.time import Time, TimeDelta
 
 from pipeline.simulate import geometry, sky
 
-DEFAULTS = {"n_openings": 25, "period_s": 2.0, "open_s": 0.2, "skip": [7], "give_trail": True}
+DEFAULTS = {"n_openings": 25, "period_s": 2.0, "open_s": 0.2, "skip": [7], "give_trail": True,
+            "pass_images": 0, "pass_sigma_um": 2.0}
 
 
 def shutter_openings(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -190,3 +198,42 @@ def render_trail_scan(cols_rows, mag, size_mm, mag_limit, cfg: dict, rng, chunk:
         value = top * trans if cfg["polarity"] == "negative" else top * (1.0 - trans)
         counts[r0:r0 + 512] = np.clip(np.rint(value), 0, 65535).astype(np.uint16)
     return counts, {"shape": shape, "fog": fog, "dust": specks, "length_px": length, "sigma_px": sigma}
+
+
+def satellite_pass(truth: dict, camera, t_s, rng, *, sigma_um: float):
+    """A satellite crossing the fixed camera's field: its images at epochs ``t_s`` with true directions.
+
+    The path runs from one side of the format to the other along a great circle of the horizon
+    frame with a gentle curvature (the satellite's apparent path), drawn at random from ``rng``.
+
+    Returns
+    -------
+    dict of (M,) arrays
+        ``t_s``, ``az_deg``, ``alt_deg`` (true observed directions, as a star would be seen there),
+        ``x_true_mm, y_true_mm`` (per the plate model), ``x_mm, y_mm`` (measured, ``sigma_um`` per
+        coordinate), ``sigma_um``; only the images on the format.
+    """
+    w, u, v = geometry.camera_frame(truth["axis_az_deg"], truth["axis_alt_deg"], truth["swing_deg"])
+    hx, hy = 0.5 * camera.plate_size_mm[0], 0.5 * camera.plate_size_mm[1]
+    c = truth["c_mm"]
+    y0, y1 = rng.uniform(-0.6, 0.6, 2) * hy
+    bow = rng.uniform(-0.15, 0.15) * hy
+    t = np.asarray(t_s, float)
+    tau = (t - t.min()) / max(t.max() - t.min(), 1e-9)          # 0..1 over the pass
+    xi = (-0.85 + 1.7 * tau) * hx
+    # a smooth, slightly accelerating path (not exactly any polynomial of the fit)
+    xi = xi + 0.05 * hx * np.sin(np.pi * tau)
+    eta = y0 + (y1 - y0) * tau + 4 * bow * tau * (1 - tau)
+    e = c * w[None, :] + xi[:, None] * u[None, :] + truth["parity"] * eta[:, None] * v[None, :]
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    az, alt = geometry.az_alt_of(e)
+    x, y, _ = geometry.project(
+        e, az0_deg=truth["axis_az_deg"], alt0_deg=truth["axis_alt_deg"], swing_deg=truth["swing_deg"],
+        c_mm=c, x0_mm=truth["x0_mm"], y0_mm=truth["y0_mm"], parity=truth["parity"], R_cm=truth["R_cm"],
+        A=truth["A"], terms=truth.get("plate_terms"))
+    on = (np.abs(x) < hx) & (np.abs(y) < hy)
+    n = int(on.sum())
+    xm = x[on] + rng.standard_normal(n) * sigma_um / 1000.0
+    ym = y[on] + rng.standard_normal(n) * sigma_um / 1000.0
+    return {"t_s": t[on], "az_deg": az[on], "alt_deg": alt[on], "x_true_mm": x[on], "y_true_mm": y[on],
+            "x_mm": np.round(xm, 5), "y_mm": np.round(ym, 5), "sigma_um": np.full(n, float(sigma_um))}
