@@ -25,7 +25,7 @@ length, across it stays that of a point image. A floor ``sigma_floor_um``
 Detection: background by block medians, a Gaussian-smoothed threshold at
 ``threshold_sigma`` times the smoothed noise, connected components
 (``scipy.ndimage.label``), each footprint grown by ``grow_px`` pixels
-(``skimage.segmentation.expand_labels``) for the moments.
+(a maximum filter of the labels) for the moments.
 """
 from __future__ import annotations
 
@@ -79,8 +79,6 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
         ``length_um`` (the motion during the opening), ``width_px`` (sigma across), ``angle_deg``
         (the long axis, from +x towards +y, in [0, 180)), ``edge``, ``artefact``.
     """
-    from skimage.segmentation import expand_labels
-
     a = np.asarray(image, dtype=np.float32)
     if a.ndim != 2:
         raise ValueError(f"expected a 2-D scan, got shape {a.shape}")
@@ -89,7 +87,7 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     if polarity not in ("negative", "positive"):
         raise ValueError(f"polarity must be negative, positive or auto, got {polarity!r}")
     sig = _background(a, box) - a if polarity == "negative" else a - _background(a, box)
-    sm = ndimage.gaussian_filter(sig, 1.0)
+    sm = ndimage.gaussian_filter(sig, 1.0, output=np.float32)
     mad = lambda v: 1.4826 * np.median(np.abs(v - np.median(v)))  # noqa: E731
     sample = (slice(None, None, 3), slice(None, None, 3))
     noise_sm = mad(sm[sample])
@@ -97,30 +95,44 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     lab, n = ndimage.label(sm > threshold_sigma * noise_sm)
     if n == 0:
         return _empty()
-    size = ndimage.sum_labels(np.ones_like(sm), lab, np.arange(1, n + 1))
+    size = np.bincount(lab.ravel(), minlength=n + 1)[1:]
     keep = np.flatnonzero(size >= min_pixels) + 1
     remap = np.zeros(n + 1, np.int64)
     remap[keep] = np.arange(1, len(keep) + 1)
-    lab = expand_labels(remap[lab], grow_px)
+    lab = remap[lab].astype(np.int32)
+    # grow each footprint into the background by grow_px (a maximum filter: light on memory; where two
+    # images' wings meet, the higher label takes the pixel)
+    grown = ndimage.maximum_filter(lab, size=2 * grow_px + 1)
+    lab = np.where(lab > 0, lab, grown)
+    del grown
     m = len(keep)
     if m == 0:
         return _empty()
-    idx = np.arange(1, m + 1)
-    w = np.clip(sig, 0.0, None)
-    rows, cols = np.indices(a.shape, dtype=np.float32)
-    S = lambda v: ndimage.sum_labels(v, lab, idx)  # noqa: E731
-    F = S(w)
-    cx, cy = S(w * cols) / F, S(w * rows) / F
-    # central second moments without cancellation: about each label's centroid
-    ccx = np.r_[0.0, cx][lab]
-    ccy = np.r_[0.0, cy][lab]
-    dx, dy = cols - ccx, rows - ccy
-    mxx, myy, mxy = S(w * dx * dx) / F, S(w * dy * dy) / F, S(w * dx * dy) / F
-    # the error model: each pixel's noise variance, in units of sigma_b^2: 1 where the image stands clear of
-    # the noise, 1/2 - 1/(2 pi) in the wings, where the clip at zero (w above) halves what noise gets through
-    vp = np.where(sm > threshold_sigma * noise_sm, 1.0, 0.5 - 0.5 / np.pi).astype(np.float32)
-    gxx, gyy, gxy = S(vp * dx * dx), S(vp * dy * dy), S(vp * dx * dy)
-    npix = S(np.ones_like(w))
+    nr, nc = a.shape
+    thr = threshold_sigma * noise_sm
+    cx, cy, F, mxx, myy, mxy, gxx, gyy, gxy, npix = (np.zeros(m) for _ in range(10))
+    edge = np.zeros(m, bool)
+    # one image at a time over its bounding box: memory of the scan's size only for the label image
+    for k, sl in enumerate(ndimage.find_objects(lab)):
+        if sl is None:
+            continue
+        own = lab[sl] == k + 1
+        w = np.where(own, np.clip(sig[sl], 0.0, None), 0.0).astype(np.float64)
+        r, c = np.mgrid[sl[0], sl[1]]
+        f = w.sum()
+        if not f > 0:
+            continue
+        x0, y0 = (w * c).sum() / f, (w * r).sum() / f
+        dx, dy = c - x0, r - y0
+        # the error model: each pixel's noise variance in units of sigma_b^2: 1 where the image stands
+        # clear of the noise, 1/2 - 1/(2 pi) in the wings, where the clip at zero lets only that through
+        vp = np.where(sm[sl] > thr, 1.0, 0.5 - 0.5 / np.pi) * own
+        cx[k], cy[k], F[k] = x0, y0, f
+        mxx[k], myy[k], mxy[k] = (w * dx * dx).sum() / f, (w * dy * dy).sum() / f, (w * dx * dy).sum() / f
+        gxx[k], gyy[k], gxy[k] = (vp * dx * dx).sum(), (vp * dy * dy).sum(), (vp * dx * dy).sum()
+        npix[k] = own.sum()
+        edge[k] = sl[0].start == 0 or sl[1].start == 0 or sl[0].stop == nr or sl[1].stop == nc
+    ok = F > 0
     # principal axes
     tr, dt = mxx + myy, np.sqrt(np.maximum((mxx - myy) ** 2 / 4 + mxy**2, 0.0))
     l1, l2 = tr / 2 + dt, np.maximum(tr / 2 - dt, 0.0)
@@ -128,12 +140,10 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     length_px = np.sqrt(12.0 * np.maximum(l1 - l2, 0.0))
     width_px = np.sqrt(l2)
     px, py = float(pixsize_um[0]), float(pixsize_um[1])
-    var_x = noise**2 * gxx / F**2 * px**2 + sigma_floor_um**2
-    var_y = noise**2 * gyy / F**2 * py**2 + sigma_floor_um**2
-    cov = noise**2 * gxy / F**2 * px * py
-    nr, nc = a.shape
-    sl = ndimage.find_objects(lab)
-    edge = np.array([s[0].start == 0 or s[1].start == 0 or s[0].stop == nr or s[1].stop == nc for s in sl])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var_x = noise**2 * gxx / F**2 * px**2 + sigma_floor_um**2
+        var_y = noise**2 * gyy / F**2 * py**2 + sigma_floor_um**2
+        cov = noise**2 * gxy / F**2 * px * py
     t = Table()
     t["x_mm"] = (cx - (nc - 1) / 2.0) * px / 1000.0
     t["y_mm"] = (cy - (nr - 1) / 2.0) * py / 1000.0
@@ -148,6 +158,7 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     t["npix"] = npix.astype(np.int64)
     t["edge"] = edge
     t["artefact"] = (width_px < min_width_px) | (length_px > max_length_px)
+    t = t[ok]
     for col, unit in (("x_mm", "mm"), ("y_mm", "mm"), ("sigma_x_um", "um"), ("sigma_y_um", "um"),
                       ("length_um", "um"), ("width_px", "pix"), ("angle_deg", "deg")):
         t[col].unit = unit
