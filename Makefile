@@ -9,7 +9,7 @@ CATALOG := catalogs/data/hip2.npz
 export PYTHONDONTWRITEBYTECODE := 1
 export MPLBACKEND := Agg
 
-.PHONY: all venv catalog demo test bench clean reduce series simulate design
+.PHONY: all venv catalog demo demo-ballistic test bench clean reduce series simulate design
 
 all: demo
 
@@ -87,6 +87,19 @@ demo: $(STAMP) $(CATALOG) $(DEMO_STAMP)
 	@echo "Plate reports:  out/demo/plates/<plate>/report.html  (solution.json, stars.ecsv beside them)"
 	@echo "Series report:  out/demo/series/report.html  (series.json, series.csv, series.parquet, distortion.yaml)"
 	@echo "With the pooled distortion held fixed: out/demo/plates-fixed/<plate>/report.html"
+	@$(MAKE) --no-print-directory demo-ballistic
+
+# A fixed (ballistic) camera: a star list of chopped trails and a scan of dashes, per-image epochs
+# (docs/trails.md); the satellite pass's targets are in data/demo-ballistic/targets/.
+BALLISTIC_DATA := data/demo-ballistic
+$(BALLISTIC_DATA)/.simulated: configs/series/demo-ballistic.yaml $(wildcard pipeline/simulate/*.py) | $(STAMP) $(CATALOG)
+	$(PY) -m pipeline simulate configs/series/demo-ballistic.yaml --out $(BALLISTIC_DATA)
+	@touch $@
+
+demo-ballistic: $(STAMP) $(CATALOG) $(BALLISTIC_DATA)/.simulated
+	@$(MAKE) --no-print-directory -k -j2 reduce PLATES=$(BALLISTIC_DATA)/plates OUT=out/demo-ballistic
+	@$(PY) -m pipeline truth out/demo-ballistic --truth $(BALLISTIC_DATA)/truth
+	@echo "Fixed-camera reports: out/demo-ballistic/<plate>/report.html (per-trail residuals in solution.json)"
 
 # Pre-analysis: Efendic's measured-distance control of a stereo pair, and a plate of the demo camera.
 design: $(STAMP) $(CATALOG)
@@ -107,4 +120,4 @@ bench: $(STAMP) $(CATALOG) $(PEERS)
 	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf build out data/demo *.egg-info
+	rm -rf build out data/demo data/demo-ballistic *.egg-info

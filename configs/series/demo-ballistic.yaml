@@ -1,0 +1,56 @@
+# The ballistic demo: a fixed camera (the 60 mm test camera, to keep the scan small): one star list of chopped
+# trails and one scan of dashes, each crossed by a satellite pass. See pipeline/simulate/trails.py.
+name: demo-ballistic
+seed: 19660912
+camera: test-small
+catalog: hipparcos
+site:
+  name: Zimmerwald
+  lat_deg: 46.8772
+  lon_deg: 7.4652
+  elevation_m: 951.3
+epochs:
+  start: "1975-01-01"
+  end: "1977-12-31"
+  local_hours: [20.0, 27.0]
+weather:
+  pressure_hpa: [905.0, 6.0]
+  temperature_c: [7.0, 7.0]
+  humidity_pct: [70.0, 15.0]
+axis:
+  az_deg: [0.0, 360.0]
+  alt_deg: [45.0, 85.0]
+  swing_deg: [0.0, 360.0]
+  parity: [1, -1]
+  approx_error_deg: 1.0
+camera_constant:
+  temp_coeff_um_per_c: 2.0
+  ref_temperature_c: 10.0
+  std_um: 8.0
+principal_point:
+  std_um: 20.0
+distortion:
+  A: [0.15, -2.0e-3]              # um/cm^3, um/cm^5 (R = 2.5 cm): ~6 um at the plate corner
+  plate_std: [5.0e-3, 1.0e-4]
+starlist:
+  noise_um: 1.5
+  missing_fraction: 0.05
+  spurious_fraction: 0.03
+  outlier_fraction: 0.01
+  outlier_um: [15.0, 60.0]
+image:
+  pixel_size_um: 20.0
+  polarity: negative
+  dust: 6
+  hairs: 1
+trails:
+  n_openings: 11
+  period_s: 40.0
+  open_s: 12.0
+  skip: [3]
+  give_trail: true
+  pass_images: 40
+  pass_sigma_um: 2.0
+plates:
+  - {name: ballistic-list, kind: trails, az_deg: 160.0, alt_deg: 55.0}
+  - {name: ballistic-scan, kind: trail_scan, az_deg: 200.0, alt_deg: 50.0}
