@@ -50,6 +50,7 @@ class PlateMeta:
     exptime_s: float | None = None
     tracking: str = "sidereal"     # "fixed": a ballistic camera, stars trail (plate-io.md)
     shutter_s: np.ndarray | None = None  # (K, 2) openings [open, close], s after DATE-OBS
+    orientation_sets: list | None = None  # [[t0_s, t1_s], ...]: a separate orientation per interval
 
     def to_dict(self) -> dict:
         return {
@@ -147,6 +148,15 @@ def parse_keywords(keys: dict, source, *, image: bool) -> PlateMeta:
         meta.tracking = mode
     if "SHUTTER" in k:
         meta.shutter_s = parse_shutter(k["SHUTTER"], src)
+    if "ORIENTATION_SETS" in k:
+        sets = k["ORIENTATION_SETS"]
+        try:
+            a = np.asarray(sets, dtype=float)
+        except (TypeError, ValueError):
+            a = np.zeros((0, 3))
+        if a.ndim != 2 or a.shape[1] != 2 or len(a) < 2 or not np.all(np.isfinite(a)) or np.any(a[:, 1] < a[:, 0]):
+            raise PlateError(src, "orientation_sets must be two or more [from_s, to_s] intervals of t_s")
+        meta.orientation_sets = a.tolist()
     return meta
 
 

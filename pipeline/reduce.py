@@ -205,6 +205,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     if "t_s" in stars.colnames:
         _epoch_columns(table, meta, solution)
+    if meta.orientation_sets:
+        solution["orientation_sets"] = _orientation_sets(meta, stars, det, obs, fit)
     solution["certificate"] = cert
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
 
@@ -224,6 +226,24 @@ def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis)
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"identification failed: {exc}") from None
     return m.catalog, m.places, m.ident
+
+
+def _orientation_sets(meta, stars, det, obs, fit):
+    """Separate orientations per set of exposures (sidecar ``orientation_sets``), common c, x0, y0, A."""
+    from pipeline.trails import sets
+
+    if "t_s" not in stars.colnames:
+        raise PlateError(meta.source, "orientation_sets need the images' epochs (column t_s)")
+    k = sets.set_index(np.asarray(stars["t_s"], float)[det], meta.orientation_sets)
+    if np.any(k < 0):
+        t_bad = float(np.asarray(stars["t_s"], float)[det][np.flatnonzero(k < 0)[0]])
+        raise PlateError(meta.source, f"an image at t_s = {t_bad} s lies in none of the orientation_sets")
+    if len(np.unique(k[fit.used])) != len(meta.orientation_sets):
+        raise PlateError(meta.source, "an orientation set holds no used image")
+    res = sets.fit_orientation_sets(obs, k, fit.params, fit.parity, fit.R_cm, used=fit.used, A_fixed=fit.A_fixed,
+                                    terms=fit.terms)
+    res["intervals_s"] = meta.orientation_sets
+    return res
 
 
 def _epoch_columns(table, meta, solution):
