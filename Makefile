@@ -90,7 +90,7 @@ demo: $(STAMP) $(CATALOG) $(DEMO_STAMP)
 	@$(MAKE) --no-print-directory demo-ballistic
 
 # A fixed (ballistic) camera: a star list of chopped trails and a scan of dashes, per-image epochs
-# (docs/trails.md); the satellite pass's targets are in data/demo-ballistic/targets/.
+# (docs/trails.md); each crossed by a satellite pass, measured and interpolated (measure --fit-pass).
 BALLISTIC_DATA := data/demo-ballistic
 $(BALLISTIC_DATA)/.simulated: configs/series/demo-ballistic.yaml $(wildcard pipeline/simulate/*.py) | $(STAMP) $(CATALOG)
 	$(PY) -m pipeline simulate configs/series/demo-ballistic.yaml --out $(BALLISTIC_DATA)
@@ -99,7 +99,11 @@ $(BALLISTIC_DATA)/.simulated: configs/series/demo-ballistic.yaml $(wildcard pipe
 demo-ballistic: $(STAMP) $(CATALOG) $(BALLISTIC_DATA)/.simulated
 	@$(MAKE) --no-print-directory -k -j2 reduce PLATES=$(BALLISTIC_DATA)/plates OUT=out/demo-ballistic
 	@$(PY) -m pipeline truth out/demo-ballistic --truth $(BALLISTIC_DATA)/truth
+	@for p in ballistic-list ballistic-scan; do \
+	  $(PY) -m pipeline measure out/demo-ballistic/$$p $(BALLISTIC_DATA)/targets/$$p.csv --fit-pass \
+	    --at=-200:200:50 --out out/demo-ballistic/$$p-pass.ecsv || exit 1; done
 	@echo "Fixed-camera reports: out/demo-ballistic/<plate>/report.html (per-trail residuals in solution.json)"
+	@echo "Satellite passes at -200:200:50 s: out/demo-ballistic/<plate>-pass.ecsv (.cov.npy beside)"
 
 # Pre-analysis: Efendic's measured-distance control of a stereo pair, and a plate of the demo camera.
 design: $(STAMP) $(CATALOG)

@@ -102,9 +102,16 @@ def test_table_interface_and_epochs():
     t = np.linspace(-60, 60, 21)
     s = np.full(len(t), 1.5)
     ra, dec = _observe(rng, t, s, s, np.zeros(len(t)))
-    out, fit = fit_pass_table(Table({"t_s": t, "ra_deg": ra, "dec_deg": dec, "sigma_ra_cosdec": s,
+    out, fit, cov = fit_pass_table(Table({"t_s": t, "ra_deg": ra, "dec_deg": dec, "sigma_ra_cosdec": s,
                                      "sigma_dec": s}), parse_epochs("-30:30:15"))
     assert list(out["t_s"]) == [-30, -15, 0, 15, 30] and out.meta["pass_fit"]["degree"] == fit.degree
+    assert cov.shape == (10, 10)
+    # the full covariance of the images gives the same fit as their sigmas when it is diagonal
+    full = np.diag(np.repeat(s**2, 2))
+    out2, _, _ = fit_pass_table(Table({"t_s": t, "ra_deg": ra, "dec_deg": dec, "sigma_ra_cosdec": s,
+                                       "sigma_dec": s}), [0.0, 15.0], full_cov=full)
+    assert np.allclose(out2["dec_deg"], out["dec_deg"][2:4], atol=1e-12)
+    assert np.allclose(out2["sigma_dec"], out["sigma_dec"][2:4], rtol=1e-9)
     assert parse_epochs("1.5, 2") .tolist() == [1.5, 2.0]
     with pytest.raises(ValueError, match="--at"):
         parse_epochs("a:b")

@@ -21,7 +21,9 @@ def reduced(tmp_path_factory):
     root = tmp_path_factory.mktemp("trails")
     cfg = yaml.safe_load((SERIES_DIR / "test-trails.yaml").read_text())
     cfg["plates"] = [{"name": "tt-001", "kind": "trails", "parity": 1}]
+    cfg["trails"]["pass_images"] = 30          # a satellite crosses the field
     simulate_series(cfg, root / "data")
+    cfg["trails"]["pass_images"] = 0
     # without the measurer's trail column: another field, the other parity
     cfg.update(seed=77, plates=[{"name": "tt-nt", "kind": "trails", "parity": -1}])
     cfg["trails"]["give_trail"] = False
@@ -108,3 +110,32 @@ def test_trail_points_and_openings_closed_form():
     assert regular.tolist() == [0, 2, 3, 4] and np.allclose(openings.mean(axis=1), [-4, 0, 2, 4])
     assert opening_index([0.05, -4.0, 4.0], openings).tolist() == [1, 0, 3]
     assert opening_index([5.0, -1.0, 5.0]).tolist() == [1, 0, 1]
+
+
+def test_satellite_pass_measured_and_interpolated_within_its_errors(reduced):
+    """measure --fit-pass --at: the pass's directions at chosen epochs against the simulator's true ones."""
+    from pipeline.trails.passfit import _basis, _unit
+
+    truth = Table.read(reduced / "data" / "truth" / "tt-001_pass.ecsv")
+    at = np.asarray(truth["t_s"])[1::3]
+    out = reduced / "pass.ecsv"
+    assert main(["measure", str(reduced / "out" / "tt-001"), str(reduced / "data" / "targets" / "tt-001.csv"),
+                 "--fit-pass", "--at=" + ",".join(f"{v:.4f}" for v in at), "--out", str(out)]) == 0
+    o = Table.read(out)
+    cov = np.load(reduced / "pass.cov.npy")
+    assert len(o) == len(at) and cov.shape == (2 * len(at), 2 * len(at))
+    k = [int(np.argmin(np.abs(np.asarray(truth["t_s"]) - t))) for t in o["t_s"]]
+    p1, p2 = _unit(truth["ra_deg"][k], truth["dec_deg"][k]), _unit(o["ra_deg"], o["dec_deg"])
+    e, n = _basis(p1)
+    arc = np.pi / 180 / 3600
+    de, dn = np.sum((p2 - p1) * e, axis=1) / arc, np.sum((p2 - p1) * n, axis=1) / arc
+    z = np.concatenate([np.linalg.solve(np.linalg.cholesky(cov[2 * i:2 * i + 2, 2 * i:2 * i + 2]), [de[i], dn[i]])
+                        for i in range(len(o))])
+    # one plate: the epochs share the orientation's error, so this is one draw, not a Monte Carlo
+    # (tests/test_passfit.py is); it must still be of the order of one
+    assert 0.4 < np.sqrt(np.mean(z**2)) < 2.0
+    assert np.sqrt(np.mean(de**2 + dn**2) / 2) < 3.0 * np.median(o["sigma_dec"])
+    assert 1 <= o.meta["pass_fit"]["degree"] <= 8
+    # without --at it says so in one line
+    assert main(["measure", str(reduced / "out" / "tt-001"), str(reduced / "data" / "targets" / "tt-001.csv"),
+                 "--fit-pass", "--out", str(out)]) == 2

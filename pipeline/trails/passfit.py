@@ -102,8 +102,8 @@ def _cov_blocks(sig_a, sig_d, corr):
     return c
 
 
-def fit_pass(t_s, ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec, corr_ra_dec=None, *, common_cov=None,
-             max_degree=8, alpha=0.01) -> PassFit:
+def fit_pass(t_s, ra_deg, dec_deg, sigma_ra_cosdec=None, sigma_dec=None, corr_ra_dec=None, *, common_cov=None,
+             full_cov=None, max_degree=8, alpha=0.01) -> PassFit:
     """Fit a polynomial in time to a pass's directions, degree by significance (module docstring).
 
     Parameters
@@ -113,6 +113,8 @@ def fit_pass(t_s, ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec, corr_ra_dec=None,
     sigma_ra_cosdec, sigma_dec : (N,) their standard errors, arcsec; corr_ra_dec : (N,) correlations
     common_cov : (2, 2) arcsec^2, optional: the part of every image's error common to all of them (the
         plate's orientation), in the (ra cos dec, dec) frame of the pass's centre
+    full_cov : (2N, 2N) arcsec^2, optional, instead of the sigmas: the full covariance of the images
+        (order ra cos dec, dec per image; ``measure``'s ``DIRECTIONS.cov.npy``)
     max_degree : highest degree tried (and at most N/2 - 1)
     alpha : significance level of the degree tests and of the variance factor's test
     """
@@ -124,14 +126,24 @@ def fit_pass(t_s, ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec, corr_ra_dec=None,
     centre = p.mean(axis=0)
     centre /= np.linalg.norm(centre)
     xi, eta, J = _tangent(p, centre)
-    c = _cov_blocks(np.asarray(sigma_ra_cosdec, float), np.asarray(sigma_dec, float),
-                    np.zeros(n) if corr_ra_dec is None else np.asarray(corr_ra_dec, float))
-    cov_t = J @ c @ J.transpose(0, 2, 1)
-    # full covariance ordered (xi_1..xi_N, eta_1..eta_N)
-    C = np.zeros((2 * n, 2 * n))
     ii = np.arange(n)
-    C[ii, ii], C[n + ii, n + ii] = cov_t[:, 0, 0], cov_t[:, 1, 1]
-    C[ii, n + ii] = C[n + ii, ii] = cov_t[:, 0, 1]
+    if full_cov is not None:
+        F = np.asarray(full_cov, float)
+        if F.shape != (2 * n, 2 * n):
+            raise ValueError(f"full_cov must be {2 * n} x {2 * n}, got {F.shape}")
+        # (ra1, dec1, ra2, ...) -> (xi_1..xi_N, eta_1..eta_N) through each image's Jacobian
+        T = np.zeros((2 * n, 2 * n))
+        T[ii, 2 * ii], T[ii, 2 * ii + 1] = J[:, 0, 0], J[:, 0, 1]
+        T[n + ii, 2 * ii], T[n + ii, 2 * ii + 1] = J[:, 1, 0], J[:, 1, 1]
+        C = T @ F @ T.T
+    else:
+        c = _cov_blocks(np.asarray(sigma_ra_cosdec, float), np.asarray(sigma_dec, float),
+                        np.zeros(n) if corr_ra_dec is None else np.asarray(corr_ra_dec, float))
+        cov_t = J @ c @ J.transpose(0, 2, 1)
+        # full covariance ordered (xi_1..xi_N, eta_1..eta_N)
+        C = np.zeros((2 * n, 2 * n))
+        C[ii, ii], C[n + ii, n + ii] = cov_t[:, 0, 0], cov_t[:, 1, 1]
+        C[ii, n + ii] = C[n + ii, ii] = cov_t[:, 0, 1]
     if common_cov is not None:
         Jc = np.mean(J, axis=0)
         cc = Jc @ np.asarray(common_cov, float) @ Jc.T
@@ -216,11 +228,12 @@ def interpolate_pass(fit: PassFit, at_s):
             "cov": Cs}
 
 
-def fit_pass_table(table, at_s, **kw):
+def fit_pass_table(table, at_s, full_cov=None, **kw):
     """``measure --fit-pass --at EPOCHS``: a directions table (columns ``t_s, ra_deg, dec_deg,
     sigma_ra_cosdec, sigma_dec`` and optionally ``corr_ra_dec``) to the pass's directions at ``at_s``.
 
-    Returns (astropy Table of the interpolated directions, PassFit); the table's meta carries the fit.
+    Returns (astropy Table of the interpolated directions, PassFit, their 2M x 2M covariance in arcsec^2);
+    the table's meta carries the fit.
     """
     from astropy.table import Table
 
@@ -230,14 +243,14 @@ def fit_pass_table(table, at_s, **kw):
         raise ValueError(f"a pass needs columns {', '.join(missing)}")
     corr = np.asarray(table["corr_ra_dec"], float) if "corr_ra_dec" in table.colnames else None
     fit = fit_pass(table["t_s"], table["ra_deg"], table["dec_deg"], table["sigma_ra_cosdec"], table["sigma_dec"],
-                   corr, **kw)
+                   corr, full_cov=full_cov, **kw)
     r = interpolate_pass(fit, at_s)
     out = Table({k: v for k, v in r.items() if k != "cov"})
     for col, unit in (("t_s", "s"), ("ra_deg", "deg"), ("dec_deg", "deg"), ("sigma_ra_cosdec", "arcsec"),
                       ("sigma_dec", "arcsec")):
         out[col].unit = unit
     out.meta["pass_fit"] = fit.to_dict()
-    return out, fit
+    return out, fit, r["cov"]
 
 
 def parse_epochs(text: str) -> np.ndarray:
