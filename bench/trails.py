@@ -2,7 +2,7 @@
 scan's point-image detection (pipeline.detect), time and peak memory of each in its own process.
 
     python bench/trails.py                  # the BC-4-like demo camera, 25 openings: ~2,000 trails
-    python bench/trails.py --mag-limit 8.0  # fewer trails (faster)
+    python bench/trails.py --mag-limit 9.0  # fewer trails (faster)
 
 The scan is simulated once (pipeline.simulate, kind ``trail_scan``) into
 ``bench/out/trails/`` and reused. Each measurement runs in a fresh process on
@@ -47,8 +47,9 @@ def series(mag_limit: float) -> dict:
         "site": {"name": "Zimmerwald", "lat_deg": 46.8772, "lon_deg": 7.4652, "elevation_m": 951.3},
         "epochs": {"start": "1976-01-01", "end": "1976-12-31", "local_hours": [21.0, 26.0]},
         "distortion": {"A": [1.0e-2, -2.0e-5, 2.0e-8], "plate_std": [0.0, 0.0, 0.0]},
-        # dashes ~4 px long (25 um pixels, c = 304.5 mm: 17"/px), 25 openings, one skipped
-        "trails": {"n_openings": 26, "period_s": 14.0, "open_s": 4.5, "skip": [8]},
+        # dashes ~4 px long (25 um pixels, c = 304.5 mm: 17"/px), 25 openings 30 s apart (a bright star's
+        # dashes stay apart), one skipped
+        "trails": {"n_openings": 26, "period_s": 30.0, "open_s": 4.5, "skip": [8]},
         "image": {"pixel_size_um": 25.0, "dust": 12, "hairs": 0},
         "plates": [{"name": "bench-trails", "kind": "trail_scan", "az_deg": 180.0, "alt_deg": 48.0}],
     }
@@ -85,19 +86,28 @@ def _run_points(path, q):
            "n": len(t)})
 
 
+def _guarded(fn, path, q):
+    try:
+        fn(path, q)
+    except Exception as exc:  # reported by the parent, which would otherwise wait for ever
+        q.put({"error": f"{type(exc).__name__}: {exc}"})
+
+
 def _in_process(fn, path):
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=fn, args=(str(path), q))
+    p = ctx.Process(target=_guarded, args=(fn, str(path), q))
     p.start()
     out = q.get()
     p.join()
+    if "error" in out:
+        raise SystemExit(f"bench/trails.py: {out['error']}")
     return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--mag-limit", type=float, default=9.5, help="faintest stars of the bench camera")
+    ap.add_argument("--mag-limit", type=float, default=10.0, help="faintest stars of the bench camera")
     ap.add_argument("--no-points", action="store_true", help="skip the point-image detection")
     args = ap.parse_args(argv)
     from astropy.table import Table

@@ -17,7 +17,7 @@ shortest interval between openings) of a distinct opening and the speed
 agrees with the dashes' length (``|b| open_s`` within ``length_tolerance`` of
 their median length), every dash lies on the fitted motion (a quadratic in
 time from four dashes on: the projection's scale changes along a long trail)
-and the speed from one dash to the next changes smoothly (within
+to its measuring precision, and the speed from one dash to the next changes smoothly (within
 ``speed_tolerance``: two collinear trails joined, or a blend, break it). Each admissible alignment predicts where the trail's
 other openings would have left dashes; those that fall inside the format
 without a dash count against it. The alignment with the fewest such missing
@@ -184,7 +184,9 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                 A = np.c_[np.ones(len(s)), tk] if len(s) < 4 else np.c_[np.ones(len(s)), tk, tk**2]
                 coef = np.linalg.lstsq(A, s, rcond=None)[0]
                 a, b = coef[0], coef[1]
-                if np.any(np.abs(s - A @ coef) > 0.5 * time_tolerance * abs(b) * dt_min):
+                # each dash on the motion to its measuring precision (8 sigma; at least 2 % of a step, the
+                # residual curvature of the fit): a foreign dash where the trail's own was lost is not
+                if np.any(np.abs(s - A @ coef) > max(8.0 * sigma_mm, 0.02 * abs(b) * dt_min)):
                     continue
                 # the speed between consecutive dashes changes smoothly (the scale of the projection
                 # across the trail): a step out of line is two trails joined, or a blend
@@ -218,7 +220,7 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
     """
     x, y = np.asarray(x_mm, float), np.asarray(y_mm, float)
     L = np.asarray(length_mm, float)
-    trail = np.asarray(trail)
+    trail = np.array(trail)
     sh = np.asarray(shutter_s, float)
     t_mid = sh.mean(axis=1)
     open_s = float(np.median(sh[:, 1] - sh[:, 0]))
@@ -276,4 +278,4 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
         status[sel] = "assigned"
         vel[ti] = v
     t_s = np.where(opening >= 0, t_mid[np.maximum(opening, 0)], np.nan)
-    return Assignment(trail=trail.copy(), opening=opening, t_s=t_s, status=status.astype(str), velocity_mm_s=vel)
+    return Assignment(trail=trail, opening=opening, t_s=t_s, status=status.astype(str), velocity_mm_s=vel)
