@@ -20,7 +20,8 @@ def _cmd_reduce(args) -> int:
                                catalog_path=args.catalog, **wcs.reduce_options(args))
             folder = write_reduction(red, args.out)
             s = red.solution
-            print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
+            top = " (max_degree reached)" if s["distortion"].get("selection", {}).get("max_degree_reached") else ""
+            print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}{top}, "
                   f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
         except PipelineError as exc:
             failed += 1
@@ -62,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("series", help="pool the plates of a series into the systematic distortion")
     s.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
     s.add_argument("--camera", help="pool only this camera's plates")
-    s.add_argument("--degree", type=int, help="common degree (default: the one selected most often)")
+    s.add_argument("--degree", type=int, help="common degree (default: Palman's rule on the joint adjustment)")
     s.add_argument("--joint", action="store_true",
                    help="also adjust the series jointly (common distortion; reads each plate's stars.ecsv)")
     s.add_argument("--compare", metavar="DIR_FIXED",
