@@ -392,9 +392,16 @@ def add_star_directions(table, oriented: OrientedPlate, cat=None, epoch=None) ->
     catalogue is visible.
     """
     t_s = np.asarray(table["t_s"], float) if "t_s" in table.colnames else None
+    # a fixed camera's dash with no opening has no epoch (issue 12): no sky place for it
+    no_epoch = ~np.isfinite(t_s) if t_s is not None else np.zeros(len(table), bool)
+    if no_epoch.any():
+        t_s = np.where(no_epoch, 0.0, t_s)
     d = measure(oriented, np.asarray(table["x_mm"], float), np.asarray(table["y_mm"], float),
                 np.asarray(table["sigma_x_um"], float), np.asarray(table["sigma_y_um"], float), t_s)
     s_ra, s_dec, corr = sigmas_arcsec(d.cov_meas_radec + d.orientation_blocks("radec"))
+    if no_epoch.any():
+        for v in (d.ra_deg, d.dec_deg, s_ra, s_dec, corr):
+            v[no_epoch] = np.nan
     table["ra_deg"], table["dec_deg"] = d.ra_deg, d.dec_deg
     table["sigma_ra_cosdec"], table["sigma_dec"], table["corr_ra_dec"] = s_ra, s_dec, corr
     for col, unit in (("ra_deg", "deg"), ("dec_deg", "deg"), ("sigma_ra_cosdec", "arcsec"),

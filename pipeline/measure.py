@@ -116,6 +116,12 @@ def add_parser(subparsers):
     p.add_argument("reduction", metavar="REDUCTION", help="a plate's reduction folder (with solution.json)")
     p.add_argument("targets", metavar="TARGETS", help="CSV/ECSV with x_mm, y_mm (or col, row on a scan)")
     p.add_argument("--out", required=True, help="output table DIRECTIONS.ecsv (the .cov.npy goes beside it)")
+    # a satellite pass (issue 12, pipeline/trails/passfit.py): the targets are its images, each with t_s
+    p.add_argument("--fit-pass", action="store_true",
+                   help="the targets are one pass's images (t_s needed): fit a polynomial in time, degree by "
+                        "significance, and write its directions at --at instead")
+    p.add_argument("--at", metavar="EPOCHS", help="with --fit-pass: seconds after DATE-OBS, 't1,t2,...' or "
+                                                  "'start:stop:step'")
     p.set_defaults(func=run)
     return p
 
@@ -129,6 +135,10 @@ def run(args) -> int:
     oriented, _ = load_reduction(args.reduction)
     targets = read_targets(args.targets, oriented)
     table, cov = directions_table(oriented, targets)
+    if getattr(args, "fit_pass", False):
+        table, cov = _fit_pass(args, table, cov)
+    elif getattr(args, "at", None):
+        raise PipelineError("--at is for --fit-pass")
     out = Path(args.out)
     if out.is_dir():
         raise PipelineError(f"{out}: --out names a folder; give the table's file name")
@@ -147,8 +157,33 @@ def run(args) -> int:
     finally:
         for p in (tmp_t, tmp_c):
             p.unlink(missing_ok=True)
+    if "pass_fit" in table.meta:
+        pf = table.meta["pass_fit"]
+        print(f"{out}: a pass of {len(targets)} images, degree {pf['degree']}, {len(table)} directions at the "
+              f"requested epochs; median sigma {np.median(table['sigma_ra_cosdec']):.3f}\" x "
+              f"{np.median(table['sigma_dec']):.3f}\"")
+        return 0
     n_flag = int((table["outside_format"] | table["extrapolated"]).sum())
     print(f"{out}: {len(table)} directions"
           f"{f', {n_flag} flagged (outside the format or extrapolated)' if n_flag else ''}; "
           f"median sigma {np.median(table['sigma_ra_cosdec']):.3f}\" x {np.median(table['sigma_dec']):.3f}\"")
     return 0
+
+
+def _fit_pass(args, table, cov):
+    """``--fit-pass --at EPOCHS``: the pass's directions at the requested epochs (pipeline/trails/passfit.py)."""
+    from pipeline.trails import passfit
+
+    if "t_s" not in table.colnames:
+        raise PlateError(args.targets, "--fit-pass needs the images' epochs: column t_s")
+    if not args.at:
+        raise PipelineError("--fit-pass needs --at EPOCHS (seconds after DATE-OBS)")
+    try:
+        at = passfit.parse_epochs(args.at)
+        out, _, cov_at = passfit.fit_pass_table(table, at, full_cov=cov)
+    except ValueError as exc:
+        raise PipelineError(f"{args.targets}: {exc}") from None
+    out.meta["description"] = ("a satellite pass's directions at requested epochs: a polynomial in time fitted "
+                               "to its images' ICRS directions (docs/trails.md); sigma_* arcsec, the plate's "
+                               "orientation part included")
+    return out, cov_at

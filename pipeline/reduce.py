@@ -104,6 +104,9 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
     """The measured stars of a plate: its star list, or the detections on its scan."""
     if plate.kind == "starlist":
         t = plate.stars.copy()
+    elif plate.meta.tracking == "fixed":  # a ballistic camera's scan: dashes, trails, openings (issue 12)
+        from pipeline.trails import scan_dashes
+        t = scan_dashes(plate, camera)
     else:
         from pipeline.detect import detect_stars
         t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity)
@@ -145,7 +148,7 @@ def _identify_blind(meta, cam, cat, index, xy, flux, site, weather):
 def _usable(t: Table) -> np.ndarray:
     """Detections that may be stars (artefacts and edge images left out of the identification)."""
     ok = np.ones(len(t), bool)
-    for col in ("artefact", "edge"):
+    for col in ("artefact", "edge", "left_out"):  # left_out: a dash without a confident opening
         if col in t.colnames:
             ok &= ~np.asarray(t[col], bool)
     if "fwhm_px" in t.colnames:  # single bright pixels of a digital sensor (issue 16)
@@ -179,13 +182,21 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     half = np.asarray(cam.plate_size_mm) / 2
     axis = _approximate_axis(meta, site, weather)
     if axis is None:
+        if "t_s" in stars.colnames:
+            raise PlateError(meta.source, "per-image epochs (t_s) need an approximate axis: OBJCTAZ/OBJCTALT or "
+                                          "RA/DEC")
         sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather)
     else:
         az0, alt0, ra0, dec0 = axis
         radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
+        if "t_s" in stars.colnames:  # a fixed camera: the sky turns under it during the exposure
+            radius += 15.05 / 3600.0 * float(np.nanmax(np.abs(np.asarray(stars["t_s"], float))))
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
         if cam.mag_limit is None:  # no depth given: the brightest stars, three per detection (docs/identify.md)
             sub = sub.subset(np.arange(min(len(sub), 3 * len(xy))))
+    if axis is not None and "t_s" in stars.colnames:
+        sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
+    elif axis is not None:
         obs_places = places.observed_places(sub, meta.epoch, site, weather)
         keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
         sub, obs_places = sub.subset(keep), obs_places.subset(keep)
@@ -232,6 +243,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution["distortion"]["selection"] = selection
     if fixed is not None and fixed.get("A_cov") is not None:
         _systematic_part(solution, obs, fit, fixed["A_cov"])
+    if "t_s" in stars.colnames:
+        _epoch_columns(table, meta, solution)
+    if meta.orientation_sets:
+        solution["orientation_sets"] = _orientation_sets(meta, stars, det, obs, fit)
     solution["certificate"] = cert
     solution["error_model"] = emodel
     if fixed and fixed.get("scanner_pattern"):
@@ -245,6 +260,60 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
     files = wcs.reduction_files(solution, table, kind=wcs_kind, scan_header_too=wcs_header)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
+
+
+def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):
+    """Per-image epochs (a fixed camera): identification on the trails, each image at its own t_s."""
+    from pipeline.trails import epochs
+
+    t = stars[usable]
+    trail = np.asarray(t["trail"]) if "trail" in t.colnames else None
+    try:
+        m = epochs.identify_images(np.c_[np.asarray(t["x_mm"], float), np.asarray(t["y_mm"], float)],
+                                   np.asarray(t["t_s"], float), trail,
+                                   np.asarray(t["flux"]) if "flux" in t.colnames else None, field=field,
+                                   epoch=meta.epoch, site=site, weather=weather, camera=cam, half_mm=half,
+                                   axis=axis[:2], min_alt_deg=MIN_ALTITUDE_DEG)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"identification failed: {exc}") from None
+    return m.catalog, m.places, m.ident
+
+
+def _orientation_sets(meta, stars, det, obs, fit):
+    """Separate orientations per set of exposures (sidecar ``orientation_sets``), common c, x0, y0, A."""
+    from pipeline.trails import sets
+
+    if "t_s" not in stars.colnames:
+        raise PlateError(meta.source, "orientation_sets need the images' epochs (column t_s)")
+    k = sets.set_index(np.asarray(stars["t_s"], float)[det], meta.orientation_sets)
+    if np.any(k < 0):
+        t_bad = float(np.asarray(stars["t_s"], float)[det][np.flatnonzero(k < 0)[0]])
+        raise PlateError(meta.source, f"an image at t_s = {t_bad} s lies in none of the orientation_sets")
+    if len(np.unique(k[fit.used])) != len(meta.orientation_sets):
+        raise PlateError(meta.source, "an orientation set holds no used image")
+    res = sets.fit_orientation_sets(obs, k, fit.params, fit.parity, fit.R_cm, used=fit.used, A_fixed=fit.A_fixed,
+                                    terms=fit.terms)
+    res["intervals_s"] = meta.orientation_sets
+    return res
+
+
+def _epoch_columns(table, meta, solution):
+    """t_s, trail, opening in stars.ecsv and the per-trail summary in the solution (issue 12)."""
+    from pipeline.trails import epochs
+
+    if "trail" not in table.colnames:  # one trail per catalogue star, -1 unmatched
+        table["trail"] = np.where(np.asarray(table["catalog_id"]) >= 0, table["catalog_id"], -1)
+    if "opening" not in table.colnames:
+        table["opening"] = epochs.opening_index(table["t_s"], meta.shutter_s)
+    table["t_s"].unit = "s"
+    solution["trails"] = epochs.trail_summary(table)
+    if "assignment" in table.colnames:  # a scan: how many dashes got their opening
+        st, n = np.unique(np.asarray(table["assignment"]), return_counts=True)
+        solution["trails"]["dashes"] = {str(k): int(v) for k, v in zip(st, n)}
+    solution["epochs"] = {"tracking": meta.tracking, "reference": "DATE-OBS", "t_s_min": float(np.nanmin(table["t_s"])),
+                          "t_s_max": float(np.nanmax(table["t_s"])),
+                          "n_openings": int(len(np.unique(np.asarray(table["t_s"])[np.isfinite(table["t_s"])]))),
+                          "shutter_s": meta.shutter_s.tolist() if meta.shutter_s is not None else None}
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):

@@ -103,13 +103,17 @@ DEFAULTS = {
     # the scanner's own pattern (issue 15): a displacement along the scan axis, a sine of the
     # coordinate across it, the same on every plate; peak 0: off
     "scanner": {"axis": "y", "peak_um": 0.0, "wavelength_mm": 40.0, "phase_rad": 0.3},
+    # fixed-camera plates (kind: trails), pipeline/simulate/trails.py
+    "trails": {"n_openings": 25, "period_s": 2.0, "open_s": 0.2, "skip": [7], "give_trail": True,
+               "pass_images": 0, "pass_sigma_um": 2.0},
     "plates": None,
 }
 
 PLATE_KEYS = ("name", "kind", "epoch", "az_deg", "alt_deg", "swing_deg", "parity", "pressure_hpa",
               "temperature_c", "humidity_pct", "c_mm", "x0_mm", "y0_mm", "A",
               "approx_az_deg", "approx_alt_deg")
-KINDS = ("starlist", "image")
+# trails / trail_scan: a fixed camera's chopped star trails as a star list / a scan (simulate/trails.py)
+KINDS = ("starlist", "image", "trails", "trail_scan")
 
 
 def _is_number(v) -> bool:
@@ -247,6 +251,11 @@ def series_from_dict(data: dict, source="<dict>") -> dict:
         raise ConfigError(source, "'image.pixel_size_um' must be positive, 'fwhm_px' and 'fog_density' pairs")
     if cfg["scanner"]["axis"] not in ("x", "y") or cfg["scanner"]["wavelength_mm"] <= 0:
         raise ConfigError(source, "'scanner.axis' must be x or y and 'scanner.wavelength_mm' positive")
+    tr = cfg["trails"]
+    if tr["n_openings"] < 3 or not 0.0 < tr["open_s"] < tr["period_s"]:
+        raise ConfigError(source, "'trails' needs n_openings >= 3 and 0 < open_s < period_s")
+    if any(not (isinstance(k, int) and 0 < k < tr["n_openings"] - 1) for k in tr["skip"]):
+        raise ConfigError(source, "'trails.skip' must list inner opening indices (1 .. n_openings - 2)")
     if len(cfg["epochs"]["local_hours"]) != 2:
         raise ConfigError(source, "'epochs.local_hours' must be [from, to]")
     cfg["source"] = str(source)

@@ -298,13 +298,157 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
     return f"{name}.fits"
 
 
+def _write_pass(tmp: Path, truth: dict, cfg: dict, camera: Camera, index: int, openings) -> None:
+    """A satellite pass across a fixed-camera plate (config ``trails.pass_images``), with its truth."""
+    from astropy.time import Time, TimeDelta
+
+    from pipeline.simulate import trails
+
+    tc = cfg["trails"]
+    if tc["pass_images"] <= 0:
+        return
+    rng = np.random.default_rng([int(cfg["seed"]), index, 5])
+    t = np.round(np.linspace(openings[0, 0], openings[-1, 1], int(tc["pass_images"])), 4)
+    sat = trails.satellite_pass(truth, camera, t, rng, sigma_um=tc["pass_sigma_um"])
+    name = truth["plate"]
+    n = len(sat["t_s"])
+    (tmp / "targets").mkdir(exist_ok=True)
+    np.savetxt(tmp / "targets" / f"{name}.csv",
+               np.column_stack([sat["x_mm"], sat["y_mm"], sat["t_s"], sat["sigma_um"], sat["sigma_um"],
+                                np.arange(1, n + 1)]),
+               delimiter=",", fmt=["%.5f", "%.5f", "%.4f", "%.3f", "%.3f", "%d"],
+               header="x_mm,y_mm,t_s,sigma_x_um,sigma_y_um,id", comments="")
+    t0 = Time(truth["epoch_utc"], scale="utc")
+    radec = [sky.axis_radec(a, h, (t0 + TimeDelta(dt, format="sec")).isot, truth["site"], truth["weather"],
+                            camera.wavelength_um) for a, h, dt in zip(sat["az_deg"], sat["alt_deg"], sat["t_s"])]
+    cols = {"id": np.arange(1, n + 1), **{k: sat[k] for k in ("t_s", "x_true_mm", "y_true_mm", "x_mm", "y_mm",
+                                                              "az_deg", "alt_deg")},
+            "ra_deg": np.array([r[0] for r in radec]), "dec_deg": np.array([r[1] for r in radec])}
+    _write_stars_ecsv(tmp / "truth" / f"{name}_pass.ecsv", cols, {"plate": name, "kind": "satellite pass"})
+    truth["satellite_pass"] = {"n_images": n, "sigma_um": tc["pass_sigma_um"], "targets": f"targets/{name}.csv"}
+
+
+def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
+    """A fixed-camera star list (columns t_s, trail) with its truth (pipeline/simulate/trails.py)."""
+    from pipeline.simulate import trails
+
+    rng = np.random.default_rng([int(cfg["seed"]), index, 3])
+    tc, sl = cfg["trails"], cfg["starlist"]
+    openings, regular = trails.shutter_openings(tc)
+    t_mid = openings.mean(axis=1)
+    images = trails.trail_stars(truth, _catalog_spec(cfg), camera, t_mid)
+    rows = trails.trail_starlist(images, camera.plate_size_mm, camera.mag_limit, sl, len(t_mid), rng,
+                                 make_starlist=starlist.make_starlist)
+    name = truth["plate"]
+    t_s = t_mid[rows["opening"]]
+    cols = [rows["x_mm"], rows["y_mm"], rows["flux"], rows["sigma_um"], rows["sigma_um"], rows["id"], t_s]
+    header, fmt = "x_mm,y_mm,flux,sigma_x_um,sigma_y_um,id,t_s", ["%.5f", "%.5f", "%.2f", "%.3f", "%.3f", "%d",
+                                                                  "%.4f"]
+    if tc["give_trail"]:
+        cols.append(rows["trail"])
+        header += ",trail"
+        fmt.append("%d")
+    np.savetxt(tmp / "plates" / f"{name}.csv", np.column_stack(cols), delimiter=",", fmt=fmt, header=header,
+               comments="")
+    sidecar = {k.lower(): v for k, v in keywords(truth).items()}
+    sidecar.update({"tracking": "fixed", "shutter": [[round(float(a), 4), round(float(b), 4)] for a, b in openings],
+                    "exptime": round(float(openings[-1, 1] - openings[0, 0]), 4)})
+    (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
+
+    real = rows["image"] >= 0
+    pick = np.where(real, rows["image"], 0)
+
+    def from_img(col, fill):
+        return np.where(real, images[col][pick], fill)
+
+    cols = {
+        "list_id": rows["id"], "catalog_id": from_img("catalog_id", -1),
+        "x_true_mm": rows["x_true_mm"], "y_true_mm": rows["y_true_mm"], "x_mm": rows["x_mm"], "y_mm": rows["y_mm"],
+        "t_s": t_s, "opening": rows["opening"], "regular_opening": regular[rows["opening"]], "trail": rows["trail"],
+        "tau_deg": from_img("tau_deg", np.nan), "az_deg": from_img("az_deg", np.nan),
+        "alt_deg": from_img("alt_deg", np.nan), "mag": rows["mag"],
+        "sigma_um": rows["sigma_um"], "displacement_um": rows["displacement_um"],
+        "spurious": rows["spurious"], "outlier": rows["outlier"], "saturated": np.zeros(len(real), bool),
+    }
+    truth.update({
+        "noise_um": sl["noise_um"], "noise_slope_um_per_mag": sl["noise_slope_um_per_mag"],
+        "noise_ref_mag": sl["noise_ref_mag"], "pixel_size_um": None, "tracking": "fixed",
+        "exptime_s": sidecar["exptime"],
+        "shutter_s": openings.tolist(), "shutter_regular_index": regular.tolist(),
+        "n_trails": int(len(np.unique(images["star"]))), "n_on_plate": int(len(images["x_mm"])),
+        "n_entries": int(len(real)), "n_missing": int(len(rows["missing"])),
+        "n_spurious": int(rows["spurious"].sum()), "n_outliers": int(rows["outlier"].sum()),
+    })
+    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trails"})
+    _write_pass(tmp, truth, cfg, camera, index, openings)
+    return f"{name}.csv"
+
+
+def _write_trail_scan(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
+    """A fixed-camera scan: chopped trails of dashes, the shutter in a SHUTTER binary-table HDU."""
+    from astropy.io import fits
+
+    from pipeline.simulate import trails
+
+    rng = np.random.default_rng([int(cfg["seed"]), index, 4])
+    tc, im = cfg["trails"], cfg["image"]
+    openings, regular = trails.shutter_openings(tc)
+    t_mid = openings.mean(axis=1)
+    epochs = np.r_[openings[:, 0], t_mid, openings[:, 1]]
+    cat, pos = trails.field_positions(truth, _catalog_spec(cfg), camera, epochs)
+    kk = len(t_mid)
+    # a dash is on the scan when its whole opening is (those cut by the edge are not rendered: flagged edge
+    # images in a real scan)
+    on = trails.on_plate(pos, camera, margin_mm=0.1)
+    whole = on[:kk] & on[kk:2 * kk] & on[2 * kk:]
+    k, i = np.nonzero(whole)
+    shape = image.image_shape(camera.plate_size_mm, im["pixel_size_um"])
+    px = [np.c_[image.mm_to_pixel(pos["x_mm"][o + k, i], pos["y_mm"][o + k, i], shape, im["pixel_size_um"])]
+          for o in (0, kk, 2 * kk)]
+    mag = np.asarray(cat.mag)[i]
+    counts, info = trails.render_trail_scan(px, mag, camera.plate_size_mm, camera.mag_limit, im, rng)
+    name = truth["plate"]
+    hdu = fits.PrimaryHDU(counts)
+    for key, value in keywords(truth, im["pixel_size_um"]).items():
+        hdu.header[key] = (value, KEYWORD_COMMENTS[key])
+    hdu.header["EXPTIME"] = (round(float(openings[-1, 1] - openings[0, 0]), 4), "s, first opening to last closing")
+    hdu.header["TRACKING"] = ("fixed", "a ballistic camera: stars trail")
+    hdu.header["POLARITY"] = (im["polarity"], "stars dark (negative) or bright (positive)")
+    hdu.header["COMMENT"] = "Simulated fixed-camera plate (pipeline.simulate.trails); truth in ../truth/"
+    shut = fits.BinTableHDU.from_columns([fits.Column("OPEN", "D", unit="s", array=openings[:, 0]),
+                                          fits.Column("CLOSE", "D", unit="s", array=openings[:, 1])], name="SHUTTER")
+    fits.HDUList([hdu, shut]).writeto(tmp / "plates" / f"{name}.fits", overwrite=True)
+    stars = np.unique(i)
+    number = dict(zip(stars.tolist(), (np.arange(len(stars)) + 1).tolist()))
+    cols = {
+        "list_id": np.full(len(i), -1), "catalog_id": np.asarray(cat.id)[i],
+        "x_true_mm": pos["x_mm"][kk + k, i], "y_true_mm": pos["y_mm"][kk + k, i],
+        "t_s": t_mid[k], "opening": k, "regular_opening": regular[k], "trail": [number[s] for s in i.tolist()],
+        "tau_deg": pos["tau_deg"][kk + k, i], "az_deg": pos["az_deg"][kk + k, i], "alt_deg": pos["alt_deg"][kk + k, i],
+        "mag": mag, "length_px": info["length_px"], "fwhm_px": info["sigma_px"] * image.FWHM_PER_SIGMA,
+        "spurious": np.zeros(len(i), bool), "outlier": np.zeros(len(i), bool), "saturated": np.zeros(len(i), bool),
+    }
+    truth.update({
+        "noise_um": None, "pixel_size_um": im["pixel_size_um"], "polarity": im["polarity"],
+        "image_shape": [int(v) for v in info["shape"]], "tracking": "fixed", "exptime_s": hdu.header["EXPTIME"],
+        "shutter_s": openings.tolist(), "shutter_regular_index": regular.tolist(),
+        "n_trails": int(len(stars)), "n_on_plate": int(len(i)), "fog": info["fog"],
+        "artefacts": {"dust": info["dust"], "hairs": []}, "density_limit": im["density_limit"],
+    })
+    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trail_scan"})
+    _write_pass(tmp, truth, cfg, camera, index, openings)
+    return f"{name}.fits"
+
+
 def _catalog_spec(cfg: dict) -> str:
     return sky.resolve_catalog_spec(cfg["catalog"], cfg.get("base_dir"))
 
 
 def _move_into(tmp: Path, out: Path, stale: list[Path]) -> None:
     """Move every file of ``tmp`` into ``out`` (same file system: atomic per file)."""
-    for sub in ("plates", "truth"):
+    for sub in ("plates", "truth", "targets"):  # targets: a fixed camera's satellite pass
+        if sub == "targets" and not (tmp / sub).is_dir():
+            continue
         (out / sub).mkdir(parents=True, exist_ok=True)
         for f in sorted((tmp / sub).iterdir()):
             os.replace(f, out / sub / f.name)
@@ -343,16 +487,18 @@ def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = No
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     truth = draw_plate_truth(cfg, camera, index)
-    stars = plate_stars(truth, _catalog_spec(cfg), camera)
+    # a fixed camera's images are computed per opening by its writer
+    stars = None if truth["kind"] in ("trails", "trail_scan") else plate_stars(truth, _catalog_spec(cfg), camera)
     tmp = out / f".tmp-simulate-{truth['plate']}-{uuid.uuid4().hex[:8]}"
     try:
         (tmp / "plates").mkdir(parents=True)
         (tmp / "truth").mkdir()
-        writer = _write_image if truth["kind"] == "image" else _write_starlist
+        writer = {"image": _write_image, "trails": _write_trails,
+                  "trail_scan": _write_trail_scan}.get(truth["kind"], _write_starlist)
         fname = writer(tmp, truth, stars, cfg, camera, index)
         (tmp / "truth" / f"{truth['plate']}.json").write_text(json.dumps(truth, indent=1, default=_jsonable))
         name = truth["plate"]
-        other = [".csv", ".yaml"] if truth["kind"] == "image" else [".fits"]
+        other = [".csv", ".yaml"] if truth["kind"] in ("image", "trail_scan") else [".fits"]
         _move_into(tmp, out, [out / "plates" / f"{name}{ext}" for ext in other])
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -402,7 +548,7 @@ def simulate_series(series_config_path_or_dict, out_dir, *, only=None) -> list[P
         "A": dist["A"], "A_plate_std": dist["plate_std"],
         "a": [float(v) for v in geometry.expanded_coefficients(camera.R_cm, dist["A"])],
         "plates": [{"plate": p["name"], "kind": p["kind"],
-                    "file": f"plates/{p['name']}.{'fits' if p['kind'] == 'image' else 'csv'}"}
+                    "file": f"plates/{p['name']}.{'fits' if p['kind'] in ('image', 'trail_scan') else 'csv'}"}
                    for p in cfg["plates"]],
         "config": {k: v for k, v in cfg.items() if k not in ("source", "base_dir")},
     }
