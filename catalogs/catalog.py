@@ -60,12 +60,10 @@ class Catalog:
 
     def save(self, path) -> Path:
         """Write the catalogue as an uncompressed .npz (memory-friendly, fast to load)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, name=np.array(self.name), **{c: getattr(self, c) for c in COLUMNS})
-        tmp.replace(path)
-        return path
+        from pipeline.files import write_file
+
+        return write_file(path, lambda tmp: np.savez(tmp, name=np.array(self.name),
+                                                     **{c: getattr(self, c) for c in COLUMNS}))
 
     @classmethod
     def load(cls, path) -> "Catalog":

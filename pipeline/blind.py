@@ -157,13 +157,11 @@ class AsterismIndex:
         return int(sum(a.nbytes for a in (self.codes, self.quads, self.star_xyz, self.ver_row, self.ver_mag)))
 
     def save(self, path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, codes=self.codes, quads=self.quads, star_xyz=self.star_xyz, ver_row=self.ver_row,
-                 ver_mag=self.ver_mag, meta=np.array(json.dumps(self.meta)))
-        tmp.replace(path)
-        return path
+        from pipeline.files import write_file
+
+        return write_file(path, lambda tmp: np.savez(
+            tmp, codes=self.codes, quads=self.quads, star_xyz=self.star_xyz, ver_row=self.ver_row,
+            ver_mag=self.ver_mag, meta=np.array(json.dumps(self.meta))))
 
     @classmethod
     def load(cls, path) -> "AsterismIndex":
@@ -285,9 +283,15 @@ def open_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_d
     key = (str(path), id(catalog))
     if key in _LOADED:
         return _LOADED[key]
+    index = None
     if path.is_file():
-        index = AsterismIndex.load(path).attach(catalog)
-    else:
+        try:
+            index = AsterismIndex.load(path).attach(catalog)
+        except Exception as exc:  # a damaged cache (zip, key, shape or JSON error): named, then rebuilt
+            import warnings
+            warnings.warn(f"{path}: corrupt blind-index cache ({type(exc).__name__}: {exc}); rebuilding it",
+                          stacklevel=2)
+    if index is None:
         index = build_index(catalog, mag_limit=mag_limit, fov_min_deg=fov_min_deg, fov_max_deg=fov_max_deg,
                             emulsion=emulsion, **kw)
         index.save(path)

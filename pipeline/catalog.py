@@ -142,6 +142,19 @@ def cmd_info(path=None) -> dict:
     return s
 
 
+def check_cone(ra_deg, dec_deg, radius_deg) -> None:
+    """Refuse a cone that names no place on the sky (PipelineError), rather than answering for another one."""
+    for name, v in (("RA", ra_deg), ("Dec", dec_deg), ("radius", radius_deg)):
+        if not np.isfinite(v):
+            raise PipelineError(f"catalog query: {name} {v} is not a finite number")
+    if not 0.0 <= ra_deg < 360.0:
+        raise PipelineError(f"catalog query: RA {ra_deg} deg outside [0, 360)")
+    if not -90.0 <= dec_deg <= 90.0:
+        raise PipelineError(f"catalog query: Dec {dec_deg} deg outside [-90, 90]")
+    if not 0.0 < radius_deg <= 180.0:
+        raise PipelineError(f"catalog query: radius {radius_deg} deg outside (0, 180]")
+
+
 def cmd_query(path, ra, dec, radius, mag_max=None, out=None) -> Catalog:
     """Cone query: print the stars (brightest first) or write them as CSV to ``out``.
 
@@ -155,15 +168,19 @@ def cmd_query(path, ra, dec, radius, mag_max=None, out=None) -> Catalog:
         Faintest magnitude kept.
     out : path-like, optional
         CSV file with the Catalog column names (readable by ``catalog build --user``).
+
+    Raises PipelineError for a centre off the sphere or a radius not in (0, 180] deg.
     """
+    check_cone(ra, dec, radius)
     _, index = open_catalog(path)
     sel = index.cone(ra, dec, radius, mag_max)
     if out is not None:
         from astropy.table import Table
 
-        out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        Table({c: getattr(sel, c) for c in COLUMNS}).write(out, format="ascii.csv", overwrite=True)
+        from pipeline.files import write_file
+
+        out = write_file(out, lambda p: Table({c: getattr(sel, c) for c in COLUMNS}).write(
+            p, format="ascii.csv", overwrite=True))
         print(f"{out}: {len(sel)} stars")
     else:
         print(f"# {len(sel)} stars within {radius:g} deg of ({ra:g}, {dec:g})"
@@ -223,6 +240,9 @@ def add_catalog_parser(subparsers):
     q.add_argument("--catalog", dest="path", default=None, help="catalogue .npz (default: the built one)")
     q.set_defaults(func=_run_query)
     return p
+
+
+add_parser = add_catalog_parser  # the command pattern of pipeline/cli.py
 
 
 def main(argv=None) -> int:

@@ -1,95 +1,80 @@
-"""The command line: ``python -m pipeline detect|reduce|series|design|catalog|simulate ...`` (plate-io.md)."""
+"""The command line: ``python -m pipeline detect|reduce|series|design|catalog|simulate|truth ...`` (plate-io.md).
+
+One pattern for a command: each stage module has ``add_parser(subparsers)``,
+registering its sub-command with ``set_defaults(func=run)``, and
+``run(args) -> int`` (the exit code). One rule from error to exit code, here:
+
+====================  =====  ==========================================
+outcome               exit   what is printed
+====================  =====  ==========================================
+success               0      (the command's own output)
+a check failed        1      the command says which (e.g. ``truth``, a bad plate of several)
+PipelineError         2      its one line on stderr (names the file and the problem)
+anything else         3      ``internal error: <Type>: <message>``; ``--debug`` adds the traceback
+Ctrl-C                130
+====================  =====  ==========================================
+
+No command ever ends in a traceback unless ``--debug`` asks for one.
+"""
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import traceback
-from pathlib import Path
+import warnings
 
 from pipeline.errors import PipelineError
 
+# module of each command, in the order of the help text
+COMMANDS = ("pipeline.detect.command", "pipeline.reduce", "pipeline.series", "pipeline.design.run",
+            "pipeline.catalog", "pipeline.simulate", "pipeline.truth")
 
-def _cmd_reduce(args) -> int:
-    from pipeline.reduce import reduce_plate, write_reduction
-
-    failed = 0
-    for plate in args.plates:
-        try:
-            red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
-                               catalog_path=args.catalog)
-            folder = write_reduction(red, args.out)
-            s = red.solution
-            print(f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
-                  f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
-        except PipelineError as exc:
-            failed += 1
-            msg = str(exc)
-            print(msg if msg.startswith(str(plate)) else f"{plate}: {msg}", file=sys.stderr)
-        except Exception as exc:  # one bad plate never stops the batch
-            failed += 1
-            print(f"{plate}: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
-            if args.debug:
-                traceback.print_exc()
-    return 1 if failed else 0
-
-
-def _cmd_series(args) -> int:
-    from pipeline.series import cmd_series
-
-    return cmd_series(args)
+EXIT_FAILED, EXIT_USER, EXIT_INTERNAL, EXIT_INTERRUPT = 1, 2, 3, 130
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n\n")[0])
     parser.add_argument("--debug", action="store_true", help="print tracebacks of internal errors")
     sub = parser.add_subparsers(dest="command", required=True)
-
-    from pipeline.detect import add_detect_parser
-    add_detect_parser(sub)
-
-    r = sub.add_parser("reduce", help="reduce plates: identification, orientation, distortion")
-    r.add_argument("plates", nargs="+", metavar="PLATE", help="FITS/TIFF scans or CSV/ECSV star lists")
-    r.add_argument("--camera", help="camera config (name in configs/cameras/ or path); default: TELESCOP")
-    r.add_argument("--degree", type=int, help="fix the odd distortion degree instead of selecting it")
-    r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
-    r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
-    r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
-    r.set_defaults(func=_cmd_reduce)
-
-    s = sub.add_parser("series", help="pool the plates of a series into the systematic distortion")
-    s.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
-    s.add_argument("--camera", help="pool only this camera's plates")
-    s.add_argument("--degree", type=int, help="common degree (default: the one selected most often)")
-    s.add_argument("--joint", action="store_true",
-                   help="also adjust the series jointly (common distortion; reads each plate's stars.ecsv)")
-    s.add_argument("--compare", metavar="DIR_FIXED",
-                   help="reductions of the same plates made with reduce --distortion: tabulate the gain")
-    s.add_argument("--out", required=True, help="output folder of the series")
-    s.set_defaults(func=_cmd_series)
-
-    from pipeline.design import add_design_parser
-    add_design_parser(sub)
-    from pipeline.catalog import add_catalog_parser
-    add_catalog_parser(sub)
-    from pipeline.simulate import add_simulate_parser
-    add_simulate_parser(sub)
-    from pipeline.truth import add_truth_parser
-    add_truth_parser(sub)
+    for name in COMMANDS:
+        importlib.import_module(name).add_parser(sub)
     return parser
 
 
+def internal_error_line(exc: BaseException) -> str:
+    return f"internal error: {type(exc).__name__}: {exc}"
+
+
+def _one_line_warning(message, category, filename, lineno, line=None):
+    return f"warning: {message}\n"
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not hasattr(args, "debug"):
-        args.debug = False
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if not debug:
+        warnings.formatwarning = _one_line_warning  # a user reads the message, not our source line
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not hasattr(args, "debug"):
+            args.debug = debug
         return int(args.func(args) or 0)
     except PipelineError as exc:
         print(str(exc), file=sys.stderr)
-        return 2
+        if debug:
+            traceback.print_exc()
+        return EXIT_USER
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INTERRUPT
+    except SystemExit as exc:  # argparse: --help (0) and usage errors (2)
+        return exc.code if isinstance(exc.code, int) else EXIT_USER
+    except Exception as exc:  # the catch-all: never a traceback unless asked for
+        print(internal_error_line(exc), file=sys.stderr)
+        if debug:
+            traceback.print_exc()
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -29,10 +29,8 @@ the honest statement of how well the series' systematic distortion is known.
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import linalg
@@ -273,34 +271,21 @@ def plate_data_from_stars(solution: dict, stars) -> PlateData:
 
 
 def plate_folders(red_dir) -> dict:
-    """Plate name (the ``plate`` field of solution.json) -> its folder in a reduction folder."""
-    out = {}
-    for f in sorted(Path(red_dir).glob("*/solution.json")):
-        if f.parent.name.startswith("."):
-            continue
-        try:
-            out[json.loads(f.read_text())["plate"]] = f.parent
-        except (OSError, json.JSONDecodeError, KeyError) as exc:
-            raise PipelineError(f"{f}: unreadable solution ({exc})") from None
-    return out
+    """Plate name (the ``plate`` field of solution.json) -> its ReductionDir (pipeline/paths.py)."""
+    from pipeline.paths import reductions
+
+    return {d.load_solution()["plate"]: d for d in reductions(red_dir)}
 
 
 def load_plate_data(red_dir, solutions) -> list[PlateData]:
     """Read stars.ecsv of each of ``solutions`` from the reduction folder ``red_dir``."""
-    from astropy.table import Table
-
     folders = plate_folders(red_dir)
     out = []
     for s in solutions:
         folder = folders.get(s["plate"])
-        path = folder / "stars.ecsv" if folder else None
-        if path is None or not path.is_file():
-            raise PipelineError(f"{red_dir}: no stars.ecsv for plate {s['plate']}")
-        try:
-            stars = Table.read(path, format="ascii.ecsv")
-        except Exception as exc:  # astropy raises many kinds on a damaged table
-            raise PipelineError(f"{path}: unreadable star table ({exc})") from None
-        out.append(plate_data_from_stars(s, stars))
+        if folder is None:
+            raise PipelineError(f"{red_dir}: no reduction folder for plate {s['plate']}")
+        out.append(plate_data_from_stars(s, folder.load_stars()))
     return out
 
 

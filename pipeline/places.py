@@ -230,6 +230,22 @@ def earth_orientation(epoch_utc) -> tuple[float, float, float]:
     return float(dut1.to_value("s")), float(xp_rad), float(yp_rad)
 
 
+def eop_coverage(epoch_utc) -> dict:
+    """Whether the IERS tables cover an epoch: ``{"covered": bool, "table_range": "<first> to <last>"}``.
+
+    Outside them :func:`earth_orientation` extrapolates (edge UT1-UTC, mean
+    pole): a solution at such an epoch is suspect (pipeline/status.py).
+    """
+    t = _as_time(epoch_utc)
+    table = eop_table_for(t)
+    _, status_u = table.ut1_utc(t, return_status=True)
+    _, _, status_p = table.pm_xy(t, return_status=True)
+    outside = (iers.TIME_BEFORE_IERS_RANGE, iers.TIME_BEYOND_IERS_RANGE)
+    first, last = (Time(float(table["MJD"][i].value), format="mjd").utc.isot[:10] for i in (0, -1))
+    return {"covered": bool(status_u not in outside and status_p not in outside),
+            "table_range": f"{first} to {last}"}
+
+
 def astrometry_context(epoch_utc, site: Site, weather: Weather):
     """The ERFA astrometry context (``erfa.apco13``) for an epoch, site and weather.
 

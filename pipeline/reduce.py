@@ -1,7 +1,8 @@
 """One plate from file to solution: read, detect, identify, observed places, adjust, write.
 
 The mathematics lives in the stage modules; this module only strings them
-together and owns the layout of a reduction folder (``PlateDir``).
+together; the layout of a reduction folder is ``pipeline.paths.ReductionDir``
+(also importable here as ``PlateDir``).
 """
 from __future__ import annotations
 
@@ -12,12 +13,14 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, certificate, classical, identify, model, places
+from pipeline import adjust, certificate, classical, identify, model, places, provenance
 from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
 from pipeline.errors import ConfigError, PipelineError, PlateError
-from pipeline.files import atomic_folder, dump_json
+from pipeline.files import dump_json
 from pipeline.io import Plate, plate_stem, read_plate
+from pipeline.status import solution_status
+from pipeline.paths import PlateDir, ReductionDir  # noqa: F401  (PlateDir: the earlier name, still imported)
 
 MIN_ALTITUDE_DEG = 5.0  # below it the refraction model is not trusted
 
@@ -33,17 +36,6 @@ class Reduction:
     obs: adjust.Observations
     solution: dict
     fixed_distortion: dict | None = None
-
-
-class PlateDir:
-    """The files of one plate's reduction folder ``OUT/<plate>/``."""
-
-    def __init__(self, out_dir, plate: str):
-        self.root = Path(out_dir) / plate
-
-    solution = property(lambda self: self.root / "solution.json")
-    stars = property(lambda self: self.root / "stars.ecsv")
-    report = property(lambda self: self.root / "report.html")
 
 
 def resolve_camera(meta, camera=None) -> Camera:
@@ -193,7 +185,46 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["certificate"] = cert
+    solution["provenance"] = _provenance(path, cam, fixed, catalog_path, meta.epoch)
+    solution["input_sha256"] = solution["provenance"]["inputs"][Path(path).name]
+    solution.setdefault("warnings", [])
+    solution["status"] = solution_status(solution)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed)
+
+
+def _provenance(path, cam: Camera, fixed, catalog_path, epoch) -> dict:
+    """What the solution was made from (pipeline/provenance.py): versions, checksums, Earth-orientation coverage."""
+    from pipeline.catalog import default_catalog_path
+
+    cat = Path(catalog_path) if catalog_path is not None else default_catalog_path()
+    return {**provenance.versions(),
+            "input_path": str(Path(path).resolve()),
+            "inputs": provenance.input_checksums(path),
+            "camera_config_sha256": provenance.sha256_json(cam.to_dict()),
+            "distortion_sha256": provenance.sha256_json(fixed["A"]) if fixed else None,
+            "catalog": cat.name, "catalog_sha256": provenance.sha256_cached(cat),
+            "earth_orientation": places.eop_coverage(epoch)}
+
+
+TIMING_KEYS = ("seconds", "build_seconds")
+
+
+def split_timings(solution: dict) -> tuple[dict, dict]:
+    """(solution without timing fields, {dotted key: seconds}): the run-dependent part goes to run.json."""
+    timings = {}
+
+    def strip(d, prefix):
+        out = {}
+        for k, v in d.items():
+            if k in TIMING_KEYS or k.endswith("_seconds"):
+                timings[prefix + k] = v
+            elif isinstance(v, dict):
+                out[k] = strip(v, f"{prefix}{k}.")
+            else:
+                out[k] = v
+        return out
+
+    return strip(solution, ""), timings
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
@@ -331,13 +362,88 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
     }
 
 
+def reduction_dir(out_dir, source) -> ReductionDir:
+    """The reduction folder of a plate file in ``out_dir``."""
+    return ReductionDir(out_dir, plate_stem(source))
+
+
 def write_reduction(red: Reduction, out_dir) -> Path:
-    """Write solution.json, stars.ecsv and report.html into OUT/<plate>/, all or nothing."""
+    """Write the reduction folder OUT/<plate>/ (pipeline/paths.py), all or nothing.
+
+    Refuses (PipelineError) a folder the pipeline did not make and one that
+    holds the input; solution.json is a function of the inputs alone, the
+    run's timings and host go to run.json.
+    """
+    import platform
+    import socket
+
     from pipeline.report import plate_report
 
-    d = PlateDir(out_dir, plate_stem(red.solution["source"]))
-    with atomic_folder(d.root) as tmp:
-        (tmp / d.solution.name).write_text(dump_json(red.solution))
+    d = reduction_dir(out_dir, red.solution["source"])
+    solution, timings = split_timings(red.solution)
+    run = {"host": socket.gethostname(), "python": platform.python_version(),
+           "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "timings_s": timings}
+    with d.writing(run, inputs=[red.solution["source"]]) as tmp:
+        (tmp / d.solution.name).write_text(dump_json(solution))
         red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)
         (tmp / d.report.name).write_text(plate_report(red))
     return d.root
+
+
+# --------------------------------------------------------------------------------------------
+# the command
+# --------------------------------------------------------------------------------------------
+
+def summary_line(folder, solution: dict) -> str:
+    """The one line ``reduce`` prints per plate; a suspect solution says so, with its reasons."""
+    s = solution
+    line = (f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
+            f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
+    st = s.get("status") or {}
+    if st.get("value") == "suspect":
+        line += " -- SUSPECT: " + "; ".join(st.get("reasons", []))
+    return line
+
+
+def add_parser(subparsers):
+    r = subparsers.add_parser("reduce", help="reduce plates: identification, orientation, distortion")
+    r.add_argument("plates", nargs="+", metavar="PLATE", help="FITS/TIFF scans or CSV/ECSV star lists")
+    r.add_argument("--camera", help="camera config (name in configs/cameras/ or path); default: TELESCOP")
+    r.add_argument("--degree", type=int, help="fix the odd distortion degree instead of selecting it")
+    r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
+    r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
+    r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
+    r.set_defaults(func=run)
+    return r
+
+
+def run(args) -> int:
+    """``reduce PLATE... --out DIR``: every plate reduced on its own; 1 if any failed, each failure one line."""
+    import sys
+    import traceback
+
+    failed = 0
+    seen = {}
+    for plate in args.plates:
+        stem = plate_stem(plate)
+        try:
+            if stem in seen:
+                raise PlateError(plate, f"same name as {seen[stem]}: both would be reduced into "
+                                        f"{reduction_dir(args.out, plate).root}; rename one or reduce them "
+                                        f"into different --out folders")
+            seen[stem] = plate
+            reduction_dir(args.out, plate).check_replaceable([plate])  # before the work, not after it
+            red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
+                               catalog_path=args.catalog)
+            folder = write_reduction(red, args.out)
+            print(summary_line(folder, red.solution))
+        except PipelineError as exc:
+            failed += 1
+            msg = str(exc)
+            print(msg if msg.startswith(str(plate)) else f"{plate}: {msg}", file=sys.stderr)
+        except Exception as exc:  # one bad plate never stops the batch
+            failed += 1
+            print(f"{plate}: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            if getattr(args, "debug", False):
+                traceback.print_exc()
+    return 1 if failed else 0

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from collections import Counter
 from pathlib import Path
 
@@ -41,21 +40,36 @@ OUTLIER_QUANTILE = 0.999
 
 
 def load_solutions(red_dir) -> list[dict]:
-    """All ``<plate>/solution.json`` under a reduction folder, sorted by epoch."""
-    red_dir = Path(red_dir)
-    if not red_dir.is_dir():
-        raise PipelineError(f"{red_dir}: not a folder of reductions")
-    sols = []
-    for f in sorted(red_dir.glob("*/solution.json")):
-        if f.parent.name.startswith("."):
-            continue
-        try:
-            sols.append(json.loads(f.read_text()))
-        except (OSError, json.JSONDecodeError) as exc:
-            raise PipelineError(f"{f}: unreadable solution ({exc})") from None
+    """All ``<plate>/solution.json`` under a reduction folder (pipeline/paths.py), sorted by epoch."""
+    from pipeline.paths import reductions
+
+    sols = [d.load_solution() for d in reductions(red_dir)]
     if not sols:
         raise PipelineError(f"{red_dir}: no */solution.json found")
     return sorted(sols, key=lambda s: s["epoch_utc"])
+
+
+def screen_solutions(solutions, *, include_suspect=False) -> tuple[list[dict], list[dict]]:
+    """(solutions to pool, [{"plate", "reasons"}] left out): outdated ones always, suspect ones by default.
+
+    Outdated: the input changed or vanished since the reduction (its
+    checksum, pipeline/provenance.py). Suspect: ``status`` (pipeline/status.py;
+    recomputed for solutions written before the field).
+    """
+    from pipeline.provenance import outdated
+    from pipeline.status import solution_status
+
+    keep, left = [], []
+    for s in solutions:
+        reasons = []
+        why = outdated(s)
+        if why:
+            reasons.append(f"outdated: {why}")
+        status = s.get("status") or solution_status(s)
+        if status.get("value") == "suspect" and not include_suspect:
+            reasons += [f"suspect: {r}" for r in status.get("reasons", [])]
+        (left if reasons else keep).append(s if not reasons else {"plate": s["plate"], "reasons": reasons})
+    return keep, left
 
 
 def common_degree(solutions) -> int:
@@ -575,7 +589,7 @@ def joint_solution(red_dir, result, solutions) -> dict:
     return {"joint": jd, "comparison": joint.compare_with_pooled(jd, p, lo, hi)}
 
 
-def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
+def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None, include_suspect=False):
     """The series stage: pool, and on request the joint adjustment and the gain of the fixed distortion.
 
     Parameters
@@ -589,14 +603,20 @@ def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
     compare : path-like, optional
         A second reduction folder of the same plates made with
         ``reduce --distortion``: tabulates the gain (``reduction_gain``).
+    include_suspect : bool
+        Pool suspect plates too (outdated ones never); see ``screen_solutions``.
 
     Returns
     -------
     (result, solutions)
         The dict for series.json and the solutions it was made from.
     """
-    sols = load_solutions(red_dir)
+    sols, left_out = screen_solutions(load_solutions(red_dir), include_suspect=include_suspect)
+    if not sols:
+        raise PipelineError(f"{red_dir}: every plate was left out: " +
+                            "; ".join(f"{r['plate']} ({', '.join(r['reasons'])})" for r in left_out))
     result = pool_series(sols, camera=camera, degree=degree)
+    result["left_out"] = left_out
     if joint:
         result.update(joint_solution(red_dir, result, sols))
     if compare is not None:
@@ -611,8 +631,11 @@ def cmd_series(args) -> int:
         from pipeline.config import load_camera
         camera = load_camera(args.camera).name
     result, sols = run_series(args.dir, camera=camera, degree=args.degree, joint=getattr(args, "joint", False),
-                              compare=getattr(args, "compare", None))
+                              compare=getattr(args, "compare", None),
+                              include_suspect=getattr(args, "include_suspect", False))
     out = write_series(result, sols, args.out)
+    for r in result["left_out"]:
+        print(f"  left out {r['plate']}: {'; '.join(r['reasons'])}")
     p = result["pooled"]
     print(f"{out}: {result['n_used']} of {result['n_plates']} plates pooled at degree {p['degree']}; "
           f"A = {', '.join(f'{a:.4g}' for a in p['A'])}")
@@ -630,3 +653,22 @@ def cmd_series(args) -> int:
         print(f"  fixed distortion: median std of c {c['median_std_before'] * 1000:.2f} -> "
               f"{c['median_std_after'] * 1000:.2f} um ({result['gain']['n_plates']} plates)")
     return 0
+
+
+run = cmd_series
+
+
+def add_parser(subparsers):
+    s = subparsers.add_parser("series", help="pool the plates of a series into the systematic distortion")
+    s.add_argument("dir", help="folder of reductions (<plate>/solution.json)")
+    s.add_argument("--camera", help="pool only this camera's plates")
+    s.add_argument("--degree", type=int, help="common degree (default: the one selected most often)")
+    s.add_argument("--joint", action="store_true",
+                   help="also adjust the series jointly (common distortion; reads each plate's stars.ecsv)")
+    s.add_argument("--compare", metavar="DIR_FIXED",
+                   help="reductions of the same plates made with reduce --distortion: tabulate the gain")
+    s.add_argument("--include-suspect", dest="include_suspect", action="store_true",
+                   help="pool suspect plates too (left out by default and listed; outdated ones always are)")
+    s.add_argument("--out", required=True, help="output folder of the series")
+    s.set_defaults(func=run)
+    return s

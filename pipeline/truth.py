@@ -14,13 +14,12 @@ Checks (thresholds as named constants):
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 from astropy.table import Table
 
 from pipeline import model
+from pipeline.errors import PipelineError
+from pipeline.paths import ReductionDir, SeriesDir, TruthDir, reductions
 
 SIGMA_BOUND = 3.5
 CURVE_BOUND_UM = 0.5
@@ -48,12 +47,11 @@ def simulated_noise_um(truth: dict, stars: Table, truth_stars: Table) -> float:
 
 def compare_plate(plate_dir, truth_dir) -> dict:
     """Checks of one reduced plate against its truth files."""
-    plate_dir, truth_dir = Path(plate_dir), Path(truth_dir)
-    sol = json.loads((plate_dir / "solution.json").read_text())
-    stem = plate_dir.name
-    truth = json.loads((truth_dir / f"{stem}.json").read_text())
-    stars = Table.read(plate_dir / "stars.ecsv", format="ascii.ecsv")
-    tstars = Table.read(truth_dir / f"{stem}_stars.ecsv", format="ascii.ecsv")
+    red = plate_dir if isinstance(plate_dir, ReductionDir) else ReductionDir.at(plate_dir)
+    td = TruthDir(truth_dir).check()
+    stem = red.name
+    sol, stars = red.load_solution(), red.load_stars()
+    truth, tstars = td.load_plate(stem), td.load_stars(stem)
     c, pp, d = sol["camera_constant_mm"], sol["principal_point_mm"], sol["distortion"]
     noise = simulated_noise_um(truth, stars, tstars)
     # identifications against the truth: every matched star must be the right catalogue star
@@ -80,8 +78,8 @@ def compare_plate(plate_dir, truth_dir) -> dict:
 
 
 def compare_series(series_dir, truth_dir) -> dict:
-    series = json.loads((Path(series_dir) / "series.json").read_text())
-    truth = json.loads((Path(truth_dir) / "series.json").read_text())
+    series = SeriesDir(series_dir).load()
+    truth = TruthDir(truth_dir).check().load_series()
     p = series["pooled"]
     A_true = truth.get("A") or truth["distortion"]["A"]
     rho = np.asarray(p["curve"]["r_cm"])
@@ -93,9 +91,12 @@ def compare_series(series_dir, truth_dir) -> dict:
 
 
 def cmd_truth(args) -> int:
-    red = Path(args.dir)
-    rows = [compare_plate(d, args.truth) for d in sorted(red.iterdir())
-            if d.is_dir() and not d.name.startswith(".") and (d / "solution.json").exists()]
+    TruthDir(args.truth).check()
+    try:
+        rows = [compare_plate(d, args.truth) for d in reductions(args.dir)]
+    except (KeyError, TypeError, ZeroDivisionError) as exc:
+        raise PipelineError(f"{args.dir}: a reduction or truth file of an unexpected shape "
+                            f"({type(exc).__name__}: {exc})") from None
     hdr = f"{'plate':<12}{'kind':<10}{'deg':>4}{'used':>6}{'c/σ':>7}{'x0/σ':>7}{'y0/σ':>7}" \
           f"{'curve um':>9}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
     print(hdr)
@@ -120,4 +121,8 @@ def add_truth_parser(subparsers):
     p.add_argument("--truth", required=True, help="the simulator's truth folder")
     p.add_argument("--series", help="series folder to check the pooled curve too")
     p.set_defaults(func=cmd_truth)
+    return p
+
+
+add_parser, run = add_truth_parser, cmd_truth
 

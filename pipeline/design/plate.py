@@ -751,21 +751,14 @@ def write_plate_design(result: dict, out_dir) -> list:
     -------
     list of Path
     """
-    from pipeline.files import dump_json, write_atomic
+    from pipeline.files import dump_json, write_atomic, write_file
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [write_atomic(out / "design.json", dump_json(result)),
              write_atomic(out / "design.csv", plate_csv(result)),
              write_atomic(out / "design.md", plate_markdown(result))]
-    tmp = out / ".design.tmp.png"
-    try:
-        plate_plot(result, tmp)
-        tmp.replace(out / "design.png")
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    paths.append(out / "design.png")
+    paths.append(write_file(out / "design.png", lambda tmp: plate_plot(result, tmp)))
     return paths
 
 

@@ -18,9 +18,7 @@ import argparse
 import csv
 import io
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -345,14 +343,9 @@ def _fmt(v, digits=4) -> str:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    from pipeline.files import write_file
+
+    write_file(path, text)
 
 
 def design_csv(result: dict) -> str:
@@ -453,3 +446,6 @@ def cmd_design(args) -> int:
         print(design_markdown(result))
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
+
+
+add_parser, run = add_design_parser, cmd_design  # the command pattern of pipeline/cli.py

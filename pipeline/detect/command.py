@@ -6,9 +6,7 @@ module exists, else by a minimal FITS/TIFF reader here; everything else is
 """
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -142,16 +140,9 @@ def detect_plate(plate_image_path, **kwargs):
 
 def write_table_atomic(table, out_path):
     """Write an ECSV table so that a reader never sees a partial file."""
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".ecsv", dir=out_path.parent)
-    os.close(fd)
-    try:
-        table.write(tmp, format="ascii.ecsv", overwrite=True)
-        os.replace(tmp, out_path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    from pipeline.files import write_file
+
+    return write_file(out_path, lambda tmp: table.write(tmp, format="ascii.ecsv", overwrite=True))
 
 
 def progress_bar(done, total, width=30, stream=None):
@@ -208,3 +199,6 @@ def cmd_detect(args):
     if not args.quiet:
         print(f"detect: {len(tab)} sources -> {args.out}", file=sys.stderr)
     return 0
+
+
+add_parser, run = add_detect_parser, cmd_detect  # the command pattern of pipeline/cli.py

@@ -53,3 +53,6 @@ def cmd_simulate(args) -> int:
     for path in paths:
         print(path)
     return 0
+
+
+add_parser, run = add_simulate_parser, cmd_simulate  # the command pattern of pipeline/cli.py

@@ -4,8 +4,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +11,7 @@ import yaml
 
 from pipeline.config import Camera, load_camera
 from pipeline.errors import ConfigError
+from pipeline.files import scratch_folder, write_file
 from pipeline.simulate import geometry, image, sky, starlist
 from pipeline.simulate.config import load_series
 
@@ -333,8 +332,7 @@ def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = No
     out.mkdir(parents=True, exist_ok=True)
     truth = draw_plate_truth(cfg, camera, index)
     stars = plate_stars(truth, _catalog_spec(cfg), camera)
-    tmp = out / f".tmp-simulate-{truth['plate']}-{uuid.uuid4().hex[:8]}"
-    try:
+    with scratch_folder(out, f"simulate-{truth['plate']}") as tmp:
         (tmp / "plates").mkdir(parents=True)
         (tmp / "truth").mkdir()
         writer = _write_image if truth["kind"] == "image" else _write_starlist
@@ -343,8 +341,6 @@ def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = No
         name = truth["plate"]
         other = [".csv", ".yaml"] if truth["kind"] == "image" else [".fits"]
         _move_into(tmp, out, [out / "plates" / f"{name}{ext}" for ext in other])
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out / "plates" / fname
 
 
@@ -395,8 +391,5 @@ def simulate_series(series_config_path_or_dict, out_dir, *, only=None) -> list[P
                    for p in cfg["plates"]],
         "config": {k: v for k, v in cfg.items() if k not in ("source", "base_dir")},
     }
-    (out / "truth").mkdir(parents=True, exist_ok=True)
-    tmp = out / "truth" / f".series.json.{uuid.uuid4().hex[:8]}"
-    tmp.write_text(json.dumps(summary, indent=1, default=_jsonable))
-    os.replace(tmp, out / "truth" / "series.json")
+    write_file(out / "truth" / "series.json", json.dumps(summary, indent=1, default=_jsonable))
     return paths

@@ -1,0 +1,281 @@
+"""The one owner of where results live: reduction, series, truth and simulation folders.
+
+No stage builds a path of these folders itself; it asks an object here
+(``ReductionDir(out, plate).solution``, ``reductions(out)``, ``TruthDir(d).plate(stem)``).
+
+A reduction folder ``OUT/<plate>/`` (plate-io.md)::
+
+    solution.json   the solution; its ``provenance.pipeline`` is the folder's signature
+    stars.ecsv      every detection, matched or not
+    report.html     the plate's report
+    plate.wcs       FITS WCS header of the plate
+    stars.reg       DS9 regions of the stars
+    run.json        how the folder was made: timings, host, and the list of the files written
+
+``reduce`` replaces a reduction folder only when it is one (signature, or the
+shape of an earlier version's solution.json) and holds nothing the pipeline
+did not write; it never replaces the folder its input lies in.
+"""
+from __future__ import annotations
+
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+
+from pipeline.errors import PipelineError
+
+SIGNATURE = "pipeline"  # provenance.pipeline is "pipeline <version>"
+
+
+def _read_json(path: Path, what: str):
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise PipelineError(f"{path}: no {what}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PipelineError(f"{path}: unreadable {what} ({exc})") from None
+
+
+def signed(solution) -> bool:
+    """Whether a parsed solution.json was written by this pipeline (or by an earlier version of it)."""
+    if not isinstance(solution, dict):
+        return False
+    prov = solution.get("provenance")
+    if isinstance(prov, dict) and str(prov.get("pipeline", "")).startswith(SIGNATURE):
+        return True
+    return {"plate", "source", "global_test", "distortion"} <= solution.keys()  # before the signature
+
+
+_NUM = (int, float)
+# the fields of solution.json that series, joint and truth read, with their JSON types (None: a number or null)
+SOLUTION_SHAPE = {
+    "plate": str, "camera": str, "epoch_utc": str, "source": str, "n_used": int, "rms_um": _NUM,
+    "camera_constant_mm": {"value": _NUM, "std": _NUM},
+    "principal_point_mm": {"x": _NUM, "y": _NUM, "std_x": _NUM, "std_y": _NUM},
+    "axis": {"parity": int},
+    "distortion": {"degree": int, "fixed": bool, "R_cm": _NUM, "A": list, "trials": [{"degree": int, "A": list}]},
+    "parameters": {"names": list, "values": list},
+}
+
+
+def shape_problem(obj, shape, where="") -> str | None:
+    """The first way ``obj`` departs from ``shape`` (dict of key -> type, nested dict, or [item shape]), or None."""
+    if isinstance(shape, dict):
+        if not isinstance(obj, dict):
+            return f"{where or 'the file'} is not an object"
+        for key, sub in shape.items():
+            if key not in obj:
+                return f"no field {where + key}"
+            problem = shape_problem(obj[key], sub, f"{where}{key}.")
+            if problem:
+                return problem
+        return None
+    name = where.rstrip(".")
+    if isinstance(shape, list):
+        if not isinstance(obj, list):
+            return f"{name} is not a list"
+        for i, item in enumerate(obj):
+            problem = shape_problem(item, shape[0], f"{name}[{i}].")
+            if problem:
+                return problem
+        return None
+    types = shape if isinstance(shape, tuple) else (shape,)
+    if obj is None and _NUM == types:
+        return None  # a number may be null (strict JSON writes NaN so)
+    if isinstance(obj, bool) and bool not in types:
+        return f"{name} is {obj!r}, not a number"
+    if not isinstance(obj, types):
+        return f"{name} is {type(obj).__name__} {str(obj)[:40]!r}, expected {'/'.join(t.__name__ for t in types)}"
+    return None
+
+
+class ReductionDir:
+    """The files of one plate's reduction folder ``OUT/<plate>/``."""
+
+    FILES = {"solution": "solution.json", "stars": "stars.ecsv", "report": "report.html", "wcs": "plate.wcs",
+             "regions": "stars.reg", "run": "run.json"}
+
+    def __init__(self, out_dir, plate: str):
+        self.root = Path(out_dir) / plate
+        self.name = plate
+
+    @classmethod
+    def at(cls, root) -> "ReductionDir":
+        root = Path(root)
+        return cls(root.parent, root.name)
+
+    solution = property(lambda self: self.root / "solution.json")
+    stars = property(lambda self: self.root / "stars.ecsv")
+    report = property(lambda self: self.root / "report.html")
+    wcs = property(lambda self: self.root / "plate.wcs")
+    regions = property(lambda self: self.root / "stars.reg")
+    run = property(lambda self: self.root / "run.json")
+
+    def __repr__(self):
+        return f"ReductionDir({str(self.root)!r})"
+
+    def load_solution(self, *, check=True) -> dict:
+        """The parsed solution.json; with ``check`` the fields later stages read are checked (SOLUTION_SHAPE)."""
+        sol = _read_json(self.solution, "solution")
+        if not isinstance(sol, dict):
+            raise PipelineError(f"{self.solution}: not a solution (a JSON object expected, "
+                                f"got {type(sol).__name__})")
+        if check:
+            problem = shape_problem(sol, SOLUTION_SHAPE)
+            if problem:
+                raise PipelineError(f"{self.solution}: not a solution of this pipeline: {problem}")
+        return sol
+
+    def load_run(self) -> dict:
+        return _read_json(self.run, "run record") if self.run.is_file() else {}
+
+    def load_stars(self):
+        from astropy.table import Table
+
+        if not self.stars.is_file():
+            raise PipelineError(f"{self.stars}: no star table")
+        try:
+            return Table.read(self.stars, format="ascii.ecsv")
+        except Exception as exc:  # astropy raises many kinds on a damaged table
+            raise PipelineError(f"{self.stars}: unreadable star table ({exc})") from None
+
+    # ------------------------------------------------------------------ replacing
+    def foreign_entries(self) -> list[str]:
+        """Entries of the folder the pipeline did not write (by the file list of run.json, or the known names)."""
+        known = set(self.FILES.values())
+        try:
+            listed = self.load_run().get("files", [])
+            if isinstance(listed, list):
+                known |= {str(f) for f in listed}
+        except PipelineError:
+            pass
+        return sorted(e.name for e in self.root.iterdir() if e.name not in known)
+
+    def check_replaceable(self, inputs=()) -> None:
+        """Raise PipelineError unless writing this folder loses nothing the pipeline did not make."""
+        for p in inputs:
+            try:
+                inside = Path(p).resolve().is_relative_to(self.root.resolve())
+            except OSError:
+                inside = False
+            if inside:
+                raise PipelineError(f"{p}: the input lies inside its own reduction folder {self.root}, "
+                                    f"which reduce would replace: choose another --out")
+        if not os.path.lexists(self.root):
+            return
+        if not self.root.is_dir():
+            raise PipelineError(f"{self.root}: exists and is not a folder; reduce will not replace it")
+        sol = None
+        if self.solution.is_file():
+            try:
+                sol = json.loads(self.solution.read_text())
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+                sol = None
+        if not signed(sol):
+            if not any(self.root.iterdir()):
+                return  # an empty folder holds nothing to lose
+            raise PipelineError(f"{self.root}: exists and is not a reduction folder (no solution.json of this "
+                                f"pipeline); reduce will not replace it: move it or choose another --out")
+        foreign = self.foreign_entries()
+        if foreign:
+            raise PipelineError(f"{self.root}: holds files the pipeline did not write ({', '.join(foreign[:5])}"
+                                f"{', ...' if len(foreign) > 5 else ''}); reduce will not replace it: "
+                                f"move them or choose another --out")
+
+    @contextmanager
+    def writing(self, run_info=None, inputs=()):
+        """Yield a hidden folder to write the reduction in; on success it replaces this one whole.
+
+        ``run.json`` is added last, with ``run_info`` and the list of every
+        file written (so that a later run knows what it may replace).
+        """
+        from pipeline.files import atomic_folder, dump_json
+
+        self.check_replaceable(inputs)
+        with atomic_folder(self.root, replaceable=lambda _: self.check_replaceable(inputs)) as tmp:
+            yield tmp
+            run = dict(run_info or {})
+            run["files"] = sorted([e.name for e in tmp.iterdir()] + [self.FILES["run"]])
+            (tmp / self.FILES["run"]).write_text(dump_json(run))
+
+
+PlateDir = ReductionDir  # the earlier name
+
+
+def reductions(red_dir) -> list[ReductionDir]:
+    """The reduction folders in ``red_dir`` (those with a solution.json), sorted by name; hidden ones skipped."""
+    red_dir = Path(red_dir)
+    if not red_dir.is_dir():
+        raise PipelineError(f"{red_dir}: not a folder of reductions")
+    return [ReductionDir.at(d) for d in sorted(red_dir.iterdir())
+            if not d.name.startswith(".") and d.is_dir() and (d / "solution.json").is_file()]
+
+
+class SeriesDir:
+    """The files of a series folder (``series ... --out DIR``)."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    series = property(lambda self: self.root / "series.json")
+    csv = property(lambda self: self.root / "series.csv")
+    parquet = property(lambda self: self.root / "series.parquet")
+    distortion = property(lambda self: self.root / "distortion.yaml")
+    report = property(lambda self: self.root / "report.html")
+
+    def load(self) -> dict:
+        s = _read_json(self.series, "series result")
+        if not isinstance(s, dict):
+            raise PipelineError(f"{self.series}: not a series result (a JSON object expected)")
+        return s
+
+
+class TruthDir:
+    """The simulator's truth folder: ``<plate>.json``, ``<plate>_stars.ecsv``, ``series.json``."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    def plate(self, stem: str) -> Path:
+        return self.root / f"{stem}.json"
+
+    def stars(self, stem: str) -> Path:
+        return self.root / f"{stem}_stars.ecsv"
+
+    series = property(lambda self: self.root / "series.json")
+
+    def check(self) -> "TruthDir":
+        if not self.root.is_dir():
+            raise PipelineError(f"{self.root}: no truth folder (the simulator's DIR/truth)")
+        return self
+
+    def load_plate(self, stem: str) -> dict:
+        return _read_json(self.plate(stem), f"truth of plate {stem}")
+
+    def load_series(self) -> dict:
+        return _read_json(self.series, "truth of the series")
+
+    def load_stars(self, stem: str):
+        from astropy.table import Table
+
+        path = self.stars(stem)
+        if not path.is_file():
+            raise PipelineError(f"{path}: no true star positions of plate {stem}")
+        try:
+            return Table.read(path, format="ascii.ecsv")
+        except Exception as exc:  # astropy raises many kinds on a damaged table
+            raise PipelineError(f"{path}: unreadable true star table ({exc})") from None
+
+
+class SimulationDir:
+    """A simulated data folder: ``plates/`` (the inputs) and ``truth/``."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    plates = property(lambda self: self.root / "plates")
+    truth = property(lambda self: TruthDir(self.root / "truth"))
+
+    def plate_file(self, name: str, ext: str) -> Path:
+        return self.plates / f"{name}.{ext.lstrip('.')}"
