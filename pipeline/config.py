@@ -133,13 +133,35 @@ def load_camera(path_or_name) -> Camera:
     return camera_from_dict(load_yaml(path, what="camera config"), source=str(path))
 
 
+class _Loader(yaml.SafeLoader):
+    """Safe YAML whose unquoted dates and times stay ISO 8601 text (UTC), as every reader here expects."""
+
+
+def _iso_timestamp(loader, node):
+    import datetime
+
+    value = yaml.SafeLoader.construct_yaml_timestamp(loader, node)
+    if isinstance(value, datetime.datetime) and value.tzinfo is not None:
+        # 1976-06-05T00:12:09Z or +02:00: the same instant in UTC, without the zone astropy's isot refuses
+        value = value.astimezone(datetime.timezone.utc).replace(tzinfo=None)
+    return value.isoformat()
+
+
+_Loader.add_constructor("tag:yaml.org,2002:timestamp", _iso_timestamp)
+
+
+def parse_yaml(text: str):
+    """``yaml.safe_load`` with timestamps kept as ISO text (``_Loader``); raises yaml.YAMLError."""
+    return yaml.load(text, Loader=_Loader)  # noqa: S506 - _Loader is a SafeLoader
+
+
 def load_yaml(path, what: str = "file") -> dict:
     """Read a YAML mapping, with a one-line error naming the file."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(path, f"{what} not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = parse_yaml(path.read_text())
     except yaml.YAMLError as exc:
         raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):

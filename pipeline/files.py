@@ -138,16 +138,27 @@ def clean_leftovers(final) -> list[Path]:
 # files
 # --------------------------------------------------------------------------------------------
 
+def _cannot_write(path, exc: OSError):
+    from pipeline.errors import PipelineError
+
+    return PipelineError(f"{path}: cannot write ({exc.strerror or exc})")
+
+
 def write_file(path, content, *, mode: int = FILE_MODE) -> Path:
     """Write one file atomically: ``content`` is text, bytes, or a function that writes a given path.
 
     A function receives a hidden temporary path with the final name's suffix
     (``np.savez``, ``savefig`` and astropy's writers go by it) and must write
-    that path. Nothing is left behind on failure.
+    that path. Nothing is left behind on failure; a file system that refuses
+    (permissions, a missing or read-only folder, a full disk) is a
+    PipelineError naming the file.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    clean_leftovers(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        clean_leftovers(path)
+    except OSError as exc:
+        raise _cannot_write(path, exc) from None
     tmp = _hidden(path, "tmp", "".join(path.suffixes[-1:]))
     try:
         if callable(content):
@@ -159,10 +170,20 @@ def write_file(path, content, *, mode: int = FILE_MODE) -> Path:
                 f.write(data)
         os.chmod(tmp, mode & ~_umask())
         os.replace(tmp, path)
+    except OSError as exc:
+        _unlink_quietly(tmp)
+        raise _cannot_write(path, exc) from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _unlink_quietly(tmp)
         raise
     return path
+
+
+def _unlink_quietly(path: Path) -> None:
+    try:
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass
 
 
 def write_atomic(path, text: str) -> Path:
@@ -285,12 +306,18 @@ def atomic_folder(final, *, replaceable=None):
     the pipeline did not make). Leftovers of killed runs are removed first.
     """
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    clean_leftovers(final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        clean_leftovers(final)
+    except OSError as exc:
+        raise _cannot_write(final, exc) from None
     if replaceable is not None and os.path.lexists(final):
         replaceable(final)
     tmp = _hidden(final, "tmp")
-    os.mkdir(tmp, DIR_MODE)
+    try:
+        os.mkdir(tmp, DIR_MODE)
+    except OSError as exc:
+        raise _cannot_write(final, exc) from None
     try:
         yield tmp
         os.chmod(tmp, DIR_MODE & ~_umask())

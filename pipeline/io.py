@@ -145,7 +145,8 @@ def _sidecar(path: Path, required: bool) -> dict:
             raise PlateError(path, f"the keywords' sidecar {side.name} is missing")
         return {}
     try:
-        data = yaml.safe_load(side.read_text()) or {}
+        from pipeline.config import parse_yaml
+        data = parse_yaml(side.read_text()) or {}
     except yaml.YAMLError as exc:
         raise PlateError(side, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):

@@ -87,6 +87,8 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
         t = plate.stars.copy()
     else:
         from pipeline.detect import detect_stars
+        from pipeline.guards import check_scan_values
+        check_scan_values(plate.image, plate.meta.source)
         t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity)
         if len(t) == 0:
             raise PlateError(plate.meta.source, "no star images detected on the scan")
@@ -167,7 +169,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
             ident = identify.identify(xy, obs_places.enu, obs_places.mag, c_mm=cam.c_mm, half_plate_mm=half,
                                       axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux,
                                       axis_uncertainty_deg=cam.axis_uncertainty_deg, R_cm=cam.R_cm)
-        except identify.IdentificationError as exc:
+        except (identify.IdentificationError, np.linalg.LinAlgError) as exc:
+            # a singular trial adjustment: the stars matched do not fix the orientation (wrong epoch, field)
             raise PlateError(meta.source, f"identification failed: {exc}") from None
     det = usable[ident.det_index]
     obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],

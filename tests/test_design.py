@@ -347,5 +347,5 @@ def test_write_design_and_cli(tmp_path, result):
     paths = write_design(result, out)
     assert [p.name for p in paths] == ["design.json", "design.csv", "design.md"]
     assert (out / "design.json").read_text() == before
-    bad = ap.parse_args(["design", str(tmp_path / "missing.yaml"), "--out", str(out)])
-    assert cmd_design(bad) == 1
+    from pipeline.cli import main
+    assert main(["design", str(tmp_path / "missing.yaml"), "--out", str(out)]) == 2  # cli.main: user error

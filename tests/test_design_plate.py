@@ -301,9 +301,9 @@ def test_cli_writes_the_files(tmp_path):
     assert len(rows) == 7 and rows[0].startswith("variant,sweep,value")
     assert "| usable_radius_mm=20 |" in (out / "design.md").read_text()
     assert (out / "design.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # a bad design: one line on stderr, exit 1, nothing written
+    # a bad design: one line on stderr, exit 2 (cli.main's rule for a user error), nothing written
     cfg.write_text(yaml.safe_dump(dict(d, degree=2)))
-    assert main(["design", str(cfg), "--out", str(tmp_path / "bad")]) == 1
+    assert main(["design", str(cfg), "--out", str(tmp_path / "bad")]) == 2
     assert not (tmp_path / "bad").exists()
 
 

@@ -409,8 +409,8 @@ def test_fits_plate_and_command_line(tmp_path, scene):
     hdu.writeto(bare)
     with pytest.raises(PlateError, match="PIXSIZE1|pixel size"):
         detect_plate(bare)
-    args = parser.parse_args(["detect", str(bare), "--out", str(tmp_path / "x.ecsv"), "--quiet"])
-    assert args.func(args) == 1
+    from pipeline.cli import main
+    assert main(["detect", str(bare), "--out", str(tmp_path / "x.ecsv"), "--quiet"]) == 2
 
 
 def test_user_errors():

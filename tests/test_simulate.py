@@ -423,7 +423,7 @@ def test_cli_handler(tmp_path, capsys):
     assert (tmp_path / "plates" / "ts-003.csv").is_file()
     bad = tmp_path / "bad.yaml"
     bad.write_text("camera: test-small\nplates: [{kind: starlist}]\nbogus: 1\n")
-    args = parser.parse_args(["simulate", str(bad), "--out", str(tmp_path / "x")])
-    assert cmd_simulate(args) == 1
+    from pipeline.cli import main
+    assert main(["simulate", str(bad), "--out", str(tmp_path / "x")]) == 2  # cli.main's rule: user error
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.yaml" in err[0] and "bogus" in err[0]

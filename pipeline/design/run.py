@@ -436,9 +436,8 @@ def cmd_design(args) -> int:
     try:
         result = run_design(args.config)
         paths = write_design(result, args.out)
-    except PipelineError as exc:
-        print(str(exc), file=sys.stderr)
-        return 1
+    except PipelineError:
+        raise  # cli.main: one line, exit 2
     if result.get("kind") == "plate":
         from pipeline.design import plate
         print(plate.plate_markdown(result))

@@ -44,14 +44,14 @@ def _read_fits_image(path):
 
 def _read_tiff_image(path):
     import tifffile
-    import yaml
 
     side = path.with_suffix(".yaml")
     if not side.exists():
         raise PlateError(path, f"TIFF scan without its keyword sidecar {side.name}")
     try:
         img = tifffile.imread(path)
-        keys = yaml.safe_load(side.read_text()) or {}
+        from pipeline.config import parse_yaml
+        keys = parse_yaml(side.read_text()) or {}
     except Exception as err:  # noqa: BLE001 - any reader failure is the user's file
         raise PlateError(path, f"cannot read scan: {err}") from None
     if img.ndim != 2:
@@ -130,6 +130,8 @@ def detect_plate(plate_image_path, **kwargs):
         image, px, keys = read_scan(path)
     if px is not None:
         kwargs.setdefault("pixsize_um", px)
+    from pipeline.guards import check_scan_values
+    check_scan_values(image, path)
     tab = detect_stars(image, **kwargs)
     tab.meta["plate"] = str(keys.get("PLATENUM", keys.get("platenum", Path(plate_image_path).stem)))
     if keys.get("TELESCOP") or keys.get("telescop"):
@@ -193,9 +195,8 @@ def cmd_detect(args):
             kwargs["pixsize_um"] = tuple(args.pixsize) if len(args.pixsize) == 2 else args.pixsize[0]
         tab = detect_plate(args.plate, **kwargs)
         write_table_atomic(tab, args.out)
-    except PipelineError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except PipelineError:
+        raise  # cli.main: one line, exit 2
     if not args.quiet:
         print(f"detect: {len(tab)} sources -> {args.out}", file=sys.stderr)
     return 0

@@ -47,9 +47,8 @@ def cmd_simulate(args) -> int:
     """Handler of ``simulate``: 0 on success, 1 with a one-line message on stderr otherwise."""
     try:
         paths = simulate_series(args.series, args.out, only=args.only)
-    except PipelineError as exc:
-        print(f"simulate: {exc}", file=sys.stderr)
-        return 1
+    except PipelineError:
+        raise  # cli.main: one line, exit 2
     for path in paths:
         print(path)
     return 0
