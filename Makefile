@@ -46,6 +46,26 @@ REDUCE_OPTS = $(if $(CAMERA),--camera $(CAMERA)) $(if $(DEGREE),--degree $(DEGRE
 PLATE_EXTS := fits fit fts tif tiff csv ecsv
 PLATE_FILES := $(foreach e,$(PLATE_EXTS),$(wildcard $(PLATES)/*.$(e)))
 SOLUTIONS := $(foreach f,$(PLATE_FILES),$(OUT)/$(basename $(notdir $(f)))/solution.json)
+
+# Checked before anything runs (an $(error) stops make even under -k): a mistyped folder, two plates that
+# would share one reduction folder OUT/<stem>/, and names with spaces (make splits words at spaces).
+ifneq ($(filter reduce,$(MAKECMDGOALS)),)
+ifeq ($(wildcard $(PLATES)/.),)
+$(error make reduce: PLATES=$(PLATES): no such folder)
+endif
+ifneq ($(words $(PLATES)),1)
+$(error make reduce: PLATES='$(PLATES)': folder names with a space are not supported by make; use reduce directly)
+endif
+PLATE_EXT_RE := \.($(subst $(eval) ,|,$(strip $(PLATE_EXTS))))$$
+PLATE_SPACED := $(shell ls -1 -- '$(PLATES)' | grep ' ' | grep -E '$(PLATE_EXT_RE)' | sed 's/^/"/; s/$$/"/' | paste -sd, -)
+ifneq ($(PLATE_SPACED),)
+$(error make reduce: plate file names with a space are not supported by make (rename them, or run python -m pipeline reduce on them): $(PLATE_SPACED))
+endif
+PLATE_DUPS := $(shell ls -1 -- '$(PLATES)' | grep -E '$(PLATE_EXT_RE)' | sed -E 's/\.[^.]*$$//' | sort | uniq -d)
+ifneq ($(PLATE_DUPS),)
+$(error make reduce: plates of the same name would overwrite each other's OUT/<stem>/: $(foreach s,$(PLATE_DUPS),$(filter $(PLATES)/$(s).%,$(PLATE_FILES))); rename them)
+endif
+endif
 CAMERA_CONFIGS := $(wildcard configs/cameras/*.yaml)
 
 .SECONDEXPANSION:
