@@ -162,6 +162,8 @@ def load_yaml(path, what: str = "file") -> dict:
         raise ConfigError(path, f"{what} not found")
     try:
         data = parse_yaml(path.read_text())
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):

@@ -147,6 +147,8 @@ def _sidecar(path: Path, required: bool) -> dict:
     try:
         from pipeline.config import parse_yaml
         data = parse_yaml(side.read_text()) or {}
+    except UnicodeDecodeError as exc:
+        raise PlateError(side, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise PlateError(side, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -223,15 +225,16 @@ def open_fits_memmap(path):
         hdul = fits.open(path, memmap=True, do_not_scale_image_data=True)
         hdu = next((h for h in hdul if h.is_image and h.header.get("NAXIS", 0) == 2 and h.data is not None
                     and h.data.ndim == 2), None)
-    except (OSError, ValueError, TypeError) as exc:
-        raise PlateError(path, f"cannot read FITS ({exc})") from None
-    if hdu is None:
-        hdul.close()
-        raise PlateError(path, "no 2-D image in the primary or any image HDU")
-    header = dict(hdu.header)
-    if hdu is not hdul[0]:
-        header = {**dict(hdul[0].header), **header}
-    img = ScaledImage(hdu.data, hdu.header.get("BZERO", 0.0), hdu.header.get("BSCALE", 1.0))
+        if hdu is None:
+            hdul.close()
+            raise PlateError(path, "no 2-D image in the primary or any image HDU")
+        header = dict(hdu.header)  # a damaged card raises here (VerifyError), not at open
+        if hdu is not hdul[0]:
+            header = {**dict(hdul[0].header), **header}
+        img = ScaledImage(hdu.data, hdu.header.get("BZERO", 0.0), hdu.header.get("BSCALE", 1.0))
+    except (OSError, ValueError, TypeError, fits.VerifyError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise PlateError(path, f"cannot read FITS ({why})") from None
     img._hdul = hdul
     return img, header
 
