@@ -279,3 +279,23 @@ class SimulationDir:
 
     def plate_file(self, name: str, ext: str) -> Path:
         return self.plates / f"{name}.{ext.lstrip('.')}"
+
+
+def up_to_date(out_dir, plate_path) -> bool:
+    """Whether ``OUT/<stem>/`` holds a solution of exactly this input (checksums of plate and sidecar).
+
+    For a re-run that skips what is done (``batch``) and for any reader that must
+    not take an outdated solution for a current one.
+    """
+    from pipeline.io import plate_stem
+    from pipeline.provenance import input_checksums
+
+    d = ReductionDir(out_dir, plate_stem(plate_path))
+    if not d.solution.is_file():
+        return False
+    try:
+        sol = d.load_solution(check=False)
+    except PipelineError:
+        return False
+    want = (sol.get("provenance") or {}).get("inputs")
+    return bool(want) and want == input_checksums(plate_path)
