@@ -125,6 +125,18 @@ def test_rereduction_is_byte_identical_and_timings_go_to_run_json(reduced_once):
     assert oct(d.stat().st_mode & 0o777) == "0o755" and oct((d / "solution.json").stat().st_mode & 0o777) == "0o644"
 
 
+def test_up_to_date_follows_the_input_checksum(reduced_once, tmp_path):
+    from pipeline.paths import up_to_date
+
+    assert up_to_date(reduced_once["out"], reduced_once["plate"])
+    changed = tmp_path / "ts-003.csv"
+    shutil.copy(reduced_once["plate"], changed)
+    with open(changed, "a") as f:
+        f.write("\n")
+    assert not up_to_date(reduced_once["out"], changed)  # same stem, other content
+    assert not up_to_date(tmp_path, changed)  # no reduction at all
+
+
 def test_failed_rereduction_leaves_an_outdated_result_series_knows(reduced_once, small_plates, tmp_path, capsys):
     from pipeline.cli import main
 
