@@ -9,13 +9,14 @@ from pathlib import Path
 
 import yaml
 
+from pipeline import schema
 from pipeline.errors import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 CAMERA_DIR = REPO / "configs" / "cameras"
 
-# key: (type, default or REQUIRED, meaning)
-REQUIRED = object()
+# key: (type, default or REQUIRED, meaning), checked by pipeline/schema.py
+REQUIRED = schema.REQUIRED
 CAMERA_KEYS = {
     "name": (str, REQUIRED, "camera identifier, matches the plate's TELESCOP"),
     "c_mm": (float, REQUIRED, "nominal camera constant, mm"),
@@ -69,34 +70,16 @@ class Camera:
         return d
 
 
-def _coerce(src, key, typ, value):
-    if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
-    if typ is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if typ in (str, list, dict) and isinstance(value, typ):
-        return value
-    raise ConfigError(src, f"key '{key}' must be of type {typ.__name__}, got {value!r}")
-
-
 def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
     """Validate a camera mapping and fill in the documented defaults."""
     if not isinstance(data, dict):
         raise ConfigError(source, "a camera config must be a mapping of keys")
-    unknown = sorted(set(data) - set(CAMERA_KEYS))
-    if unknown:
-        raise ConfigError(source, f"unknown key(s) {', '.join(unknown)}; known: {', '.join(CAMERA_KEYS)}")
-    values = {}
-    for key, (typ, default, _) in CAMERA_KEYS.items():
-        if key not in data or data[key] is None:
-            if default is REQUIRED:
-                raise ConfigError(source, f"missing required key '{key}'")
-            continue
-        values[key] = _coerce(source, key, typ, data[key])
+    schema.check_keys(source, "camera config", data, CAMERA_KEYS)
+    values = {k: v for k, v in schema.fill_keys(source, data, CAMERA_KEYS).items() if v is not None}
     size = values["plate_size_mm"]
-    if len(size) != 2 or not all(isinstance(s, (int, float)) and s > 0 for s in size):
+    if len(size) != 2:
         raise ConfigError(source, "plate_size_mm must be two positive numbers [x, y]")
-    values["plate_size_mm"] = (float(size[0]), float(size[1]))
+    values["plate_size_mm"] = tuple(schema.number(source, "plate_size_mm", s, 0.0, open_lo=True) for s in size)
     if values["c_mm"] <= 0 or values["R_cm"] <= 0:
         raise ConfigError(source, "c_mm and R_cm must be positive")
     deg = values.get("max_degree", 9)
@@ -115,9 +98,7 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
     for k, v in (values.pop("emulsion", None) or {}).items():
         if k not in EMULSION_KEYS:
             raise ConfigError(source, f"unknown emulsion key '{k}'; known: {', '.join(EMULSION_KEYS)}")
-        if not isinstance(v, (int, float)) or isinstance(v, bool):
-            raise ConfigError(source, f"emulsion key '{k}' must be a number")
-        emulsion[k] = float(v)
+        emulsion[k] = schema.number(source, f"emulsion key '{k}'", v)
     values["emulsion"] = emulsion
     if values.get("certificate") is not None:
         from pipeline.certificate import validate_certificate

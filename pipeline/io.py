@@ -76,13 +76,8 @@ def plate_stem(path) -> str:
 
 
 def _number(src, kw, value, lo=-math.inf, hi=math.inf):
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise PlateError(src, f"keyword {kw} is not a number: {value!r}") from None
-    if not (lo <= x <= hi) or not math.isfinite(x):
-        raise PlateError(src, f"keyword {kw} = {x} is out of range [{lo}, {hi}]")
-    return x
+    from pipeline.schema import number  # the one validator
+    return number(src, f"keyword {kw}", value, lo, hi, error=PlateError, text=True)
 
 
 def parse_keywords(keys: dict, source, *, image: bool) -> PlateMeta:

@@ -36,6 +36,7 @@ CLASSES = [
     ("catalog query with a negative radius or Dec out of range", "one line, exit 2"),
     ("a corrupt blind-index cache", "named in a warning and rebuilt"),
     ("an unquoted YAML timestamp ending in Z", "accepted as UTC"),
+    ("a config value or plate keyword NaN, infinite or of the wrong type", "one line naming the key"),
     ("an internal error in any command", "one line 'internal error: ...', exit 3; --debug adds the traceback"),
     ("make: a missing PLATES folder", "an error, non-zero exit"),
     ("make: two plates with the same stem", "an error naming both, non-zero exit"),
@@ -361,3 +362,29 @@ def test_readme_mirrors_the_classes():
 
 if __name__ == "__main__":
     sys.stdout.write(readme_table() + "\n")
+
+
+@pytest.mark.parametrize("key,value", [("c_mm", float("nan")), ("c_mm", float("inf")), ("R_cm", -1.0),
+                                       ("max_degree", 4), ("plate_size_mm", [60, "a"]), ("bogus", 1)])
+def test_camera_config_through_the_one_validator(key, value):
+    import yaml
+
+    from pipeline.config import camera_from_dict
+    from pipeline.errors import ConfigError
+
+    data = yaml.safe_load((REPO / "configs" / "cameras" / "test-small.yaml").read_text())
+    with pytest.raises(ConfigError, match=key):
+        camera_from_dict({**data, key: value}, source="cam.yaml")
+
+
+def test_plate_keyword_through_the_one_validator(tmp_path):
+    from pipeline.errors import PlateError
+    from pipeline.io import read_plate
+
+    csv = tmp_path / "p.csv"
+    csv.write_text("id,x_mm,y_mm\n1,0.0,0.0\n")
+    (tmp_path / "p.yaml").write_text("date-obs: 1976-06-05T00:12:09\nsitelat: .nan\nsitelong: 7.5\nsiteelev: 951\n")
+    with pytest.raises(PlateError, match="SITELAT must be a finite number"):
+        read_plate(csv)
+    (tmp_path / "p.yaml").write_text("date-obs: 1976-06-05T00:12:09\nsitelat: '46.9'\nsitelong: 7.5\nsiteelev: 951\n")
+    assert read_plate(csv).meta.lat_deg == 46.9

@@ -133,9 +133,8 @@ def _merge(src, path: str, default, value):
             raise ConfigError(src, f"'{path}' must be an integer, got {value!r}")
         return value
     if isinstance(default, float):
-        if not _is_number(value):
-            raise ConfigError(src, f"'{path}' must be a number, got {value!r}")
-        return float(value)
+        from pipeline.schema import number  # the one validator: finite numbers only
+        return number(src, f"'{path}'", value)
     if isinstance(default, str):
         # YAML reads an unquoted 1974-01-01 as a date: accept it as its ISO text
         if isinstance(value, (datetime.date, datetime.datetime)):
@@ -160,9 +159,8 @@ def _check_plate(src, i: int, entry) -> dict:
     for key in ("az_deg", "alt_deg", "swing_deg", "pressure_hpa", "temperature_c", "humidity_pct",
                 "c_mm", "x0_mm", "y0_mm", "approx_az_deg", "approx_alt_deg"):
         if key in out:
-            if not _is_number(out[key]):
-                raise ConfigError(src, f"'{where}.{key}' must be a number")
-            out[key] = float(out[key])
+            from pipeline.schema import number  # the one validator: finite numbers only
+            out[key] = number(src, f"'{where}.{key}'", out[key])
     if "parity" in out and out["parity"] not in (1, -1):
         raise ConfigError(src, f"'{where}.parity' must be 1 or -1")
     if "A" in out and (not isinstance(out["A"], list) or not all(_is_number(a) for a in out["A"])):

@@ -1,0 +1,77 @@
+"""The one validator every config and keyword mapping is built on: numbers, integers, known keys, defaults.
+
+``ConfigError`` by default; a reader of plates passes ``error=PlateError``. Each
+check raises one line naming the file and the key (plate-io.md: an unknown key is
+an error, never silently ignored). A number is always finite: NaN and infinity
+(YAML ``.nan``, ``.inf``) are refused wherever a number is asked for.
+"""
+from __future__ import annotations
+
+import math
+
+from pipeline.errors import ConfigError
+
+REQUIRED = object()  # the default of a key that must be given
+
+
+def number(src, where, value, lo=-math.inf, hi=math.inf, open_lo=False, *, error=ConfigError,
+           text=False) -> float:
+    """A finite number in [lo, hi] (or (lo, hi]), else ``error(src, ...)`` naming ``where``.
+
+    ``text`` accepts numbers written as text (FITS and YAML keywords: ``"25.0"``).
+    """
+    if text and isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise error(src, f"{where} must be a finite number, got {value!r}")
+    value = float(value)
+    if value < lo or value > hi or (open_lo and value == lo):
+        rng = f"{'(' if open_lo else '['}{lo:g}, {hi:g}]"
+        raise error(src, f"{where} must be in {rng}, got {value:g}")
+    return value
+
+
+def integer(src, where, value, *, error=ConfigError) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise error(src, f"{where} must be an integer, got {value!r}")
+    return value
+
+
+def check_keys(src, where, data, allowed, required=(), *, error=ConfigError) -> None:
+    """``data`` is a mapping with only ``allowed`` keys and every ``required`` one."""
+    if not isinstance(data, dict):
+        raise error(src, f"{where} must be a mapping, got {data!r}")
+    unknown = sorted(set(map(str, data)) - set(allowed))
+    if unknown:
+        raise error(src, f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(allowed))}")
+    for k in required:
+        if data.get(k) is None:
+            raise error(src, f"{where}: missing key '{k}'")
+
+
+def fill_keys(src, data: dict, keys: dict, *, error=ConfigError) -> dict:
+    """Values of ``keys`` ({key: (types, default or REQUIRED, meaning)}) from ``data``, type-checked.
+
+    ``types`` is a type or a tuple of types. A key that accepts float and also a
+    mapping (a law) keeps its mapping; a float key takes any finite number.
+    """
+    cfg = {}
+    for key, (types, default, _) in keys.items():
+        types = types if isinstance(types, tuple) else (types,)
+        v = data.get(key)
+        if v is None:
+            if default is REQUIRED:
+                raise error(src, f"missing required key '{key}'")
+            cfg[key] = default
+        elif float in types and not isinstance(v, dict):
+            cfg[key] = number(src, f"key '{key}'", v, error=error)
+        elif int in types:
+            cfg[key] = integer(src, f"key '{key}'", v, error=error)
+        elif not isinstance(v, types):
+            raise error(src, f"key '{key}' must be {' or '.join(t.__name__ for t in types)}, got {v!r}")
+        else:
+            cfg[key] = v
+    return cfg
