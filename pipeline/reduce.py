@@ -383,6 +383,7 @@ def write_reduction(red: Reduction, out_dir) -> Path:
     from pipeline.report import plate_report
 
     d = reduction_dir(out_dir, red.solution["source"])
+    red.solution["status"] = solution_status(red.solution)  # again: a later stage may have added warnings
     solution, timings = split_timings(red.solution)
     run = {"host": socket.gethostname(), "python": platform.python_version(),
            "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "timings_s": timings}
