@@ -388,3 +388,19 @@ def test_plate_keyword_through_the_one_validator(tmp_path):
         read_plate(csv)
     (tmp_path / "p.yaml").write_text("date-obs: 1976-06-05T00:12:09\nsitelat: '46.9'\nsitelong: 7.5\nsiteelev: 951\n")
     assert read_plate(csv).meta.lat_deg == 46.9
+
+
+def test_every_command_follows_the_pattern():
+    """cli.COMMANDS: each module registers its sub-command with add_parser and dispatches to run."""
+    import argparse
+    import importlib
+
+    from pipeline.cli import COMMANDS, build_parser
+
+    for name in COMMANDS:
+        mod = importlib.import_module(name)
+        assert callable(mod.add_parser), name
+        sub = argparse.ArgumentParser().add_subparsers()
+        assert isinstance(mod.add_parser(sub), argparse.ArgumentParser), name
+    choices = build_parser()._subparsers._group_actions[0].choices
+    assert set(choices) == {"detect", "reduce", "series", "design", "catalog", "simulate", "truth"}
