@@ -55,3 +55,14 @@ def plate_1850(tmp_path_factory):
     path.write_text(yaml.safe_dump(cfg))
     simulate_series(path, root)
     return root / "plates" / "ts-1850.csv"
+
+
+@pytest.fixture(scope="session")
+def small_reductions(small_plates, tmp_path_factory):
+    """ts-001 and ts-002 reduced once (a folder of reductions): copy before adding to it."""
+    from pipeline.cli import main
+
+    out = tmp_path_factory.mktemp("reductions") / "out"
+    plates = [str(small_plates / "plates" / f"{s}.csv") for s in ("ts-001", "ts-002")]
+    assert main(["reduce", *plates, "--out", str(out)]) == 0
+    return out

@@ -138,15 +138,11 @@ def test_up_to_date_follows_the_input_checksum(reduced_once, tmp_path):
     assert not up_to_date(tmp_path, changed)  # no reduction at all
 
 
-def test_failed_rereduction_leaves_an_outdated_result_series_knows(reduced_once, small_plates, tmp_path, capsys):
-    from pipeline.cli import main
-
+def test_failed_rereduction_leaves_an_outdated_result_series_knows(reduced_once, small_reductions, tmp_path, capsys):
     out = tmp_path / "out"
-    for stem in ("ts-001", "ts-002"):
-        assert main(["reduce", str(small_plates / "plates" / f"{stem}.csv"), "--out", str(out)]) == 0
+    shutil.copytree(small_reductions, out)
     shutil.copytree(reduced_once["out"] / "ts-003", out / "ts-003")
-    plate = tmp_path / "ts-003.csv"  # the input of the copied reduction, changed: the next reduction fails
-    shutil.copy(reduced_once["plate"], plate)
+    # the input of the copied reduction changes, and its re-reduction fails
     src = json.loads((out / "ts-003" / "solution.json").read_text())
     src_path = Path(src["provenance"]["input_path"])
     saved = src_path.read_bytes()
@@ -176,17 +172,13 @@ def test_leftovers_of_a_killed_run_are_cleaned(reduced_once, tmp_path, capsys):
 # suspect is said
 # --------------------------------------------------------------------------------------------
 
-def test_plate_outside_the_eop_tables_is_suspect_and_left_out(plate_1850, small_plates, tmp_path, capsys):
-    from pipeline.cli import main
-
+def test_plate_outside_the_eop_tables_is_suspect_and_left_out(plate_1850, small_reductions, tmp_path, capsys):
     out = tmp_path / "out"
+    shutil.copytree(small_reductions, out)
     rc, text, _ = run_cli(capsys, "reduce", plate_1850, "--out", out)
     assert rc == 0 and "SUSPECT: epoch 1850" in text and "Earth-orientation tables" in text
     sol = json.loads((out / "ts-1850" / "solution.json").read_text())
     assert sol["status"]["value"] == "suspect" and sol["provenance"]["earth_orientation"]["covered"] is False
-    for stem in ("ts-001", "ts-002"):
-        assert main(["reduce", str(small_plates / "plates" / f"{stem}.csv"), "--out", str(out)]) == 0
-    capsys.readouterr()
     rc, text, _ = run_cli(capsys, "series", out, "--out", tmp_path / "s1")
     assert rc == 0 and "left out ts-1850: suspect: epoch 1850" in text
     assert json.loads((tmp_path / "s1" / "series.json").read_text())["n_plates"] == 2
