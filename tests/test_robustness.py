@@ -41,6 +41,7 @@ CLASSES = [
     ("make: a missing PLATES folder", "an error, non-zero exit"),
     ("make: two plates with the same stem", "an error naming both, non-zero exit"),
     ("make: a plate file name with a space", "an error naming it, non-zero exit"),
+    ("make: a plate whose re-reduction fails", "non-zero exit, retried by the next make; the old result outdated"),
     ("random bytes or mutations of FITS, TIFF, CSV, YAML inputs", "a result or one line (tests/test_fuzz_readers.py)"),
 ]
 
@@ -334,6 +335,25 @@ def test_make_file_name_with_a_space(tmp_path):
     (tmp_path / "my plate.csv").write_text("x")
     r = _make("reduce", f"PLATES={tmp_path}", f"OUT={tmp_path / 'out'}")
     assert r.returncode != 0 and "my plate.csv" in r.stderr and "space" in r.stderr
+
+
+def test_make_retries_a_failed_rereduction(plate_copy, tmp_path):
+    import os
+    import time
+
+    out = tmp_path / "out"
+    r = _make("reduce", f"PLATES={plate_copy.parent}", f"OUT={out}")
+    assert r.returncode == 0, r.stderr
+    good = (out / "ts-003" / "solution.json").read_bytes()
+    time.sleep(0.01)
+    plate_copy.write_text("x_mm,y_mm\n1,2\n")  # newer than the solution, and unreducible
+    os.utime(plate_copy, (time.time() + 2, time.time() + 2))
+    for _ in range(2):  # not taken as done: every make tries again and fails
+        r = _make("reduce", f"PLATES={plate_copy.parent}", f"OUT={out}")
+        assert r.returncode != 0 and "ts-003.csv" in r.stderr
+    assert (out / "ts-003" / "solution.json").read_bytes() == good
+    from pipeline.provenance import outdated
+    assert "changed" in outdated(json.loads(good))
 
 
 # --------------------------------------------------------------------------------------------
