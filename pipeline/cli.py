@@ -1,4 +1,4 @@
-"""The command line: ``python -m pipeline detect|reduce|series|design|catalog|simulate|truth ...`` (plate-io.md).
+"""The command line: ``python -m pipeline detect|reduce|series|design|catalog|simulate|truth|measure|wcs ...``.
 
 One pattern for a command: each stage module has ``add_parser(subparsers)``,
 registering its sub-command with ``set_defaults(func=run)``, and
@@ -28,7 +28,7 @@ from pipeline.errors import PipelineError
 
 # module of each command, in the order of the help text
 COMMANDS = ("pipeline.detect.command", "pipeline.reduce", "pipeline.series", "pipeline.design.run",
-            "pipeline.catalog", "pipeline.simulate", "pipeline.truth")
+            "pipeline.catalog", "pipeline.simulate", "pipeline.truth", "pipeline.measure", "pipeline.wcs")
 
 EXIT_FAILED, EXIT_USER, EXIT_INTERNAL, EXIT_INTERRUPT = 1, 2, 3, 130
 

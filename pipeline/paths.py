@@ -142,8 +142,12 @@ class ReductionDir:
 
     # ------------------------------------------------------------------ replacing
     def foreign_entries(self) -> list[str]:
-        """Entries of the folder the pipeline did not write (by the file list of run.json, or the known names)."""
-        known = set(self.FILES.values())
+        """Entries of the folder the pipeline did not write (by the file list of run.json, or the known names).
+
+        Known: the files of ``FILES`` and those the ``wcs`` command adds later
+        (``plate-sip.wcs``, ``<stem>.wcs.hdr``).
+        """
+        known = set(self.FILES.values()) | {"plate-sip.wcs", f"{self.name}.wcs.hdr"}
         try:
             listed = self.load_run().get("files", [])
             if isinstance(listed, list):

@@ -79,10 +79,11 @@ def test_refuses_an_input_inside_its_reduction_folder(plate_copy, tmp_path, caps
 def test_refuses_a_reduction_folder_holding_a_users_file(reduced_once, tmp_path, capsys):
     out = tmp_path / "out"
     shutil.copytree(reduced_once["out"], out)
+    (out / "ts-003" / "plate-sip.wcs").write_bytes(b"SIMPLE")  # what the wcs command adds later: ours
     mine = out / "ts-003" / "my-plot.png"
     mine.write_bytes(b"png")
     rc, _, err = run_cli(capsys, "reduce", reduced_once["plate"], "--out", out)
-    assert rc == 1 and "my-plot.png" in _one_line(err)
+    assert rc == 1 and "my-plot.png" in _one_line(err) and "plate-sip.wcs" not in err
     assert mine.read_bytes() == b"png"
 
 
@@ -415,4 +416,4 @@ def test_every_command_follows_the_pattern():
         sub = argparse.ArgumentParser().add_subparsers()
         assert isinstance(mod.add_parser(sub), argparse.ArgumentParser), name
     choices = build_parser()._subparsers._group_actions[0].choices
-    assert set(choices) == {"detect", "reduce", "series", "design", "catalog", "simulate", "truth"}
+    assert set(choices) == {"detect", "reduce", "series", "design", "catalog", "simulate", "truth", "measure", "wcs"}
