@@ -17,6 +17,18 @@ written before the field existed.
 from __future__ import annotations
 
 P_GLOBAL_SUSPECT = 1e-3
+MAX_DEGREE_REASON = "distortion degree selection stopped at the camera's max_degree"
+
+
+def series_reasons(status: dict) -> list[str]:
+    """The reasons of a status that keep a plate out of a series.
+
+    All but the plate's own degree reaching ``max_degree``: the series chooses
+    its common degree itself, jointly over the plates (Palman's rule on the
+    joint adjustment), and every plate carries its trials up to ``max_degree``;
+    series.json's ``degree_selection`` says whether the series reached it.
+    """
+    return [r for r in status.get("reasons", []) if not r.startswith(MAX_DEGREE_REASON)]
 
 
 def solution_status(solution: dict) -> dict:
@@ -33,7 +45,7 @@ def solution_status(solution: dict) -> dict:
                        f"({eop.get('table_range', 'their range')}): UT1-UTC and the pole extrapolated")
     sel = (solution.get("distortion") or {}).get("selection") or {}
     if sel.get("max_degree_reached"):
-        reasons.append(f"distortion degree selection stopped at the camera's max_degree "
-                       f"({solution['distortion'].get('degree')}): a higher degree may be needed")
+        reasons.append(f"{MAX_DEGREE_REASON} ({solution['distortion'].get('degree')}): a higher degree may be "
+                       f"needed")
     reasons += [str(w) for w in solution.get("warnings") or []]
     return {"value": "suspect" if reasons else "ok", "reasons": reasons}

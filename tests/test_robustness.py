@@ -200,6 +200,8 @@ def test_status_reasons():
     assert st["value"] == "suspect" and len(st["reasons"]) == 3
     assert "global test fails" in st["reasons"][0] and "max_degree" in st["reasons"][1]
     assert st["reasons"][2] == "distortion extrapolated"
+    from pipeline.status import series_reasons
+    assert series_reasons(st) == [st["reasons"][0], st["reasons"][2]]  # the series picks its own degree
     edge = {"global_test": {"chi2": 1.0, "dof": 1, "p": P_GLOBAL_SUSPECT}}
     assert solution_status(edge)["value"] == "ok"  # p < level is suspect, p = level is not
 
