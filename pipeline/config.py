@@ -24,7 +24,9 @@ CAMERA_KEYS = {
     "R_cm": (float, REQUIRED, "zero radius of the decorrelated distortion, cm (fixed for the camera)"),
     "max_degree": (int, 9, "highest odd degree of the distortion polynomial tried"),
     "wavelength_um": (float, 0.45, "effective wavelength for refraction, um (blue emulsion)"),
-    "mag_limit": (float, 9.0, "faintest catalogue stars used, in the emulsion's magnitude (see emulsion), mag"),
+    "mag_limit": (float, None, "faintest catalogue stars used, in the emulsion's magnitude (see emulsion), mag; "
+                               "optional: without it blind identification finds the depth (docs/identify.md), "
+                               "and with it the value is a hint tried first"),
     "emulsion": (dict, None, "colour transformation m = Hp + colour_coeff (B-V) + zero_mag; stars without B-V "
                              "get bv_default; default a blue emulsion (0.8, -0.11, 0.6)"),
     "polarity": (str, "auto", "star images dark on bright ('negative'), bright on dark ('positive') or 'auto'"),
@@ -32,6 +34,9 @@ CAMERA_KEYS = {
     "axis_uncertainty_deg": (float, 3.0, "how far the approximate axis may be off, degrees"),
     "terms": (dict, None, "extra plate terms, off unless switched on"),
     "certificate": (dict, None, "laboratory certificate: r_mm, dr_um lists, use start|prior|fixed, sigma_um, degree"),
+    "error_model": (dict, None, "centroid error model of a scan, pooled over a series: {s_floor_um, k} in "
+                                "sigma^2 = s_floor^2 + k^2 sigma_formal^2; default estimated per plate "
+                                "(docs/errormodel.md)"),
 }
 EMULSION_KEYS = {"colour_coeff": 0.8, "zero_mag": -0.11, "bv_default": 0.6}
 TERM_KEYS = {
@@ -49,13 +54,14 @@ class Camera:
     R_cm: float
     max_degree: int = 9
     wavelength_um: float = 0.45
-    mag_limit: float = 9.0
+    mag_limit: float | None = None   # a hint; None: found by the blind identification
     polarity: str = "auto"
     position_sigma_um: float = 2.0
     axis_uncertainty_deg: float = 3.0
     terms: dict = field(default_factory=lambda: dict(TERM_KEYS))
     certificate: dict | None = None
     emulsion: dict = field(default_factory=lambda: dict(EMULSION_KEYS))
+    error_model: dict | None = None
     source: str = ""
 
     @property
@@ -100,6 +106,13 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
             raise ConfigError(source, f"unknown emulsion key '{k}'; known: {', '.join(EMULSION_KEYS)}")
         emulsion[k] = schema.number(source, f"emulsion key '{k}'", v)
     values["emulsion"] = emulsion
+    em = values.get("error_model")
+    if em is not None:
+        bad = sorted(set(em) - {"s_floor_um", "k", "source"})
+        if bad or not all(isinstance(em.get(k), (int, float)) and not isinstance(em.get(k), bool)
+                          and em.get(k) >= 0 for k in ("s_floor_um", "k")):
+            raise ConfigError(source, "error_model needs numbers s_floor_um >= 0 and k >= 0 (and optionally "
+                                      "a source string)")
     if values.get("certificate") is not None:
         from pipeline.certificate import validate_certificate
         values["certificate"] = validate_certificate(values["certificate"], str(source), values.get("max_degree", 9))

@@ -142,6 +142,9 @@ def _usable(t: Table) -> np.ndarray:
     for col in ("artefact", "edge"):
         if col in t.colnames:
             ok &= ~np.asarray(t[col], bool)
+    if "fwhm_px" in t.colnames:  # single bright pixels of a digital sensor (issue 16)
+        from pipeline.detect.hotpixels import single_pixel_sources
+        ok &= ~single_pixel_sources(t["fwhm_px"])
     return ok
 
 
@@ -175,6 +178,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         az0, alt0, ra0, dec0 = axis
         radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
+        if cam.mag_limit is None:  # no depth given: the brightest stars, three per detection (docs/identify.md)
+            sub = sub.subset(np.arange(min(len(sub), 3 * len(xy))))
         obs_places = places.observed_places(sub, meta.epoch, site, weather)
         keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
         sub, obs_places = sub.subset(keep), obs_places.subset(keep)
@@ -201,12 +206,29 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
+    emodel = {"source": "none", "model": None}
+    if meta.pixsize_um:  # centroids of a scan: their formal errors -> the error model (pipeline/errormodel.py)
+        from pipeline import errormodel
+        try:
+            (fit, trials, selection), obs, emodel = errormodel.refit_with_model(
+                obs, (fit, trials, selection),
+                lambda o: _adjust(o, ident, cam, degree=degree, fixed=fixed, cert=cert),
+                camera_model=errormodel.from_config(cam.error_model), pixel_um=float(meta.pixsize_um[0]),
+                phase=[np.asarray(stars[c], float)[det] - np.rint(np.asarray(stars[c], float)[det])
+                       for c in ("col", "row")] if "col" in stars.colnames else None)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            emodel = {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]}
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
+    for col, s in (("sigma_model_x_um", obs.sigma_x_um), ("sigma_model_y_um", obs.sigma_y_um)):
+        table[col] = np.full(len(table), np.nan)   # the errors the adjustment used (sigma_x_um: formal)
+        table[col][det] = s
+        table[col].unit = "um"
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["distortion"]["selection"] = selection
     if fixed is not None and fixed.get("A_cov") is not None:
         _systematic_part(solution, obs, fit, fixed["A_cov"])
     solution["certificate"] = cert
+    solution["error_model"] = emodel
     if fixed and fixed.get("scanner_pattern"):
         solution["scanner_pattern"] = {"applied": True, "source": fixed["source"]}
     if cert is not None and fit.A_fixed is None and fit.layout.n_distortion:
