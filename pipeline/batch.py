@@ -225,6 +225,7 @@ def add_parser(subparsers):
     add_reduce_options(b)   # the same reduction options as reduce
     add_db_option(b)
     b.set_defaults(func=run)
+    return b
 
 
 def add_db_option(parser):

@@ -81,13 +81,8 @@ def plate_stem(path) -> str:
 
 
 def _number(src, kw, value, lo=-math.inf, hi=math.inf):
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise PlateError(src, f"keyword {kw} is not a number: {value!r}") from None
-    if not (lo <= x <= hi) or not math.isfinite(x):
-        raise PlateError(src, f"keyword {kw} = {x} is out of range [{lo}, {hi}]")
-    return x
+    from pipeline.schema import number  # the one validator
+    return number(src, f"keyword {kw}", value, lo, hi, error=PlateError, text=True)
 
 
 def parse_keywords(keys: dict, source, *, image: bool) -> PlateMeta:
@@ -203,7 +198,10 @@ def _sidecar(path: Path, required: bool) -> dict:
             raise PlateError(path, f"the keywords' sidecar {side.name} is missing")
         return {}
     try:
-        data = yaml.safe_load(side.read_text()) or {}
+        from pipeline.config import parse_yaml
+        data = parse_yaml(side.read_text()) or {}
+    except UnicodeDecodeError as exc:
+        raise PlateError(side, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:
         raise PlateError(side, f"not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -280,15 +278,16 @@ def open_fits_memmap(path):
         hdul = fits.open(path, memmap=True, do_not_scale_image_data=True)
         hdu = next((h for h in hdul if h.is_image and h.header.get("NAXIS", 0) == 2 and h.data is not None
                     and h.data.ndim == 2), None)
-    except (OSError, ValueError, TypeError) as exc:
-        raise PlateError(path, f"cannot read FITS ({exc})") from None
-    if hdu is None:
-        hdul.close()
-        raise PlateError(path, "no 2-D image in the primary or any image HDU")
-    header = dict(hdu.header)
-    if hdu is not hdul[0]:
-        header = {**dict(hdul[0].header), **header}
-    img = ScaledImage(hdu.data, hdu.header.get("BZERO", 0.0), hdu.header.get("BSCALE", 1.0))
+        if hdu is None:
+            hdul.close()
+            raise PlateError(path, "no 2-D image in the primary or any image HDU")
+        header = dict(hdu.header)  # a damaged card raises here (VerifyError), not at open
+        if hdu is not hdul[0]:
+            header = {**dict(hdul[0].header), **header}
+        img = ScaledImage(hdu.data, hdu.header.get("BZERO", 0.0), hdu.header.get("BSCALE", 1.0))
+    except (OSError, ValueError, TypeError, fits.VerifyError) as exc:
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise PlateError(path, f"cannot read FITS ({why})") from None
     img._hdul = hdul
     return img, header
 

@@ -55,7 +55,9 @@ def read_targets(path, oriented: directions.OrientedPlate) -> Table:
 
 def load_reduction(folder) -> tuple[directions.OrientedPlate, dict]:
     """The oriented plate of a reduction folder (its solution.json)."""
-    path = Path(folder) / "solution.json"
+    from pipeline.paths import ReductionDir
+
+    path = ReductionDir.at(folder).solution
     if not path.is_file():
         raise PlateError(folder, "not a reduction folder (no solution.json)")
     try:
@@ -147,16 +149,10 @@ def run(args) -> int:
     table.write(text, format="ascii.ecsv")
     buf = io.BytesIO()
     np.save(buf, cov)
-    # both through temporary names: a reader never sees half of either
-    tmp_t, tmp_c = out.with_name(f".{out.name}.tmp"), cov_path(out).with_name(f".{cov_path(out).name}.tmp")
-    try:
-        tmp_t.write_text(text.getvalue())
-        tmp_c.write_bytes(buf.getvalue())
-        tmp_t.replace(out)
-        tmp_c.replace(cov_path(out))
-    finally:
-        for p in (tmp_t, tmp_c):
-            p.unlink(missing_ok=True)
+    # both through the one atomic writer: a reader never sees half of either
+    from pipeline.files import write_file
+    write_file(out, text.getvalue())
+    write_file(cov_path(out), buf.getvalue())
     if "pass_fit" in table.meta:
         pf = table.meta["pass_fit"]
         print(f"{out}: a pass of {len(targets)} images, degree {pf['degree']}, {len(table)} directions at the "

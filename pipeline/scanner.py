@@ -242,7 +242,9 @@ def pattern_of_reductions(red_dir, solutions, *, axis="y", n_segments=DEFAULT_SE
     solutions only) or too few residuals for the spline: the series is then
     pooled without it.
     """
-    files = [Path(red_dir) / str(sol.get("plate", "")) / "stars.ecsv" for sol in solutions]
+    from pipeline.paths import ReductionDir
+
+    files = [ReductionDir(red_dir, str(sol.get("plate", ""))).stars for sol in solutions]
     if not files or not all(f.is_file() for f in files):
         return None
     try:

@@ -412,10 +412,9 @@ def run(args) -> int:
             raise PipelineError(f"{args.reduction}: --write-wcs-header needs a reduction of a FITS scan")
         merged = merged_header(scan_header(sol["source"]), header)
         outputs[folder / f"{plate_stem(sol['source'])}.wcs.hdr"] = header_bytes(merged)
+    from pipeline.files import write_file
     for path, data in outputs.items():
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_bytes(data)
-        tmp.replace(path)
+        write_file(path, data)
     unit = info["unit"]
     print(f"{out}: {kind} order {info['order']}, largest deviation {info['max_deviation_' + unit]:.2e} {unit}"
           f"{'' if info['ok'] else ' (over the tolerance)'}")

@@ -34,6 +34,7 @@ def add_parser(subparsers):
     i = sub.add_parser("ingest", help="put reduction folders (OUT/<plate>/) or series folders into the database")
     i.add_argument("folders", nargs="+", metavar="FOLDER")
     d.set_defaults(func=run)
+    return d
 
 
 def _write_csv(names, rows):

@@ -6,9 +6,7 @@ module exists, else by a minimal FITS/TIFF reader here; everything else is
 """
 from __future__ import annotations
 
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -46,14 +44,14 @@ def _read_fits_image(path):
 
 def _read_tiff_image(path):
     import tifffile
-    import yaml
 
     side = path.with_suffix(".yaml")
     if not side.exists():
         raise PlateError(path, f"TIFF scan without its keyword sidecar {side.name}")
     try:
         img = tifffile.imread(path)
-        keys = yaml.safe_load(side.read_text()) or {}
+        from pipeline.config import parse_yaml
+        keys = parse_yaml(side.read_text()) or {}
     except Exception as err:  # noqa: BLE001 - any reader failure is the user's file
         raise PlateError(path, f"cannot read scan: {err}") from None
     if img.ndim != 2:
@@ -132,6 +130,8 @@ def detect_plate(plate_image_path, **kwargs):
         image, px, keys = read_scan(path)
     if px is not None:
         kwargs.setdefault("pixsize_um", px)
+    from pipeline.guards import check_scan_values
+    check_scan_values(image, path)
     tab = detect_stars(image, **kwargs)
     tab.meta["plate"] = str(keys.get("PLATENUM", keys.get("platenum", Path(plate_image_path).stem)))
     if keys.get("TELESCOP") or keys.get("telescop"):
@@ -142,16 +142,9 @@ def detect_plate(plate_image_path, **kwargs):
 
 def write_table_atomic(table, out_path):
     """Write an ECSV table so that a reader never sees a partial file."""
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".ecsv", dir=out_path.parent)
-    os.close(fd)
-    try:
-        table.write(tmp, format="ascii.ecsv", overwrite=True)
-        os.replace(tmp, out_path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    from pipeline.files import write_file
+
+    return write_file(out_path, lambda tmp: table.write(tmp, format="ascii.ecsv", overwrite=True))
 
 
 def progress_bar(done, total, width=30, stream=None):
@@ -202,11 +195,13 @@ def cmd_detect(args):
             kwargs["pixsize_um"] = tuple(args.pixsize) if len(args.pixsize) == 2 else args.pixsize[0]
         tab = detect_plate(args.plate, **kwargs)
         write_table_atomic(tab, args.out)
-    except PipelineError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
+    except PipelineError:
+        raise  # cli.main: one line, exit 2
     if not args.quiet:
         conf = tab.meta.get("polarity_confidence")
         how = f"polarity {tab.meta.get('polarity')}" + (f", confidence {conf:.2f}" if conf is not None else "")
         print(f"detect: {len(tab)} sources ({how}) -> {args.out}", file=sys.stderr)
     return 0
+
+
+add_parser, run = add_detect_parser, cmd_detect  # the command pattern of pipeline/cli.py

@@ -47,9 +47,11 @@ def cmd_simulate(args) -> int:
     """Handler of ``simulate``: 0 on success, 1 with a one-line message on stderr otherwise."""
     try:
         paths = simulate_series(args.series, args.out, only=args.only)
-    except PipelineError as exc:
-        print(f"simulate: {exc}", file=sys.stderr)
-        return 1
+    except PipelineError:
+        raise  # cli.main: one line, exit 2
     for path in paths:
         print(path)
     return 0
+
+
+add_parser, run = add_simulate_parser, cmd_simulate  # the command pattern of pipeline/cli.py

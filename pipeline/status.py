@@ -1,0 +1,51 @@
+"""Whether a solution can be trusted as it stands: ``status = {"value": "ok"|"suspect", "reasons": [...]}``.
+
+A solution is *suspect* (shared contract of solution.json) when
+
+* its global test fails: the chi-square of the standardised residuals has
+  ``p < P_GLOBAL_SUSPECT`` (0.001: one plate in a thousand of a sound series is
+  called suspect by chance; at the 5 % of a single test one in twenty would be);
+* its epoch lies outside the Earth-orientation tables (UT1-UTC and the pole are
+  then extrapolated: the observed places, and so the orientation, are off);
+* the distortion selection stopped at the camera's ``max_degree``
+  (``distortion.selection.max_degree_reached``): the series may need a higher one;
+* any stage left ``warnings`` (plain words, each one a reason).
+
+Pure function of the solution dict: ``series`` recomputes it for solutions
+written before the field existed.
+"""
+from __future__ import annotations
+
+P_GLOBAL_SUSPECT = 1e-3
+MAX_DEGREE_REASON = "distortion degree selection stopped at the camera's max_degree"
+
+
+def series_reasons(status: dict) -> list[str]:
+    """The reasons of a status that keep a plate out of a series.
+
+    All but the plate's own degree reaching ``max_degree``: the series chooses
+    its common degree itself, jointly over the plates (Palman's rule on the
+    joint adjustment), and every plate carries its trials up to ``max_degree``;
+    series.json's ``degree_selection`` says whether the series reached it.
+    """
+    return [r for r in status.get("reasons", []) if not r.startswith(MAX_DEGREE_REASON)]
+
+
+def solution_status(solution: dict) -> dict:
+    """The ``status`` block of a solution (see the module docstring)."""
+    reasons = []
+    g = solution.get("global_test") or {}
+    p = g.get("p")
+    if p is not None and p < P_GLOBAL_SUSPECT:
+        reasons.append(f"global test fails: chi2 {g.get('chi2', float('nan')):.1f} on {g.get('dof')} degrees of "
+                       f"freedom, p = {p:.2g} < {P_GLOBAL_SUSPECT:g}")
+    eop = (solution.get("provenance") or {}).get("earth_orientation") or {}
+    if eop.get("covered") is False:
+        reasons.append(f"epoch {solution.get('epoch_utc')} outside the Earth-orientation tables "
+                       f"({eop.get('table_range', 'their range')}): UT1-UTC and the pole extrapolated")
+    sel = (solution.get("distortion") or {}).get("selection") or {}
+    if sel.get("max_degree_reached"):
+        reasons.append(f"{MAX_DEGREE_REASON} ({solution['distortion'].get('degree')}): a higher degree may be "
+                       f"needed")
+    reasons += [str(w) for w in solution.get("warnings") or []]
+    return {"value": "suspect" if reasons else "ok", "reasons": reasons}
