@@ -1,365 +1,496 @@
-"""HTML reports of a plate and of a series: tables and plots a person reads in a browser (self-contained)."""
+"""HTML reports of a plate, of a series and of a design: one self-contained file each.
+
+The pages are Jinja2 templates (``pipeline/templates/*.html.j2`` over
+``base.html.j2``) with one stylesheet (``report.css``) inlined, and the
+figures (:mod:`pipeline.report_figures`) embedded as PNG data URIs, so a
+report is one file a person can mail. Every number goes through the filters
+of :mod:`pipeline.report_format`: one format per quantity in every report.
+
+This module only gathers what a page shows (the *context*) from
+solution.json / series.json / a design result and the star tables; it reads
+fields others add to those files when they are present and leaves their
+section out when they are not.
+
+Entry points: :func:`plate_report` (a :class:`pipeline.reduce.Reduction`),
+:func:`plate_report_from_files` (a reduction folder), :func:`series_report`,
+:func:`design_report`.
+"""
 from __future__ import annotations
 
-import base64
-import html
-import io
+import functools
+import json
+from pathlib import Path
 
-import matplotlib
+import jinja2
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from pipeline import report_figures as fig
+from pipeline.propagate import distortion_band_um  # noqa: F401  (re-exported: series.py, joint.py import it here)
+from pipeline.report_format import FILTERS
 
-from pipeline import model  # noqa: E402
-
-STYLE = """
-body{font-family:system-ui,sans-serif;margin:2em;max-width:1100px;color:#222}
-table{border-collapse:collapse;margin:0.6em 0 1.4em}
-td,th{border:1px solid #ccc;padding:3px 8px;text-align:right;font-variant-numeric:tabular-nums}
-th{background:#f0f0f0} td.l,th.l{text-align:left}
-h1{font-size:1.5em} h2{font-size:1.15em;margin-top:1.6em;border-bottom:1px solid #ddd}
-.warn{color:#a40} img{max-width:100%}
-"""
+TEMPLATES = Path(__file__).parent / "templates"
+#: Fewer used stars than this beyond R make the curve's outer part rest on few stars.
+FEW_BEYOND_R = 20
 
 
-def _png(fig) -> str:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return '<img src="data:image/png;base64,' + base64.b64encode(buf.getvalue()).decode() + '">'
+@functools.lru_cache(maxsize=1)
+def environment() -> jinja2.Environment:
+    """The Jinja environment of the reports: autoescaped, strict about undefined names, with the format filters."""
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=True,
+                             undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+    env.filters.update(FILTERS)
+    env.globals["stylesheet"] = (TEMPLATES / "report.css").read_text()
+    return env
 
 
-def _fmt(v, digits=6):
-    if v is None:
-        return "-"
-    if isinstance(v, (bool, np.bool_)):
-        return str(bool(v))
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, (float, np.floating)):
-        if not np.isfinite(v):
-            return "-"
-        return f"{v:.{digits}g}"
-    return html.escape(str(v))
+def render(template: str, **context) -> str:
+    """Render one report template with ``context``."""
+    return environment().get_template(template).render(**context)
 
 
-def table(rows, header=None, left_cols=1) -> str:
-    """An HTML table from rows of values (first ``left_cols`` columns left-aligned)."""
-    out = ["<table>"]
-    if header:
-        out.append("<tr>" + "".join(f'<th class="{"l" if i < left_cols else ""}">{html.escape(str(h))}</th>'
-                                    for i, h in enumerate(header)) + "</tr>")
-    for r in rows:
-        out.append("<tr>" + "".join(f'<td class="{"l" if i < left_cols else ""}">{_fmt(v)}</td>'
-                                    for i, v in enumerate(r)) + "</tr>")
-    out.append("</table>")
-    return "\n".join(out)
+# ---------------------------------------------------------------------------------------------
+# plate
+# ---------------------------------------------------------------------------------------------
+
+def _colour(stars, solution):
+    """B-V of each star: a ``bv`` column of the star table, else the catalogue's by ``catalog_id``, else None."""
+    for name in ("bv", "b_v", "colour_bv"):
+        if name in stars.colnames:
+            return np.asarray(stars[name], float)
+    if "catalog_id" not in stars.colnames:
+        return None
+    try:
+        from pipeline.catalog import open_catalog
+        cat_path = (solution.get("provenance") or {}).get("catalog", {})
+        cat_path = cat_path.get("path") if isinstance(cat_path, dict) else None
+        cat, _ = open_catalog(cat_path)
+    except Exception:  # the colour panel is optional: no catalogue, no panel
+        return None
+    ids = np.asarray(stars["catalog_id"], np.int64)
+    k = np.clip(np.searchsorted(cat.id, ids), 0, len(cat.id) - 1)
+    ok = (ids >= 0) & (cat.id[k] == ids)
+    return np.where(ok, cat.bv[k], np.nan)
 
 
-def page(title, body) -> str:
-    return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{STYLE}</style></head><body><h1>{html.escape(title)}</h1>\n{body}\n</body></html>\n")
-
-
-def distortion_band_um(rho_cm, R_cm, A_cov):
-    """1-sigma band of dr(rho) from the covariance of A, um."""
-    rho = np.asarray(rho_cm, float)
-    n = len(A_cov)
-    if n == 0:
-        return np.zeros_like(rho)
-    G = np.stack([rho * (rho**2 - R_cm**2) * rho ** (2 * j) for j in range(n)], axis=1)
-    return np.sqrt(np.einsum("ij,jk,ik->i", G, np.asarray(A_cov), G))
-
-
-def _residual_plot(stars):
+def _beyond_r(stars, solution) -> tuple[int, int]:
+    """(used stars beyond R, used stars) measured from the principal point."""
+    if "used" not in stars.colnames:
+        return 0, 0
     used = np.asarray(stars["used"], bool)
-    rej = np.asarray(stars["rejected"], bool)
-    x, y = np.asarray(stars["x_mm"]), np.asarray(stars["y_mm"])
-    vx, vy = np.asarray(stars["vx_um"]), np.asarray(stars["vy_um"])
-    fig, ax = plt.subplots(1, 2, figsize=(12, 5.5))
-    scale = 5.0  # mm of plot per um of residual
-    ax[0].quiver(x[used], y[used], vx[used], vy[used], angles="xy", scale_units="xy", scale=1 / scale,
-                 width=0.002, color="k")
-    ax[0].plot(x[rej], y[rej], "rx", ms=5, label=f"rejected ({rej.sum()})")
-    ax[0].plot(x[~used & ~rej], y[~used & ~rej], ".", color="0.75", ms=2, label="not matched")
-    ax[0].set_aspect("equal")
-    ax[0].set_xlabel("x [mm]")
-    ax[0].set_ylabel("y [mm]")
-    ax[0].set_title(f"residuals ({scale:g} mm of arrow = 1 um)")
-    ax[0].legend(loc="upper right", fontsize=8)
-    r = np.hypot(x, y)
-    vr = (vx * x + vy * y) / np.where(r > 0, r, 1)
-    ax[1].plot(r[used], vr[used], ".", ms=2, color="k")
-    ax[1].axhline(0, color="0.5", lw=0.8)
-    ax[1].set_xlabel("r [mm]")
-    ax[1].set_ylabel("radial residual [um]")
-    ax[1].set_title("radial residuals")
-    return _png(fig)
+    pp = solution.get("principal_point_mm", {})
+    r_cm = np.hypot(np.asarray(stars["x_mm"], float)[used] - pp.get("x", 0.0),
+                    np.asarray(stars["y_mm"], float)[used] - pp.get("y", 0.0)) / 10
+    return int((r_cm > solution["distortion"]["R_cm"]).sum()), int(used.sum())
 
 
-def curve_plot(curves, title):
-    """curves: list of (label, rho_cm, dr_um, band_um or None, style)."""
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for label, rho, dr, band, style in curves:
-        ax.plot(rho, dr, style, label=label, lw=1.2 if style != "-" else 2)
-        if band is not None:
-            ax.fill_between(rho, dr - band, dr + band, alpha=0.25)
-    ax.axhline(0, color="0.5", lw=0.8)
-    ax.set_xlabel("rho [cm]")
-    ax.set_ylabel("dr [um]")
-    ax.set_title(title)
-    if len(curves) <= 12:
-        ax.legend(fontsize=8)
-    return _png(fig)
+def plate_warnings(solution, stars) -> list[str]:
+    """The plain-words warnings at the top of a plate report (status, stages' warnings, degree, R, tests)."""
+    out = []
+    status = solution.get("status") or {}
+    if status.get("value") == "suspect":
+        reasons = status.get("reasons") or []
+        out.append("This solution is suspect" + (": " + "; ".join(reasons) if reasons else "."))
+    seen = set(status.get("reasons") or [])
+    out += [w for w in solution.get("warnings") or [] if w not in seen]
+    d = solution["distortion"]
+    sel = d.get("selection") or {}
+    max_deg = (solution.get("camera_config") or {}).get("max_degree")
+    if sel.get("max_degree_reached") and not any("max" in r and "degree" in r for r in out):
+        out.append(f"No degree up to the camera's max_degree {max_deg if max_deg else d['degree']} made the top "
+                   f"term negligible: degree {d['degree']} was taken, and the distortion may need more terms.")
+    if not d.get("fixed"):
+        n_beyond, n_used = _beyond_r(stars, solution)
+        rho_max = d.get("rho_max_cm")
+        if rho_max is not None and rho_max <= d["R_cm"]:
+            out.append(f"No star beyond R = {d['R_cm']:g} cm (the outermost at {rho_max:.2f} cm): the curve between "
+                       f"them is extrapolated.")
+        elif n_used and n_beyond < FEW_BEYOND_R:
+            out.append(f"Only {n_beyond} of the {n_used:,} used stars lie beyond R = {d['R_cm']:g} cm: the curve "
+                       f"out to {rho_max:.2f} cm rests on them.")
+    g = solution.get("global_test") or {}
+    if g.get("p") is not None and g["p"] < 0.01 and not status:
+        out.append(f"The global test rejects the model at 1 % (chi2 {g['chi2']:.1f} for {g['dof']} degrees of "
+                   f"freedom): the residuals are larger than the measuring errors allow.")
+    adj = solution.get("adjustment") or {}
+    if adj.get("converged") is False:
+        out.append(f"The adjustment did not converge in {adj.get('iterations')} iterations.")
+    wcs = solution.get("wcs") or {}
+    if wcs and wcs.get("ok") is False:
+        dev = wcs.get("max_deviation_px", wcs.get("max_deviation_mm"))
+        unit = "px" if "max_deviation_px" in wcs else "mm"
+        out.append(f"The {wcs.get('ctype', '')} WCS departs from the plate model by up to {dev:.3g} {unit}.")
+    return out
+
+
+def _selection_words(d) -> str | None:
+    """How the degree was chosen, in words (distortion.selection of issue 10, or the trials alone)."""
+    sel = d.get("selection") or {}
+    how = sel.get("stopped_by")
+    deg = d["degree"]
+    if d.get("fixed"):
+        return f"The distortion was held fixed at degree {deg} (from {d.get('fixed_source')})."
+    nd = sel.get("negligible_degree")
+    words = {
+        "tolerance": f"degree {nd} was the first whose top term changes no image coordinate by 0.1 um (I_n < 0.1 "
+                     f"um, Palman's tolerance), so degree {deg} was taken",
+        "significance": f"degree {nd} was the first whose top coefficient the data cannot tell from zero "
+                        f"(|t| < 1.96), so degree {deg} was taken",
+        "max_degree": f"no degree up to the camera's maximum made its top term negligible: degree {deg} was taken",
+        "fixed_degree": f"the degree was fixed at {deg} by --degree",
+        "fixed_distortion": f"the distortion was held fixed at degree {deg}",
+        "prior": f"the certificate's degree {deg} was fitted with the certificate as a prior",
+    }
+    if how in words:
+        return "Degree selection (plate-model.md): " + words[how] + "."
+    return None
+
+
+def _trial_rows(d) -> list[dict]:
+    rows = []
+    for t in d.get("trials") or []:
+        rows.append({
+            "degree": t["degree"], "I": t.get("top_influence_um"), "sigma_I": t.get("sigma_influence_um"),
+            "own": t.get("own_term_um"), "t": t.get("t", t.get("top_t")), "p": t.get("p", t.get("top_p")),
+            "negligible": t.get("negligible"), "criterion": t.get("criterion"), "rms": t.get("rms_um"),
+            "n_used": t.get("n_used"), "after_stop": t.get("after_stop", False),
+            "chosen": t["degree"] == d["degree"] and not d.get("fixed"),
+            "c": t.get("camera_constant_mm"), "c_std": t.get("camera_constant_std_mm"),
+        })
+    return rows
+
+
+def _unknown_rows(solution) -> list[dict]:
+    p = solution["parameters"]
+    n = len(p["names"])
+    units = p.get("units") or [""] * n
+    extra = {k: p[k] for k in ("std_systematic", "std_total") if p.get(k)}
+    return [{"name": p["names"][i], "value": p["values"][i], "std": p["std"][i], "unit": units[i],
+             **{k: v[i] for k, v in extra.items()}} for i in range(n)]
+
+
+def _classical_rows(cmp) -> list[dict]:
+    dec, cl = cmp["decorrelated"], cmp["classical"]
+    rows = []
+    for i in range(6, max(len(dec["names"]), len(cl["names"]))):
+        dn = dec["names"][i] if i < len(dec["names"]) else None
+        cn = cl["names"][i] if i < len(cl["names"]) else None
+        rows.append({"dn": dn, "d_corr": (dec.get("correlation_c") or {}).get(dn),
+                     "d_cos": (dec.get("column_cosine_c") or {}).get(dn), "cn": cn,
+                     "c_corr": (cl.get("correlation_c") or {}).get(cn),
+                     "c_cos": (cl.get("column_cosine_c") or {}).get(cn)})
+    return rows
+
+
+def _rejected_rows(stars, limit=30) -> list[dict]:
+    if "rejected" not in stars.colnames:
+        return []
+    rej = np.flatnonzero(np.asarray(stars["rejected"], bool))
+    w = np.maximum(np.abs(np.asarray(stars["wx"], float)[rej]), np.abs(np.asarray(stars["wy"], float)[rej]))
+    rej = rej[np.argsort(-w)][:limit]
+    cols = ("id", "catalog_id", "x_mm", "y_mm", "vx_um", "vy_um", "wx", "wy", "mag")
+    return [{c: (stars[c][i].item() if c in stars.colnames else None) for c in cols} for i in rej]
+
+
+def _trail_rows(stars) -> list[dict]:
+    """Per trail (issue 12's ``trail`` column): stars, used, rms of the residuals, epoch span."""
+    if "trail" not in stars.colnames:
+        return []
+    trail = np.asarray(stars["trail"])
+    used = np.asarray(stars["used"], bool) if "used" in stars.colnames else np.zeros(len(stars), bool)
+    vx = np.asarray(stars["vx_um"], float) if "vx_um" in stars.colnames else np.full(len(stars), np.nan)
+    vy = np.asarray(stars["vy_um"], float) if "vy_um" in stars.colnames else np.full(len(stars), np.nan)
+    t = np.asarray(stars["t_s"], float) if "t_s" in stars.colnames else None
+    rows = []
+    for k in np.unique(trail[np.asarray([str(v) not in ("", "-1", "None", "--") for v in trail])]):
+        m = trail == k
+        u = m & used
+        rows.append({"trail": k.item() if hasattr(k, "item") else k, "n": int(m.sum()), "n_used": int(u.sum()),
+                     "rms": float(np.sqrt(np.mean(np.r_[vx[u], vy[u]] ** 2))) if u.any() else None,
+                     "t0": float(np.nanmin(t[m])) if t is not None else None,
+                     "t1": float(np.nanmax(t[m])) if t is not None else None})
+    return rows
+
+
+def _block(value):
+    """A free-form block of solution.json (error_model, targets, ...) as rows for the generic table macro."""
+    if isinstance(value, dict):
+        return {"kind": "dict", "rows": [(k, v) for k, v in value.items() if not isinstance(v, (dict, list))],
+                "nested": {k: _block(v) for k, v in value.items() if isinstance(v, (dict, list)) and v}}
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        keys = list(dict.fromkeys(k for v in value for k, x in v.items() if not isinstance(x, (dict, list))))
+        return {"kind": "records", "keys": keys, "rows": [[v.get(k) for k in keys] for v in value]}
+    if isinstance(value, list):
+        return {"kind": "list", "rows": value}
+    return {"kind": "scalar", "rows": [value]}
+
+
+def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
+    """Everything the plate template shows, from solution.json, the star table and (optionally) the scan."""
+    s = solution
+    d = s["distortion"]
+    meta = s.get("metadata") or {}
+    pixsize = meta.get("pixsize_um")
+    plate_size = (s.get("camera_config") or {}).get("plate_size_mm")
+    pp = s.get("principal_point_mm") or {}
+    if colour is None:
+        colour = _colour(stars, s)
+    figures = {
+        "plate": fig.plate_map(stars, image=image, pixsize_um=pixsize, plate_size_mm=plate_size,
+                               title=("the scan" if image is not None else "the plate")
+                               + ": used, rejected and unmatched images",
+                               polarity=stars.meta.get("polarity") if hasattr(stars, "meta") else None),
+        "residual_maps": fig.residual_maps(stars),
+        "residuals_against": fig.residuals_against(stars, colour, (pp.get("x", 0.0), pp.get("y", 0.0))),
+        "correlation": fig.correlation_heatmap(s["correlation"]["names"], s["correlation"]["matrix"]),
+        "degrees": fig.degree_curves(d, _certificate_for_plot(s)),
+    }
+    cmp = s.get("classical_comparison") or {}
+    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "provenance", "wcs") if s.get(k)}
+    return {
+        "title": f"Plate {s['plate']}",
+        "s": s, "d": d,
+        "status": (s.get("status") or {}).get("value"),
+        "warnings": plate_warnings(s, stars),
+        "selection_words": _selection_words(d),
+        "trials": _trial_rows(d),
+        "unknowns": _unknown_rows(s),
+        "has_systematic": bool((s["parameters"].get("std_systematic") or s["parameters"].get("std_total"))),
+        "classical": _classical_rows(cmp) if cmp.get("available") else None,
+        "cmp": cmp,
+        "weak": s.get("weakest"),
+        "wcs": s.get("wcs"),
+        "rejected": _rejected_rows(stars),
+        "trails": _trail_rows(stars),
+        "blocks": blocks,
+        "figures": figures,
+        "colour_from": None if colour is None else "B-V",
+    }
+
+
+def _certificate_for_plot(s):
+    cert = s.get("certificate")
+    if not cert:
+        return None
+    return {"R_cm": s["distortion"]["R_cm"], **cert}
 
 
 def plate_report(red) -> str:
-    """The per-plate report.html."""
-    s = red.solution
-    d = s["distortion"]
-    chi = s["global_test"]
-    summary = [
-        ("plate", s["plate"]), ("camera", s["camera"]), ("epoch (UTC)", s["epoch_utc"]),
-        ("source", s["source"]), ("stars detected / matched / used", f"{s['n_detected']} / {s['n_matched']} / "
-                                                                      f"{s['n_used']}"),
-        ("rejected by data snooping", s["n_rejected"]),
-        ("residual RMS per coordinate [um]", s["rms_um"]), ("sigma0 [um]", s["sigma0_um"]),
-        ("variance factor", s["variance_factor"]),
-        ("global test chi2 / dof / p", f"{chi['chi2']:.1f} / {chi['dof']} / {chi['p']:.3g}"),
-        ("identification", f"{s['identification']['method']}, votes {s['identification']['votes']} "
-                           f"(next {s['identification']['votes_second_best']}), parity {s['axis']['parity']}"),
-        ("linearisation check [um]", s["adjustment"]["linearisation_um"]),
-    ]
-    p = s["parameters"]
-    prm = [(n, v, e, u, e * 3600 if u == "deg" else None)
-           for n, v, e, u in zip(p["names"], p["values"], p["std"], p["units"])]
-    body = [table(summary, left_cols=1)]
-    body.append("<h2>Unknowns</h2>" + table(prm, ["unknown", "value", "std", "unit", "std [arcsec]"]))
-    corr = np.asarray(s["correlation"]["matrix"])
-    names = s["correlation"]["names"]
-    body.append("<h2>Correlations</h2>" + table([[n, *[f"{c:+.3f}" for c in row]] for n, row in zip(names, corr)],
-                                                ["", *names]))
-    trials = [(t["degree"], t["top_influence_um"], t["rms_um"], t.get("top_t"), t.get("top_p"), t.get("n_used"),
-               "after the stop (for the series)" if t.get("after_stop") else "")
-              for t in d["trials"]]
-    fixed = f" (fixed, from {html.escape(str(d['fixed_source']))})" if d["fixed"] else ""
-    body.append(f"<h2>Distortion: degree {d['degree']}{fixed}, R = {d['R_cm']} cm</h2>")
-    body.append(table([(f"A{2 * i + 1}", a, sd) for i, (a, sd) in enumerate(zip(d["A"], d["A_std"]))],
-                      ["coefficient", "value", "std"]))
-    body.append("<p>Degree selection (plate-model.md): the first degree whose top coefficient influences the "
-                "image coordinates by less than 0.1 um stops the search; the optimal degree is the one before."
-                "</p>" + table(trials, ["degree", "top influence [um]", "rms [um]", "t of top", "p of top",
-                                        "stars used", ""]))
-    rho = np.linspace(0, max(d["rho_max_cm"], 1e-3), 200)
-    curves = [("dr", rho, model.radial_distortion_um(rho, d["R_cm"], d["A"]),
-               distortion_band_um(rho, d["R_cm"], red.fit.A_cov) if not d["fixed"] else None, "-")]
-    body.append(curve_plot(curves, f"radial distortion, degree {d['degree']} (1-sigma band)"))
-    cmp = s.get("classical_comparison", {})
-    if cmp.get("available"):
-        dec, cl = cmp["decorrelated"], cmp["classical"]
-        rows = []
-        for i in range(max(len(dec["names"]), len(cl["names"])) - 6):
-            dn = dec["names"][6 + i] if 6 + i < len(dec["names"]) else None
-            cn = cl["names"][6 + i] if 6 + i < len(cl["names"]) else None
-            rows.append((dn or "", dec["correlation_c"].get(dn) if dn else None,
-                         dec["column_cosine_c"].get(dn) if dn else None, cn or "",
-                         (cl["correlation_c"] or {}).get(cn) if cn else None,
-                         cl["column_cosine_c"].get(cn) if cn else None))
-        body.append("<h2>Camera constant and distortion: decorrelated against classical form</h2>"
-                    f"<p>Decorrelated: rank {dec['rank']} of {dec['n_unknowns']}, condition {dec['condition']:.3g}. "
-                    f"Classical free polynomial with c: rank {cl['rank']} of {cl['n_unknowns']}, condition "
-                    f"{cl['condition']:.3g}: <b>{html.escape(cmp['verdict'])}</b>.</p>"
-                    + table(rows, ["decorrelated", "corr(c, .)", "column cosine with c", "classical",
-                                   "corr(c, .)", "column cosine with c"], left_cols=1))
-    weak = s.get("weakest")
-    if weak:
-        body.append("<h2>Weakest unknowns</h2><p>Variance inflation by correlation (largest first); the weakest "
-                    f"direction (eigenvalue {weak['weakest_direction']['eigenvalue']:.3g} of the unit-diagonal "
-                    "normal matrix): " + ", ".join(f"{n} {v:+.2f}" for n, v in
-                                                   weak['weakest_direction']['components'].items()) + "</p>"
-                    + table(list(weak["vif"].items())[:6], ["unknown", "variance inflation"]))
-    body.append("<h2>Residuals</h2>" + _residual_plot(red.stars))
-    st = red.stars
-    rej = np.flatnonzero(np.asarray(st["rejected"], bool))
-    if len(rej):
-        w = np.maximum(np.abs(np.asarray(st["wx"])[rej]), np.abs(np.asarray(st["wy"])[rej]))
-        rej = rej[np.argsort(-w)][:30]
-        rows = [(int(st["id"][i]), int(st["catalog_id"][i]), st["x_mm"][i], st["y_mm"][i], st["vx_um"][i],
-                 st["vy_um"][i], st["wx"][i], st["wy"][i]) for i in rej]
-        body.append(f"<h2>Rejected by data snooping ({s['n_rejected']}, |w| > {s['adjustment']['k_crit']})</h2>"
-                    + table(rows, ["id", "catalogue id", "x [mm]", "y [mm]", "vx [um]", "vy [um]", "wx", "wy"]))
-    return page(f"Plate {s['plate']}", "\n".join(body))
+    """The per-plate report.html of a :class:`pipeline.reduce.Reduction` (the scan's thumbnail for an image)."""
+    image = getattr(red.plate, "image", None) if getattr(red.plate, "kind", None) == "image" else None
+    return render("plate.html.j2", **plate_context(red.solution, red.stars, image=image))
 
 
-def series_report(result, solutions) -> str:
-    """The series report.html: every plate's curve, the pooled curve with its band, coefficients over time,
-    trends against temperature and date, and (where computed) the joint adjustment and the fixed-distortion gain.
-    """
+def plate_report_from_files(folder, plate_file=None) -> str:
+    """A plate report from a reduction folder (solution.json, stars.ecsv) and, for a scan, the plate file."""
+    from astropy.table import Table
+
+    folder = Path(folder)
+    solution = json.loads((folder / "solution.json").read_text())
+    stars = Table.read(folder / "stars.ecsv", format="ascii.ecsv")
+    image = None
+    if plate_file is not None and solution.get("kind") == "image":
+        from pipeline.io import read_plate
+        image = read_plate(plate_file).image
+    return render("plate.html.j2", **plate_context(solution, stars, image=image))
+
+
+# ---------------------------------------------------------------------------------------------
+# series
+# ---------------------------------------------------------------------------------------------
+
+def _decimal_year(epochs):
+    from astropy.time import Time
+    return Time(list(epochs)).decimalyear if len(epochs) else np.zeros(0)
+
+
+def _series_panels(result, solutions, against: str) -> list[dict]:
+    """Per coefficient and c: the plates' values with errors against date or temperature, pooled band, trend."""
+    p = result["pooled"]
+    D = p["degree"]
+    by_plate = {s["plate"]: s for s in solutions}
+    recs = [r for r in result["plates"] if r.get("used") and "A" in r and r["plate"] in by_plate]
+    if not recs:
+        return []
+    if against == "date":
+        x = np.asarray(_decimal_year([r["epoch_utc"] for r in recs]), float)
+    else:
+        x = np.array([np.nan if (t := ((by_plate[r["plate"]].get("metadata") or {}).get("weather") or {})
+                                 .get("temperature_c")) is None else t for r in recs], float)
+    trends = {(t["quantity"], t["against"]): t for t in result.get("trends") or [] if t.get("slope") is not None}
+    from pipeline import model
+    panels = []
+    for j in range(len(p["A"])):
+        name = f"A{2 * j + 1}"
+        tr = trends.get((name, against))
+        band = float(np.sqrt(p["A_std"][j] ** 2 + (p.get("tau2") or [0.0] * len(p["A"]))[j])) \
+            if p.get("A_std") else None
+        panels.append({"title": f"{name} [{FILTERS['unit'](model.parameter_unit(name))}]", "x": x, "y": [r["A"][j] for r in recs],
+                       "yerr": [r["A_std"][j] for r in recs], "mean": p["A"][j], "mean_std": band,
+                       "trend": None if tr is None else (tr["x_ref"], tr["value_at_ref"], tr["slope"],
+                                                         f"trend, p = {FILTERS['pvalue'](tr['p'])}",
+                                                         tr.get("value_at_ref_std") or 0.0,
+                                                         tr.get("slope_std") or 0.0)})
+    tr = trends.get(("c", against))
+    off = tr["offset_mm"] if tr else None
+    cs = []
+    for r in recs:
+        s = by_plate[r["plate"]]
+        t = next((t for t in s["distortion"].get("trials") or [] if t["degree"] == D), {})
+        cs.append((t.get("camera_constant_mm", s["camera_constant_mm"]["value"]),
+                   t.get("camera_constant_std_mm", s["camera_constant_mm"]["std"])))
+    c = np.array([v for v, _ in cs])
+    off = off if off is not None else float(np.mean(c))
+    w = 1 / np.maximum(np.array([e for _, e in cs]), 1e-12) ** 2
+    mean_um = float(np.sum(w * (c - off)) / np.sum(w)) * 1000
+    panels.append({"title": f"c at degree {D} [um from {off:.4f} mm]", "x": x, "y": (c - off) * 1000,
+                   "yerr": [e * 1000 for _, e in cs], "mean": mean_um,
+                   "mean_std": float(np.sqrt(1 / np.sum(w))) * 1000,
+                   "trend": None if tr is None else (tr["x_ref"], tr["value_at_ref"], tr["slope"],
+                                                     f"{tr['slope']:+.3g} {tr['slope_unit']}, p = "
+                                                     f"{FILTERS['pvalue'](tr['p'])}",
+                                                     tr.get("value_at_ref_std") or 0.0, tr.get("slope_std") or 0.0)})
+    return panels
+
+
+def _homogeneity_words(result) -> list[str]:
+    """The homogeneity tests in words, one sentence per coefficient and one for the whole vector."""
+    from pipeline.report_format import pvalue, sig
+    from pipeline.model import parameter_unit
+    from pipeline.report_format import unit
+
+    def unit_of(name):
+        try:
+            return unit(parameter_unit(name))
+        except Exception:  # a coefficient name the model does not know: no unit
+            return ""
+
+    out = []
+    h = result.get("homogeneity")
+    if h:
+        if h.get("homogeneous"):
+            out.append(f"The plates agree on the distortion as a whole: chi2 {h['chi2']:.1f} for {h['dof']} degrees "
+                       f"of freedom (p = {pvalue(h['p_homogeneous'])}); the pooled curve is their weighted mean.")
+        else:
+            out.append(f"The plates differ in their distortion by more than their errors allow: chi2 "
+                       f"{h['chi2']:.1f} for {h['dof']} degrees of freedom (p = {pvalue(h['p_homogeneous'])}); "
+                       f"a plate-to-plate variance tau^2 is added to the pooled covariance.")
+    for c in result.get("coefficients") or []:
+        if c.get("homogeneous"):
+            out.append(f"{c['name']}: homogeneous over the plates (p = {pvalue(c['p_homogeneous'])}).")
+        elif c.get("homogeneous") is False:
+            tau = np.sqrt(c["tau2"]) if c.get("tau2") else None
+            out.append(f"{c['name']}: varies from plate to plate (p = {pvalue(c['p_homogeneous'])})"
+                       + (f", by about {sig(tau, 2)} {unit_of(c['name'])} (1 sigma) beyond the formal errors." if tau else "."))
+    return out
+
+
+def _pooled_residuals(result, red_dir):
+    """x, y, vx, vy of every used star of the used plates (their stars.ecsv under ``red_dir``)."""
+    from astropy.table import Table
+
+    if red_dir is None:
+        return None
+    xs, ys, vxs, vys, n = [], [], [], [], 0
+    for rec in result["plates"]:
+        f = Path(red_dir) / rec["plate"] / "stars.ecsv"
+        if not rec.get("used") or not f.is_file():
+            continue
+        t = Table.read(f, format="ascii.ecsv")
+        if "used" not in t.colnames:
+            continue
+        u = np.asarray(t["used"], bool)
+        xs.append(np.asarray(t["x_mm"], float)[u])
+        ys.append(np.asarray(t["y_mm"], float)[u])
+        vxs.append(np.asarray(t["vx_um"], float)[u])
+        vys.append(np.asarray(t["vy_um"], float)[u])
+        n += 1
+    if not n:
+        return None
+    return np.concatenate(xs), np.concatenate(ys), np.concatenate(vxs), np.concatenate(vys), n
+
+
+def series_warnings(result) -> list[str]:
+    out = list(result.get("warnings") or [])
+    st = result.get("status") or {}
+    if st.get("value") == "suspect":
+        out.insert(0, "This series is suspect" + (": " + "; ".join(st.get("reasons") or []) if st.get("reasons")
+                                                  else "."))
+    left = [r for r in result["plates"] if not r.get("used")]
+    if left:
+        out.append(f"{len(left)} of {result['n_plates']} plates were left out of the pooling: "
+                   + "; ".join(f"{r['plate']} ({r.get('reason') or 'no reason given'})" for r in left) + ".")
+    return out
+
+
+def series_context(result: dict, solutions: list, red_dir=None) -> dict:
     p = result["pooled"]
     R = p["R_cm"]
     rho = np.asarray(p["curve"]["r_cm"])
-    curves = []
-    for rec in result["plates"]:
-        if "A" in rec:
-            curves.append((rec["plate"], rho, model.radial_distortion_um(rho, R, rec["A"]), None,
-                           "--" if rec["used"] else ":"))
+    from pipeline import model
+    curves = [(rec["plate"], rho, model.radial_distortion_um(rho, R, rec["A"]), None, "--" if rec["used"] else ":")
+              for rec in result["plates"] if "A" in rec]
     curves.append(("pooled", rho, np.asarray(p["curve"]["dr_um"]), np.asarray(p["curve"]["band_um"]), "-"))
-    body = [table([("camera", result["camera"]), ("plates / used", f"{result['n_plates']} / {result['n_used']}"),
-                   ("common degree", p["degree"]), ("R [cm]", R)])]
-    body.append("<h2>Pooled distortion</h2>" + curve_plot(curves, "per-plate curves (dashed) and the pooled curve "
-                                                                   "with its 1-sigma band"))
-    body.append(table([(f"A{2 * j + 1}", a, sd, t2) for j, (a, sd, t2) in enumerate(zip(p["A"], p["A_std"],
-                                                                                       p["tau2"]))],
-                      ["coefficient", "pooled", "std", "extra variance tau^2"]))
-    body.append("<h2>Plate-to-plate statistics</h2>" + table(
-        [(c["name"], c["mean"], c["std"], c["sem"], c["chi2"], c["dof"], c["p_homogeneous"],
-          "yes" if c["homogeneous"] else "NO") for c in result["coefficients"]],
-        ["coefficient", "weighted mean", "std over plates", "sem", "chi2", "dof", "p (homogeneous)", "homogeneous"]))
+    red_dir = red_dir if red_dir is not None else result.get("reductions_dir")
+    pooled = _pooled_residuals(result, red_dir)
     by_plate = {s["plate"]: s for s in solutions}
-    rows = []
+    plates = []
     for rec in result["plates"]:
-        s = by_plate[rec["plate"]]
-        rows.append((rec["plate"], rec["epoch_utc"][:10], rec["used"], rec["degree_selected"],
-                     s["camera_constant_mm"]["value"], s["camera_constant_mm"]["std"], s["rms_um"],
-                     rec["reason"] or ""))
-    body.append("<h2>Plates</h2>" + table(rows, ["plate", "epoch", "used", "degree", "c [mm]", "std c [mm]",
-                                                 "rms [um]", "reason"]))
-    # coefficients and camera constant over time
-    used = [r for r in result["plates"] if "A" in r]
-    if used:
-        from astropy.time import Time
-        t = Time([r["epoch_utc"] for r in used]).decimalyear
-        m = len(p["A"])
-        fig, ax = plt.subplots(1, m + 1, figsize=(4 * (m + 1), 3.2))
-        for j in range(m):
-            ax[j].errorbar(t, [r["A"][j] for r in used], yerr=[r["A_std"][j] for r in used], fmt="o", ms=3)
-            ax[j].axhline(p["A"][j], color="k", lw=0.8)
-            ax[j].set_title(f"A{2 * j + 1} [{model.parameter_unit(f'A{2 * j + 1}')}]")
-        cs = [by_plate[r["plate"]]["camera_constant_mm"] for r in used]
-        ax[m].errorbar(t, [c["value"] for c in cs], yerr=[c["std"] for c in cs], fmt="o", ms=3)
-        ax[m].set_title("c [mm]")
-        for a in ax:
-            a.set_xlabel("year")
-        fig.tight_layout()
-        body.append("<h2>Over time</h2>" + _png(fig))
-    # the sections below are nested so that the series stage owns all of its report
-    def _series_trends_html(result, solutions):
-        """Trend table and the camera constant against temperature and date (part of series_report)."""
-        trends = result.get("trends") or []
-        if not trends:
-            return []
-        rows = [(t["quantity"], t["against"], t["n"], t["slope"], t["slope_std"], t["slope_unit"], t["t"], t["p"],
-                 t["extra_std"], "yes" if t["significant"] else ("-" if t["significant"] is None else "no"))
-                for t in trends]
-        out = ["<h2>Trends</h2><p>Weighted linear regression of each plate's value (at the common degree) on "
-               "temperature and date; where the formal errors do not explain the scatter an extra variance is "
-               "added (Paule-Mandel), p from Student's t with n - 2 degrees of freedom. The camera constant is "
-               "regressed in um about the plates' mean.</p>"
-               + table(rows, ["quantity", "against", "n", "slope", "std", "unit", "t", "p", "extra std (y unit)",
-                              "significant (5%)"])]
-        by_plate = {s["plate"]: s for s in solutions}
-        D = result["pooled"]["degree"]
-        pts = []
-        for rec in result["plates"]:
-            s = by_plate.get(rec["plate"])
-            if not rec["used"] or s is None:
-                continue
-            tr = next((t for t in s["distortion"]["trials"] if t["degree"] == D), {})
-            temp = s.get("metadata", {}).get("weather", {}).get("temperature_c")
-            pts.append((rec["epoch_utc"], temp, tr.get("camera_constant_mm", s["camera_constant_mm"]["value"]),
-                        tr.get("camera_constant_std_mm", s["camera_constant_mm"]["std"])))
-        ct = [t for t in trends if t["quantity"] == "c" and t["slope"] is not None]
-        if pts and ct:
-            from astropy.time import Time
-            year = Time([p[0] for p in pts]).decimalyear
-            temp = np.array([np.nan if p[1] is None else p[1] for p in pts], float)
-            off = ct[0]["offset_mm"]
-            c_um = (np.array([p[2] for p in pts]) - off) * 1000
-            c_std = np.array([p[3] for p in pts]) * 1000
-            fig, ax = plt.subplots(1, 2, figsize=(11, 3.6))
-            for a, x, t in zip(ax, (temp, year), (("temperature", "T [deg C]"), ("date", "year"))):
-                a.errorbar(x, c_um, yerr=c_std, fmt="o", ms=3)
-                tr = next((q for q in ct if q["against"] == t[0]), None)
-                if tr is not None:
-                    xs = np.linspace(np.nanmin(x), np.nanmax(x), 2)
-                    a.plot(xs, tr["value_at_ref"] + tr["slope"] * (xs - tr["x_ref"]), "k-", lw=1,
-                           label=f"{tr['slope']:+.3g} +- {tr['slope_std']:.2g} {tr['slope_unit']} (p {tr['p']:.2g})")
-                    a.legend(fontsize=8)
-                a.set_xlabel(t[1])
-                a.set_ylabel(f"c - {off:.4f} mm [um]")
-            fig.tight_layout()
-            out.append(_png(fig))
-        return out
+        s = by_plate.get(rec["plate"], {})
+        plates.append({"rec": rec, "c": (s.get("camera_constant_mm") or {}), "rms": s.get("rms_um"),
+                       "temp": ((s.get("metadata") or {}).get("weather") or {}).get("temperature_c"),
+                       "status": (s.get("status") or {}).get("value")})
+    figures = {
+        "curves": fig.curve_plot(curves, "every plate's curve (dashed; dotted: left out) and the pooled curve "
+                                         "with its 1-sigma band"),
+        "pooled_residuals": fig.pooled_residual_map(*pooled[:4], pooled[4]) if pooled else None,
+        "over_date": fig.series_over(_series_panels(result, solutions, "date"), "year"),
+        "over_temperature": fig.series_over(_series_panels(result, solutions, "temperature"), "temperature [°C]"),
+        "joint": fig.joint_comparison(result["comparison"]["curve"]) if result.get("comparison") else None,
+        "scanner": fig.scanner_pattern(result["scanner_pattern"]) if result.get("scanner_pattern") else None,
+    }
+    return {
+        "title": f"Series of camera {result['camera']}",
+        "r": result, "p": p,
+        "status": (result.get("status") or {}).get("value"),
+        "warnings": series_warnings(result),
+        "homogeneity": _homogeneity_words(result),
+        "plates": plates,
+        "figures": figures,
+        "n_pooled_plates": pooled[4] if pooled else 0,
+        "n_pooled_stars": len(pooled[0]) if pooled else 0,
+        "sp": result.get("scanner_pattern"),
+        "sp_block": _block({k: v for k, v in result["scanner_pattern"].items()
+                            if not isinstance(v, list)}) if result.get("scanner_pattern") else None,
+    }
 
 
-    def _series_joint_html(result):
-        """The joint adjustment against the pooled mean (part of series_report)."""
-        if "joint" not in result:
-            return []
-        j, cmp_ = result["joint"], result["comparison"]
-        out = ["<h2>Joint adjustment of the series</h2><p>One adjustment of all pooled plates: a common "
-               "distortion, each plate its own orientation, camera constant and principal point (reduced through "
-               "the block structure). <b>Plate-to-plate variation of the distortion is not modelled</b> in it: its "
-               "covariance is the formal one of the star residuals, while the pooled covariance carries the "
-               "plate-to-plate variance tau^2 where the homogeneity test rejects.</p>",
-               table([("plates / stars", f"{j['n_plates']} / {j['n_stars']}"), ("sigma0 [um]", j["sigma0_um"]),
-                      ("variance factor", j["variance_factor"]), ("degrees of freedom", j["dof"]),
-                      ("iterations / converged", f"{j['iterations']} / {j['converged']}"),
-                      ("seconds", j["seconds"])]),
-               table([(c["name"], c["joint"], c["joint_std"], c["pooled"], c["pooled_std"], c["difference"],
-                       c["difference_in_pooled_std"]) for c in cmp_["coefficients"]],
-                     ["coefficient", "joint", "std", "pooled", "std", "joint - pooled", "in pooled std"])]
-        cv = cmp_["curve"]
-        rho = np.asarray(cv["r_cm"])
-        dj, dp = np.asarray(cv["joint_um"]), np.asarray(cv["pooled_um"])
-        fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-        ax[0].plot(rho, dp, "-", lw=2, label="pooled")
-        ax[0].fill_between(rho, dp - cv["pooled_band_um"], dp + np.asarray(cv["pooled_band_um"]), alpha=0.25)
-        ax[0].plot(rho, dj, "--", lw=1.5, label="joint")
-        ax[0].fill_between(rho, dj - cv["joint_band_um"], dj + np.asarray(cv["joint_band_um"]), alpha=0.25)
-        ax[0].set_ylabel("dr [um]")
-        ax[0].legend(fontsize=8)
-        ax[1].plot(rho, dj - dp, "k-", label="joint - pooled")
-        ax[1].fill_between(rho, -np.asarray(cv["pooled_band_um"]), cv["pooled_band_um"], alpha=0.2,
-                           label="pooled 1-sigma")
-        ax[1].axhline(0, color="0.5", lw=0.8)
-        ax[1].set_ylabel("difference [um]")
-        ax[1].legend(fontsize=8)
-        for a in ax:
-            a.set_xlabel("rho [cm]")
-        fig.tight_layout()
-        out.append(_png(fig) + f"<p>Largest |joint - pooled| over the radii carrying stars: "
-                               f"{cmp_['max_abs_difference_um']:.3g} um "
-                               f"({cmp_['max_difference_in_pooled_band']:.2g} of the pooled band).</p>")
-        return out
+def series_report(result, solutions, red_dir=None) -> str:
+    """The series report.html: every plate's curve and the pooled one with its band, the pooled residual map
+    (``red_dir`` or ``result['reductions_dir']``: the reduction folder with each plate's stars.ecsv),
+    coefficients and c against date and temperature, the homogeneity tests in words, the joint adjustment,
+    the gain of the fixed distortion and the scanner's pattern where computed.
+    """
+    return render("series.html.j2", **series_context(result, solutions, red_dir))
 
 
-    def _series_gain_html(result):
-        """Standard errors before and after applying the pooled distortion (part of series_report)."""
-        if "gain" not in result:
-            return []
-        g = result["gain"]
-        src = ", ".join(g["distortion"]["sources"])
-        same = g["distortion"]["is_this_series_pooled"]
-        out = [f"<h2>Gain of the fixed distortion</h2><p>{g['n_plates']} plates reduced again with the distortion "
-               f"held fixed (from {html.escape(src)}; this series' pooled distortion: "
-               f"{'yes' if same else 'no' if same is not None else '-'}). 'after' treats the distortion as exact; "
-               f"'after, total' adds the pooled distortion's own covariance.</p>",
-               table([(s["quantity"], s["unit"], s["median_std_before"], s["median_std_after"],
-                       s["median_std_after_total"], s["median_ratio"]) for s in g["summary"]],
-                     ["unknown", "unit", "median std before", "median std after", "after, total",
-                      "median ratio after/before"])]
-        out.append(table([(p["plate"], p["degree_before"], p["c"]["std_before"] * 1000, p["c"]["std_after"] * 1000,
-                           None if p["c"]["std_after_total"] is None else p["c"]["std_after_total"] * 1000,
-                           p["swing"]["std_before"] * 3600, p["swing"]["std_after"] * 3600,
-                           (p["c_after_mm"] - p["c_before_mm"]) * 1000) for p in g["plates"]],
-                         ["plate", "degree before", "std c before [um]", "after [um]", "after, total [um]",
-                          "std swing before [arcsec]", "after [arcsec]", "c after - before [um]"]))
-        return out
+# ---------------------------------------------------------------------------------------------
+# design
+# ---------------------------------------------------------------------------------------------
 
-    body.extend(_series_trends_html(result, solutions))
-    body.extend(_series_joint_html(result))
-    body.extend(_series_gain_html(result))
-    return page(f"Series of camera {result['camera']}", "\n".join(body))
+def design_context(result: dict) -> dict:
+    if result.get("kind") == "plate":
+        import tempfile
+        from pipeline.design import plate
+        with tempfile.TemporaryDirectory() as tmp:
+            png = plate.plate_plot(result, Path(tmp) / "design.png").read_bytes()
+        figure = fig.png_uri(png)
+    else:
+        figure = fig.design_stereo(result)
+    return {"title": ("Plate pre-analysis: " if result.get("kind") == "plate" else "Pre-analysis: ")
+            + str(result["design"]), "r": result, "design_figure": figure, "status": None, "warnings": [],
+            "dnames": [n for n in result["unknowns"] if n.startswith("A")]}
 
+
+def design_report(result: dict) -> str:
+    """design.html of a stereo or plate design result (:func:`pipeline.design.run.run_design`)."""
+    return render("design.html.j2", **design_context(result))

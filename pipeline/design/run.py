@@ -399,7 +399,7 @@ def design_markdown(result: dict) -> str:
 
 
 def write_design(result: dict, out_dir) -> list:
-    """Write design.json, design.csv and design.md into ``out_dir`` (each atomically).
+    """Write design.json, design.csv, design.md and design.html into ``out_dir`` (each atomically).
 
     A plate result also gets design.png (:func:`pipeline.design.plate.write_plate_design`).
 
@@ -409,7 +409,7 @@ def write_design(result: dict, out_dir) -> list:
     """
     if result.get("kind") == "plate":
         from pipeline.design import plate
-        return plate.write_plate_design(result, out_dir)
+        return plate.write_plate_design(result, out_dir) + _write_report(result, out_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {
@@ -421,7 +421,15 @@ def write_design(result: dict, out_dir) -> list:
     for fname, text in files.items():
         _atomic_write(out / fname, text)
         paths.append(out / fname)
-    return paths
+    return paths + _write_report(result, out_dir)
+
+
+def _write_report(result: dict, out_dir) -> list:
+    """design.html (pipeline/templates/design.html.j2), written atomically."""
+    from pipeline.report import design_report
+
+    _atomic_write(Path(out_dir) / "design.html", design_report(result))
+    return [Path(out_dir) / "design.html"]
 
 
 # ---- command line ----
