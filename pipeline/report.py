@@ -72,15 +72,15 @@ def _colour(stars, solution):
     return np.where(ok, cat.bv[k], np.nan)
 
 
-def _beyond_r(stars, solution) -> tuple[int, int]:
-    """(used stars beyond R, used stars) measured from the principal point."""
+def _beyond_r(stars, solution) -> tuple[int, int, float]:
+    """(used stars beyond R, used stars, the outermost used star's rho in cm), rho from the principal point."""
     if "used" not in stars.colnames:
-        return 0, 0
+        return 0, 0, 0.0
     used = np.asarray(stars["used"], bool)
     pp = solution.get("principal_point_mm", {})
     r_cm = np.hypot(np.asarray(stars["x_mm"], float)[used] - pp.get("x", 0.0),
                     np.asarray(stars["y_mm"], float)[used] - pp.get("y", 0.0)) / 10
-    return int((r_cm > solution["distortion"]["R_cm"]).sum()), int(used.sum())
+    return int((r_cm > solution["distortion"]["R_cm"]).sum()), int(used.sum()), float(r_cm.max(initial=0.0))
 
 
 def plate_warnings(solution, stars) -> list[str]:
@@ -99,14 +99,13 @@ def plate_warnings(solution, stars) -> list[str]:
         out.append(f"No degree up to the camera's max_degree {max_deg if max_deg else d['degree']} made the top "
                    f"term negligible: degree {d['degree']} was taken, and the distortion may need more terms.")
     if not d.get("fixed"):
-        n_beyond, n_used = _beyond_r(stars, solution)
-        rho_max = d.get("rho_max_cm")
-        if rho_max is not None and rho_max <= d["R_cm"]:
-            out.append(f"No star beyond R = {d['R_cm']:g} cm (the outermost at {rho_max:.2f} cm): the curve between "
-                       f"them is extrapolated.")
+        n_beyond, n_used, r_out = _beyond_r(stars, solution)
+        if n_used and n_beyond == 0:
+            out.append(f"No used star lies beyond R = {d['R_cm']:g} cm (the outermost at {r_out:.2f} cm): the "
+                       f"curve beyond R is extrapolated.")
         elif n_used and n_beyond < FEW_BEYOND_R:
             out.append(f"Only {n_beyond} of the {n_used:,} used stars lie beyond R = {d['R_cm']:g} cm: the curve "
-                       f"out to {rho_max:.2f} cm rests on them.")
+                       f"out to {r_out:.2f} cm rests on them.")
     g = solution.get("global_test") or {}
     if g.get("p") is not None and g["p"] < 0.01 and not status:
         out.append(f"The global test rejects the model at 1 % (chi2 {g['chi2']:.1f} for {g['dof']} degrees of "
@@ -218,7 +217,7 @@ def _block(value):
                 "nested": {k: _block(v) for k, v in value.items() if isinstance(v, (dict, list)) and v}}
     if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
         keys = list(dict.fromkeys(k for v in value for k, x in v.items() if not isinstance(x, (dict, list))))
-        return {"kind": "records", "keys": keys, "rows": [[v.get(k) for k in keys] for v in value]}
+        return {"kind": "records", "columns": keys, "rows": [[v.get(k) for k in keys] for v in value]}
     if isinstance(value, list):
         return {"kind": "list", "rows": value}
     return {"kind": "scalar", "rows": [value]}

@@ -221,7 +221,10 @@ def number(v) -> str:
 
 
 def yesno(v) -> str:
-    return DASH if v is None else ("yes" if v else "no")
+    """A flag: yes, no, or a dash when unknown (None, NaN)."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return DASH
+    return "yes" if v else "no"
 
 
 def seconds(v) -> str:
