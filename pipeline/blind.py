@@ -213,7 +213,7 @@ def _level_quads(xyz: np.ndarray, size_deg: float, n_neighbours: int) -> np.ndar
 
 def build_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_deg: float = 60.0,
                 emulsion: Emulsion = BLUE, n_neighbours: int = 8, code_tolerance: float = 0.008,
-                scale_tolerance: float = 0.08, spread: float = 0.25) -> AsterismIndex:
+                scale_tolerance: float = 0.08, spread: float = 0.25, progress=None) -> AsterismIndex:
     """Build the asterism index of a catalogue for fields of ``fov_min_deg`` to ``fov_max_deg`` (plate side).
 
     Parameters
@@ -226,6 +226,7 @@ def build_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_
     code_tolerance : radius of the code look-up (ratio units).
     scale_tolerance : relative uncertainty of the nominal camera constant (sets the code's scale weight).
     spread : minimum separation of the stars of a level as a fraction of its size.
+    progress : optional ``progress(done, total)`` after each level.
     """
     t0 = time.perf_counter()
     m = emulsion_magnitude(catalog.mag, catalog.bv, emulsion)
@@ -239,6 +240,8 @@ def build_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_
         q = keep[_level_quads(xyz[keep], size, n_neighbours)]     # rows of xyz
         all_quads.append(q)
         used[keep] = True
+        if progress is not None:
+            progress(len(all_quads), len(levels))
     quads = np.unique(np.concatenate(all_quads), axis=0)
     star = np.flatnonzero(used)
     remap = np.full(len(rows), -1, np.int64)
@@ -263,7 +266,8 @@ def index_path(catalog, *, mag_limit, fov_min_deg, fov_max_deg, emulsion: Emulsi
     import inspect
 
     defaults = {k: p.default for k, p in inspect.signature(build_index).parameters.items()
-                if p.kind is p.KEYWORD_ONLY and k not in ("mag_limit", "fov_min_deg", "fov_max_deg", "emulsion")}
+                if p.kind is p.KEYWORD_ONLY
+                and k not in ("mag_limit", "fov_min_deg", "fov_max_deg", "emulsion", "progress")}
     kw = {**defaults, **kw}
     ident = json.dumps({"v": INDEX_VERSION, "name": catalog.name, "n": int(len(catalog)),
                         "ids": hashlib.sha1(np.ascontiguousarray(catalog.id).tobytes()).hexdigest()[:12],
@@ -288,8 +292,9 @@ def open_index(catalog, *, mag_limit: float, fov_min_deg: float = 5.0, fov_max_d
     if path.is_file():
         index = AsterismIndex.load(path).attach(catalog)
     else:
+        from pipeline.progress import callback
         index = build_index(catalog, mag_limit=mag_limit, fov_min_deg=fov_min_deg, fov_max_deg=fov_max_deg,
-                            emulsion=emulsion, **kw)
+                            emulsion=emulsion, progress=callback("blind: index levels", "level"), **kw)
         index.save(path)
     index.meta["path"] = str(path)
     _LOADED.clear()

@@ -285,8 +285,9 @@ def plate_folders(red_dir) -> dict:
     return out
 
 
-def load_plate_data(red_dir, solutions) -> list[PlateData]:
-    """Read stars.ecsv of each of ``solutions`` from the reduction folder ``red_dir``."""
+def load_plate_data(red_dir, solutions, progress=None) -> list[PlateData]:
+    """Read stars.ecsv of each of ``solutions`` from the reduction folder ``red_dir``
+    (``progress(done, total)`` after each, when given)."""
     from astropy.table import Table
 
     folders = plate_folders(red_dir)
@@ -301,6 +302,8 @@ def load_plate_data(red_dir, solutions) -> list[PlateData]:
         except Exception as exc:  # astropy raises many kinds on a damaged table
             raise PipelineError(f"{path}: unreadable star table ({exc})") from None
         out.append(plate_data_from_stars(s, stars))
+        if progress is not None:
+            progress(len(out), len(solutions))
     return out
 
 

@@ -95,7 +95,9 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
         t = plate.stars.copy()
     else:
         from pipeline.detect import detect_stars
-        t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity)
+        from pipeline.progress import callback
+        t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity,
+                         progress=callback("detect: tiles", "tile"))
         if len(t) == 0:
             raise PlateError(plate.meta.source, "no star images detected on the scan")
     if "id" not in t.colnames:

@@ -389,8 +389,10 @@ def _pooled_residuals(result, red_dir):
 
     if red_dir is None:
         return None
+    from pipeline.progress import iterate
+
     xs, ys, vxs, vys, n = [], [], [], [], 0
-    for rec in result["plates"]:
+    for rec in iterate(result["plates"], "series report: star tables", "plate"):
         f = Path(red_dir) / rec["plate"] / "stars.ecsv"
         if not rec.get("used") or not f.is_file():
             continue

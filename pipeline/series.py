@@ -568,7 +568,8 @@ def joint_solution(red_dir, result, solutions) -> dict:
     used = {r["plate"] for r in result["plates"] if r["used"]}
     sols = [s for s in solutions if s["plate"] in used]
     p = result["pooled"]
-    data = joint.load_plate_data(red_dir, sols)
+    from pipeline.progress import callback
+    data = joint.load_plate_data(red_dir, sols, progress=callback("series: star tables", "plate"))
     fit = joint.joint_adjustment(data, p["R_cm"], p["degree"], A0=p["A"])
     jd = fit.to_dict()
     lo, hi = result.get("rho_range_cm", [0.0, p["curve"]["r_cm"][-1]])
@@ -597,6 +598,7 @@ def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None):
     """
     sols = load_solutions(red_dir)
     result = pool_series(sols, camera=camera, degree=degree)
+    result["reductions_dir"] = str(red_dir)  # the report reads each plate's stars.ecsv from it
     if joint:
         result.update(joint_solution(red_dir, result, sols))
     if compare is not None:

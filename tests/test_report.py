@@ -81,6 +81,8 @@ def _solution(plate="p1", *, full=True, A=A_TRUE, temp=7.0, epoch="1976-01-01T22
         s["targets"] = [{"id": 1, "ra_deg": 10.5, "dec_deg": -3.25}, {"id": 2, "ra_deg": 11.0, "dec_deg": -3.5}]
         s["parameters"]["std_systematic"] = [2e-4] * 8
         s["parameters"]["std_total"] = [3e-4] * 8
+        s["certificate"] = {"use": "prior", "A": [0.149, -1.9e-3], "A_cov": [[1e-6, 0], [0, 1e-9]], "degree": 5,
+                            "residual_rms_um": 0.12, "dc_mm": 4e-4, "k_um_per_cm": 0.0}
     return s
 
 
@@ -159,6 +161,7 @@ def test_plate_report_shows_every_contract_field():
     assert "significance" in text and "after the stop" in text   # the trial's criterion and the stop
     assert "0.250 um" in text and "beyond its tolerance" in text  # the WCS deviation of a star list (mm -> um)
     assert "magnitude law" in text and "10.5" in text            # error model, targets
+    assert "Certificate (prior): degree 5" in text and "moves c by 0.400 um" in text
     assert "std, systematic" in text and "0.72″" in text         # fixed distortion's systematic std
     assert len(_images(page)) == 5                               # plate, residual maps, against, corr, degrees
 

@@ -154,18 +154,6 @@ def write_table_atomic(table, out_path):
             os.remove(tmp)
 
 
-def progress_bar(done, total, width=30, stream=None):
-    """Print a one-line progress bar of tiles done on stderr (a newline at the end)."""
-    stream = stream or sys.stderr
-    if total <= 1:
-        return
-    n = int(round(width * done / total))
-    stream.write(f"\rdetect: tiles [{'#' * n}{'.' * (width - n)}] {done}/{total}")
-    if done >= total:
-        stream.write("\n")
-    stream.flush()
-
-
 def add_detect_parser(subparsers):
     """Register ``detect PLATE --out STARS.ecsv`` on an argparse subparsers object."""
     p = subparsers.add_parser("detect", help="detect and measure star images on a scanned plate")
@@ -197,7 +185,8 @@ def cmd_detect(args):
         kwargs = dict(polarity=polarity or "auto", scale=args.scale, threshold_sigma=args.threshold,
                       fwhm_px=args.fwhm, saturation=args.saturation, verbose=not args.quiet)
         if not args.quiet:
-            kwargs["progress"] = progress_bar
+            from pipeline.progress import callback
+            kwargs["progress"] = callback("detect: tiles", "tile")  # tqdm, quiet off a terminal
         if args.pixsize:
             kwargs["pixsize_um"] = tuple(args.pixsize) if len(args.pixsize) == 2 else args.pixsize[0]
         tab = detect_plate(args.plate, **kwargs)
