@@ -31,6 +31,8 @@ from pipeline.report_format import FILTERS
 TEMPLATES = Path(__file__).parent / "templates"
 #: Fewer used stars than this beyond R make the curve's outer part rest on few stars.
 FEW_BEYOND_R = 20
+#: Rows of the table of rejected stars (those with the largest standardised residuals).
+REJECTED_ROWS = 30
 
 
 @functools.lru_cache(maxsize=1)
@@ -115,9 +117,14 @@ def plate_warnings(solution, stars) -> list[str]:
         out.append(f"The adjustment did not converge in {adj.get('iterations')} iterations.")
     wcs = solution.get("wcs") or {}
     if wcs and wcs.get("ok") is False:
-        dev = wcs.get("max_deviation_px", wcs.get("max_deviation_mm"))
-        unit = "px" if "max_deviation_px" in wcs else "mm"
-        out.append(f"The {wcs.get('ctype', '')} WCS departs from the plate model by up to {dev:.3g} {unit}.")
+        if wcs.get("max_deviation_px") is not None:
+            dev = f"{wcs['max_deviation_px']:.2g} px"
+        elif wcs.get("max_deviation_mm") is not None:
+            dev = f"{wcs['max_deviation_mm'] * 1000:.2g} um"
+        else:
+            dev = "more than its tolerance"
+        out.append(f"The {wcs.get('ctype', '')} WCS written beside the solution departs from the plate model by up "
+                   f"to {dev}: use the solution, not the WCS, where that matters.")
     return out
 
 
@@ -258,7 +265,8 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
         "cmp": cmp,
         "weak": s.get("weakest"),
         "wcs": s.get("wcs"),
-        "rejected": _rejected_rows(stars),
+        "rejected": _rejected_rows(stars, REJECTED_ROWS),
+        "rejected_truncated": "rejected" in stars.colnames and int(np.sum(stars["rejected"])) > REJECTED_ROWS,
         "trails": _trail_rows(stars),
         "blocks": blocks,
         "figures": figures,

@@ -292,6 +292,7 @@ def degree_curves(distortion: dict, certificate: dict | None = None):
     ref_dr = (model.radial_distortion_um(rho, R, ref["A"]) if ref is not None and not distortion.get("fixed")
               else model.radial_distortion_um(rho, R, distortion["A"]))
     colours = {}
+    shown = []      # what sets the upper panel's scale: the curves and the chosen band, not wide trial bands
     for k, t in enumerate(trials):
         dr = model.radial_distortion_um(rho, R, t["A"])
         band = distortion_band_um(rho, R, t["A_cov"]) if t.get("A_cov") else None
@@ -301,6 +302,9 @@ def degree_curves(distortion: dict, certificate: dict | None = None):
         label = f"degree {t['degree']}" + (" (chosen)" if is_chosen else "")
         if t.get("after_stop"):
             label += ", after the stop"
+        shown.append(dr)
+        if is_chosen and band is not None:
+            shown += [dr - band, dr + band]
         ax.plot(rho, dr, "-" if is_chosen else "--", color=c, lw=2.6 if is_chosen else 1.0, label=label,
                 zorder=3 if is_chosen else 2)
         if band is not None:
@@ -315,6 +319,7 @@ def degree_curves(distortion: dict, certificate: dict | None = None):
         band = distortion_band_um(rho, R, cov) if cov else None
         src = distortion.get("fixed_source")
         label = f"degree {chosen}" + (f" fixed ({src})" if src else "")
+        shown += [dr] if band is None else [dr, dr - band, dr + band]
         ax.plot(rho, dr, "-", color="k", lw=2.6, label=label, zorder=4)
         if band is not None:
             ax.fill_between(rho, dr - band, dr + band, color="k", alpha=0.25, lw=0)
@@ -322,6 +327,7 @@ def degree_curves(distortion: dict, certificate: dict | None = None):
         axd.plot(rho, dr - ref_dr, "-", color="k", lw=2.0)
     cdr = _certificate_curve(certificate, rho)
     if cdr is not None:
+        shown.append(cdr)
         ax.plot(rho, cdr, ":", color="m", lw=2, label=f"certificate ({certificate.get('use', '')})", zorder=5)
         axd.plot(rho, cdr - ref_dr, ":", color="m", lw=2)
         if certificate.get("A_cov"):
@@ -335,6 +341,10 @@ def degree_curves(distortion: dict, certificate: dict | None = None):
         a.axvline(R, color="0.5", lw=0.8, ls=":")
         if hi:
             a.axvspan(hi, rmax, color="0.9", zorder=0)
+    if shown:
+        lo_y, hi_y = np.nanmin(shown), np.nanmax(shown)
+        pad = 0.08 * (hi_y - lo_y or 1.0)
+        ax.set_ylim(lo_y - pad, hi_y + pad)
     ax.text(R, 0.97, " R", va="top", fontsize=8, color="0.3", transform=ax.get_xaxis_transform())
     ax.set_xlim(0, rmax)
     axd.set_xlabel("rho [cm]")

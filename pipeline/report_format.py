@@ -250,15 +250,15 @@ def by_unit(v, s, unit_name: str) -> str:
     return f"{coefficient_pm(v, s)} {unit(unit_name)}".rstrip()
 
 
-def std_by_unit(s, unit: str) -> str:
+def std_by_unit(s, unit_name: str) -> str:
     """A standard error by the unit of its value: arcsec for degrees, um for mm, 2 digits otherwise."""
     if not _finite(s):
         return DASH
-    if unit == "deg":
+    if unit_name == "deg":
         return f"{arcsec(s)}″"
-    if unit == "mm":
+    if unit_name == "mm":
         return f"{std(float(s) * UM_PER_MM)} um"
-    return f"{std(s)} {unit}".rstrip()
+    return f"{std(s)} {unit(unit_name)}".rstrip()
 
 
 FILTERS = {

@@ -1,107 +1,13 @@
 """Reports rendered from solution.json / series.json shapes: the contract's fields shown when present,
 sections left out when absent, every figure a decodable PNG, and the figures' numbers against truth."""
-import base64
-import html
 import re
 
 import numpy as np
 import pytest
-from astropy.table import Table
 
+from _report_inputs import R_CM, _images, _solution, _stars, _text, series_inputs
 from pipeline import model, propagate, report
 from pipeline import report_figures as figs
-from pipeline.series import pool_series
-
-R_CM = 2.5
-A_TRUE = [0.15, -2.0e-3]
-
-
-def _stars(n=300, seed=1, half_mm=30.0, rho_limit_cm=None):
-    """A star table as reduce writes it: used, rejected and unmatched stars with residuals."""
-    rng = np.random.default_rng(seed)
-    x, y = rng.uniform(-half_mm, half_mm, n), rng.uniform(-half_mm, half_mm, n)
-    if rho_limit_cm is not None:
-        keep = np.hypot(x, y) / 10 < rho_limit_cm
-        x, y, n = x[keep], y[keep], int(keep.sum())
-    t = Table({"x_mm": x, "y_mm": y, "id": np.arange(1, n + 1)})
-    matched = rng.random(n) < 0.9
-    rejected = matched & (rng.random(n) < 0.03)
-    t["matched"] = matched
-    t["used"] = matched & ~rejected
-    t["rejected"] = rejected
-    t["catalog_id"] = np.where(matched, np.arange(n) + 1000, -1)
-    t["mag"] = np.where(matched, rng.uniform(3, 9, n), np.nan)
-    t["vx_um"] = np.where(matched, rng.normal(0, 1.0, n), np.nan)
-    t["vy_um"] = np.where(matched, rng.normal(0, 1.0, n), np.nan)
-    t["wx"] = np.where(matched, t["vx_um"], np.nan)
-    t["wy"] = np.where(matched, t["vy_um"], np.nan)
-    t["bv"] = rng.uniform(-0.2, 1.6, n)
-    return t
-
-
-def _trial(degree, A, sd, c=99.98):
-    m = (degree - 1) // 2
-    return {"degree": degree, "top_influence_um": 3.0 / degree, "sigma_influence_um": 0.02, "own_term_um": 5.0,
-            "t": 12.0 / degree, "p": 0.3 if degree == 7 else 1e-6, "negligible": degree == 7,
-            "criterion": "significance" if degree == 7 else None, "rms_um": 1.5, "n_used": 250,
-            "A": list(A[:m]), "A_std": [sd] * m, "A_cov": np.diag([sd**2] * m).tolist(),
-            "camera_constant_mm": c, "camera_constant_std_mm": 6e-4, "after_stop": degree == 7}
-
-
-def _solution(plate="p1", *, full=True, A=A_TRUE, temp=7.0, epoch="1976-01-01T22:00:00", c=99.98):
-    A = list(A)
-    names = ["azimuth", "altitude", "swing", "c", "x0", "y0", "A1", "A3"]
-    corr = np.eye(len(names))
-    corr[3, 6] = corr[6, 3] = 0.56
-    s = {
-        "plate": plate, "camera": "test-small", "epoch_utc": epoch, "source": f"data/{plate}.csv",
-        "kind": "starlist", "n_detected": 300, "n_matched": 270, "n_used": 262, "n_rejected": 8,
-        "rms_um": 1.46, "sigma0_um": 1.5, "variance_factor": 0.95,
-        "global_test": {"chi2": 480.2, "dof": 516, "p": 0.86},
-        "camera_constant_mm": {"value": c, "std": 6e-4},
-        "principal_point_mm": {"x": 0.01, "y": -0.02, "std_x": 1e-3, "std_y": 1e-3},
-        "axis": {"azimuth_deg": 120.0, "altitude_deg": 60.0, "swing_deg": 30.0, "parity": 1},
-        "distortion": {"R_cm": R_CM, "degree": 5, "A": A, "A_std": [5e-3, 1e-4], "fixed": False,
-                       "fixed_source": None, "rho_max_cm": 4.2, "rho_min_cm": 0.1,
-                       "trials": [_trial(3, A, 5e-3, c), _trial(5, A, 5e-3, c), _trial(7, A + [1e-5], 5e-3, c)]},
-        "parameters": {"names": names, "values": [120.0, 60.0, 30.0, c, 0.01, -0.02] + A,
-                       "std": [1e-4, 1e-4, 1e-4, 6e-4, 1e-3, 1e-3, 5e-3, 1e-4],
-                       "units": ["deg"] * 3 + ["mm"] * 3 + ["um/cm^3", "um/cm^5"]},
-        "correlation": {"names": names, "matrix": corr.tolist()},
-        "metadata": {"weather": {"temperature_c": temp}},
-        "camera_config": {"max_degree": 7, "plate_size_mm": [60.0, 60.0]},
-    }
-    if full:   # the fields the other engineers add (shared contract of common.md)
-        s["status"] = {"value": "suspect", "reasons": ["epoch outside the Earth-orientation tables"]}
-        s["warnings"] = ["distortion extrapolated beyond the outermost star"]
-        s["distortion"]["selection"] = {"stopped_by": "significance", "negligible_degree": 7,
-                                        "max_degree_reached": True}
-        s["wcs"] = {"ctype": "TPV", "max_deviation_mm": 2.5e-4, "ok": False}
-        s["error_model"] = {"kind": "magnitude law", "ref_um": 1.2, "slope_um_per_mag": 0.1}
-        s["targets"] = [{"id": 1, "ra_deg": 10.5, "dec_deg": -3.25}, {"id": 2, "ra_deg": 11.0, "dec_deg": -3.5}]
-        s["parameters"]["std_systematic"] = [2e-4] * 8
-        s["parameters"]["std_total"] = [3e-4] * 8
-        s["certificate"] = {"use": "prior", "A": [0.149, -1.9e-3], "A_cov": [[1e-6, 0], [0, 1e-9]], "degree": 5,
-                            "residual_rms_um": 0.12, "dc_mm": 4e-4, "k_um_per_cm": 0.0}
-    return s
-
-
-def _images(html):
-    """Every <img> source of a page, decoded (all must be embedded PNGs)."""
-    srcs = re.findall(r'<img src="([^"]+)"', html)
-    out = []
-    for src in srcs:
-        assert src.startswith("data:image/png;base64,"), src[:60]
-        data = base64.b64decode(src.split(",", 1)[1])
-        assert data[:8] == b"\x89PNG\r\n\x1a\n"
-        out.append(data)
-    return out
-
-
-def _text(page):
-    """The words a reader sees: no stylesheet, no tags, entities resolved."""
-    page = re.sub(r"<style>.*?</style>", "", page, flags=re.S)
-    return html.unescape(re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", re.sub(r'src="[^"]+"', "", page))))
 
 
 def test_distortion_band_is_the_propagated_std_of_the_curve():
@@ -189,20 +95,7 @@ def test_plate_warning_for_few_stars_beyond_r():
 
 
 def test_series_report_from_pooled_solutions(tmp_path):
-    rng = np.random.default_rng(11)
-    sols = []
-    for k in range(5):
-        A = [A_TRUE[0] + rng.normal(0, 5e-3), A_TRUE[1] + rng.normal(0, 1e-4)]
-        sols.append(_solution(f"p{k}", full=False, A=A, temp=2.0 + 3 * k, epoch=f"197{k}-03-01T21:00:00",
-                              c=99.98 + 2e-3 * k))
-        folder = tmp_path / f"p{k}"
-        folder.mkdir()
-        st = _stars(seed=k)
-        st["vy_um"] = st["vy_um"] + 0.8                        # a shift common to all plates
-        st.write(folder / "stars.ecsv", format="ascii.ecsv")
-    result = pool_series(sols)
-    result["scanner_pattern"] = {"axis": "y", "x_mm": [-30, 0, 30], "dy_um": [0.5, -0.2, 0.4],
-                                 "band_um": [0.1, 0.1, 0.1], "p": 0.001}
+    result, sols = series_inputs(tmp_path)
     page = report.series_report(result, sols, red_dir=tmp_path)
     text = _text(page)
     assert "{{" not in page and "None" not in text
