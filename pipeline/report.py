@@ -116,7 +116,7 @@ def plate_warnings(solution, stars) -> list[str]:
     if adj.get("converged") is False:
         out.append(f"The adjustment did not converge in {adj.get('iterations')} iterations.")
     wcs = solution.get("wcs") or {}
-    if wcs and wcs.get("ok") is False:
+    if wcs and wcs.get("ok") is False and not any("WCS" in w for w in out):
         if wcs.get("max_deviation_px") is not None:
             dev = f"{wcs['max_deviation_px']:.2g} px"
         elif wcs.get("max_deviation_mm") is not None:
@@ -249,9 +249,13 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
         "residuals_against": fig.residuals_against(stars, colour, (pp.get("x", 0.0), pp.get("y", 0.0))),
         "correlation": fig.correlation_heatmap(s["correlation"]["names"], s["correlation"]["matrix"]),
         "degrees": fig.degree_curves(d, _certificate_for_plot(s)),
+        "wcs": fig.wcs_deviation((s.get("wcs") or {}).get("deviation_map") or {},
+                                 (s.get("wcs") or {}).get("tolerance")),
     }
     cmp = s.get("classical_comparison") or {}
-    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "provenance", "wcs") if s.get(k)}
+    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "provenance") if s.get(k)}
+    if s.get("wcs"):   # the map is drawn; the grid is the fit's, not a reader's
+        blocks["wcs"] = _block({k: v for k, v in s["wcs"].items() if k not in ("deviation_map", "grid")})
     return {
         "title": f"Plate {s['plate']}",
         "s": s, "d": d,

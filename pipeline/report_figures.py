@@ -470,6 +470,29 @@ def joint_comparison(cv):
     return to_uri(fig)
 
 
+def wcs_deviation(dm, tolerance=None):
+    """The WCS's departure from the plate model over the plate (solution.json ``wcs.deviation_map``)."""
+    dev = np.asarray(dm.get("dev") or [], float)
+    if dev.ndim != 2 or not dev.size:
+        return None
+    x, y = np.asarray(dm["x"], float), np.asarray(dm["y"], float)
+    unit = dm.get("unit", "")
+    fig = Figure(figsize=(6.4, 5.2))
+    ax = fig.add_subplot()
+    im = ax.pcolormesh(x, y, dev, shading="nearest", cmap="magma_r", vmin=0)
+    cb = fig.colorbar(im, ax=ax, shrink=0.85)
+    cb.set_label(f"|WCS - model| [{unit}]")
+    if tolerance:
+        cs = ax.contour(x, y, dev, levels=[tolerance], colors="c", linewidths=1.2)
+        ax.clabel(cs, fmt=f"tolerance {tolerance:g} {unit}", fontsize=7)
+    ax.set_aspect("equal")
+    frame = dm.get("frame", "")
+    ax.set_xlabel(f"x [{'px' if 'pixel' in frame else 'mm'}]")
+    ax.set_ylabel(f"y [{'px' if 'pixel' in frame else 'mm'}]")
+    ax.set_title(f"WCS departure from the plate model (largest {np.nanmax(dev):.2g} {unit})", fontsize=10)
+    return to_uri(fig)
+
+
 def scanner_pattern(sp):
     """The scanner's pattern across its scan axis with its band (series.json ``scanner_pattern``)."""
     x = np.asarray(sp.get("x_mm") or [], float)

@@ -72,7 +72,11 @@ def _solution(plate="p1", *, full=True, A=A_TRUE, temp=7.0, epoch="1976-01-01T22
         s["warnings"] = ["distortion extrapolated beyond the outermost star"]
         s["distortion"]["selection"] = {"stopped_by": "significance", "negligible_degree": 7,
                                         "max_degree_reached": True}
-        s["wcs"] = {"ctype": "TPV", "max_deviation_mm": 2.5e-4, "ok": False}
+        g = np.linspace(-30, 30, 5)
+        s["wcs"] = {"ctype": "TPV", "max_deviation_mm": 2.5e-4, "ok": False, "tolerance": 1.25e-3, "unit": "mm",
+                    "grid": [[0, 1], [2, 3]],
+                    "deviation_map": {"x": g.tolist(), "y": g.tolist(), "unit": "mm", "frame": "plate mm",
+                                      "dev": (2.5e-4 * np.hypot(*np.meshgrid(g, g)) / 42.5).tolist()}}
         s["error_model"] = {"kind": "magnitude law", "ref_um": 1.2, "slope_um_per_mag": 0.1}
         s["targets"] = [{"id": 1, "ra_deg": 10.5, "dec_deg": -3.25}, {"id": 2, "ra_deg": 11.0, "dec_deg": -3.5}]
         s["parameters"]["std_systematic"] = [2e-4] * 8

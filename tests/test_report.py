@@ -69,7 +69,8 @@ def test_plate_report_shows_every_contract_field():
     assert "magnitude law" in text and "10.5" in text            # error model, targets
     assert "Certificate (prior): degree 5" in text and "moves c by 0.400 um" in text
     assert "std, systematic" in text and "0.72″" in text         # fixed distortion's systematic std
-    assert len(_images(page)) == 5                               # plate, residual maps, against, corr, degrees
+    assert len(_images(page)) == 6                      # plate, residual maps, against, corr, degrees, WCS map
+    assert "<h3>grid</h3>" not in page and "<th>grid</th>" not in page   # the WCS fit's grid is not for readers
 
 
 def test_plate_report_degrades_gracefully_without_the_new_fields():

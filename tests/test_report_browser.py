@@ -23,9 +23,9 @@ def pages(tmp_path_factory):
     root = Path(os.environ.get("REPORT_SHOTS") or tmp_path_factory.mktemp("reports"))
     root.mkdir(parents=True, exist_ok=True)
     out = {}
-    out["plate-starlist"] = (report.render("plate.html.j2", **report.plate_context(_solution(), _stars())), 5)
+    out["plate-starlist"] = (report.render("plate.html.j2", **report.plate_context(_solution(), _stars())), 6)
     s, stars, img = scan_inputs()
-    out["plate-scan"] = (report.render("plate.html.j2", **report.plate_context(s, stars, image=img)), 5)
+    out["plate-scan"] = (report.render("plate.html.j2", **report.plate_context(s, stars, image=img)), 6)
     result, sols = series_inputs(root / "reductions")
     out["series"] = (report.series_report(result, sols, red_dir=root / "reductions"), 5)
     from pipeline.design.run import run_design
