@@ -95,9 +95,8 @@ def plate_warnings(solution, stars) -> list[str]:
     seen = set(status.get("reasons") or [])
     out += [w for w in solution.get("warnings") or [] if w not in seen]
     d = solution["distortion"]
-    sel = d.get("selection") or {}
     max_deg = (solution.get("camera_config") or {}).get("max_degree")
-    if sel.get("max_degree_reached") and not any("max" in r and "degree" in r for r in out):
+    if _max_degree_reached(solution) and not any("max" in r and "degree" in r for r in out):
         out.append(f"No degree up to the camera's max_degree {max_deg if max_deg else d['degree']} made the top "
                    f"term negligible: degree {d['degree']} was taken, and the distortion may need more terms.")
     if not d.get("fixed"):
@@ -148,7 +147,29 @@ def _selection_words(d) -> str | None:
     }
     if how in words:
         return "Degree selection (plate-model.md): " + words[how] + "."
+    # no selection block (an older solution): what the trials alone say
+    tried = [t["degree"] for t in d.get("trials") or [] if not t.get("after_stop")]
+    if len(tried) > 1 and deg == max(tried):
+        return (f"Degree selection (plate-model.md): degree {deg}, the highest tried; no lower degree's successor "
+                f"was negligible.")
+    if len(tried) > 1 and deg + 2 in tried:
+        return (f"Degree selection (plate-model.md): degree {deg + 2} was the first whose top term was "
+                f"negligible, so degree {deg} was taken.")
     return None
+
+
+def _max_degree_reached(solution) -> bool:
+    """``distortion.selection.max_degree_reached``, or (older solutions) the chosen degree is the camera's
+    max_degree and was the last tried before any stop."""
+    d = solution["distortion"]
+    sel = d.get("selection") or {}
+    if "max_degree_reached" in sel:
+        return bool(sel["max_degree_reached"])
+    if d.get("fixed") or len(d.get("trials") or []) < 2:
+        return False
+    max_deg = (solution.get("camera_config") or {}).get("max_degree")
+    tried = [t["degree"] for t in d["trials"] if not t.get("after_stop")]
+    return max_deg is not None and d["degree"] == max_deg == max(tried)
 
 
 def _trial_rows(d) -> list[dict]:

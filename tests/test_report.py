@@ -86,6 +86,17 @@ def test_plate_report_degrades_gracefully_without_the_new_fields():
     assert len(_images(page)) == 5
 
 
+def test_max_degree_reached_from_the_selection_or_the_trials():
+    s = _solution(full=False)
+    assert not report._max_degree_reached(s)             # degree 5 chosen, 7 tried after it
+    s["distortion"]["degree"] = 7
+    s["distortion"]["trials"][-1]["after_stop"] = False
+    assert report._max_degree_reached(s)                 # the camera's max_degree 7 taken, nothing beyond
+    assert any("max_degree 7" in w for w in report.plate_warnings(s, _stars()))
+    s["distortion"]["selection"] = {"stopped_by": "tolerance", "negligible_degree": 9, "max_degree_reached": False}
+    assert not report._max_degree_reached(s)             # issue 10's block decides when present
+
+
 def test_plate_warning_for_few_stars_beyond_r():
     s = _solution(full=False)
     stars = _stars(n=400, half_mm=20.0)             # rho up to 2.8 cm: a few stars beyond R = 2.5 cm
