@@ -274,7 +274,7 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
                                  (s.get("wcs") or {}).get("tolerance")),
     }
     cmp = s.get("classical_comparison") or {}
-    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "provenance") if s.get(k)}
+    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "trails", "provenance") if s.get(k)}
     if s.get("wcs"):   # the map is drawn; the grid is the fit's, not a reader's
         blocks["wcs"] = _block({k: v for k, v in s["wcs"].items() if k not in ("deviation_map", "grid")})
     return {

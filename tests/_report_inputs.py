@@ -32,6 +32,8 @@ def _stars(n=300, seed=1, half_mm=30.0, rho_limit_cm=None):
     t["wx"] = np.where(matched, t["vx_um"], np.nan)
     t["wy"] = np.where(matched, t["vy_um"], np.nan)
     t["bv"] = rng.uniform(-0.2, 1.6, n)
+    t["trail"] = rng.integers(1, 3, n)
+    t["t_s"] = rng.uniform(0, 30, n)
     return t
 
 
@@ -77,6 +79,7 @@ def _solution(plate="p1", *, full=True, A=A_TRUE, temp=7.0, epoch="1976-01-01T22
                     "grid": [[0, 1], [2, 3]],
                     "deviation_map": {"x": g.tolist(), "y": g.tolist(), "unit": "mm", "frame": "plate mm",
                                       "dev": (2.5e-4 * np.hypot(*np.meshgrid(g, g)) / 42.5).tolist()}}
+        s["trails"] = [{"trail": 1, "n_images": 12, "opening_s": 0.5}, {"trail": 2, "n_images": 11, "opening_s": 0.5}]
         s["error_model"] = {"kind": "magnitude law", "ref_um": 1.2, "slope_um_per_mag": 0.1}
         s["targets"] = [{"id": 1, "ra_deg": 10.5, "dec_deg": -3.25}, {"id": 2, "ra_deg": 11.0, "dec_deg": -3.5}]
         s["parameters"]["std_systematic"] = [2e-4] * 8

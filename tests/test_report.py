@@ -67,6 +67,8 @@ def test_plate_report_shows_every_contract_field():
     assert "significance" in text and "after the stop" in text   # the trial's criterion and the stop
     assert "0.250 um" in text and "beyond its tolerance" in text  # the WCS deviation of a star list (mm -> um)
     assert "magnitude law" in text and "10.5" in text            # error model, targets
+    assert "trail n_images opening_s" in text                    # issue 12's trails block
+    assert "Trails: their stars" in text                         # and the per-trail summary of the stars
     assert "Certificate (prior): degree 5" in text and "moves c by 0.400 um" in text
     assert "std, systematic" in text and "0.72″" in text         # fixed distortion's systematic std
     assert len(_images(page)) == 6                      # plate, residual maps, against, corr, degrees, WCS map
