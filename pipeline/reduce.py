@@ -70,9 +70,18 @@ def load_distortion(path, camera: Camera) -> dict:
         raise ConfigError(path, "a distortion file needs keys R_cm and A")
     if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
         raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
-    return {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]],
-            "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera"),
-            "A_cov": d.get("A_cov")}
+    A_cov = d.get("A_cov")
+    if A_cov is not None:
+        A_cov = np.asarray(A_cov, float)
+        if A_cov.shape != (len(d["A"]), len(d["A"])) or not np.all(np.isfinite(A_cov)):
+            raise ConfigError(path, f"A_cov must be a {len(d['A'])} x {len(d['A'])} matrix of numbers")
+        A_cov = A_cov.tolist()
+    out = {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]], "A_cov": A_cov,
+           "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+    if d.get("scanner_pattern") is not None:       # issue 15: the scanner's pattern, a fixed correction
+        from pipeline.scanner import check_pattern
+        out["scanner_pattern"] = check_pattern(d["scanner_pattern"], path)
+    return out
 
 
 def _certificate(cam: Camera) -> dict | None:
@@ -155,6 +164,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         raise PipelineError(f"--degree must be odd and >= 1, got {degree}")
     fixed = load_distortion(distortion, cam) if distortion else None
     stars = star_table(plate, cam)
+    if fixed and fixed.get("scanner_pattern"):
+        from pipeline.scanner import correct_positions
+        xc, yc = correct_positions(np.asarray(stars["x_mm"]), np.asarray(stars["y_mm"]), fixed["scanner_pattern"])
+        stars["x_mm"][:], stars["y_mm"][:] = xc, yc
     site = places.Site(meta.lat_deg, meta.lon_deg, meta.height_m)
     weather = weather_for(meta, cam)
 
@@ -191,13 +204,23 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
                  "degree": cert["degree"], "camera": cam.name}
     try:
-        fit, trials = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
+        fit, trials, selection = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
+    solution["distortion"]["selection"] = selection
+    if fixed is not None and fixed.get("A_cov") is not None:
+        _systematic_part(solution, obs, fit, fixed["A_cov"])
     solution["certificate"] = cert
+    if fixed and fixed.get("scanner_pattern"):
+        solution["scanner_pattern"] = {"applied": True, "source": fixed["source"]}
+    if cert is not None and fit.A_fixed is None and fit.layout.n_distortion:
+        # Palman's practice holds a1 at the certificate's value: the fair classical form
+        a1 = float(model.expanded_coefficients(cam.R_cm, cert["A"])[0])
+        solution["classical_comparison"] = classical.compare_forms(obs, fit, a1_held=a1,
+                                                                   a1_source=f"certificate of {cam.source}")
     solution.update(directions.solution_blocks(fit, obs, fixed, plate))
     directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
     files = wcs.reduction_files(solution, table, kind=wcs_kind, scan_header_too=wcs_header)
@@ -205,7 +228,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
 
 
 def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
-    """The adjustment the options ask for: (Fit, trial records).
+    """The adjustment the options ask for: (Fit, trial records, the contract's ``selection``).
 
     A fixed distortion (``--distortion`` or a certificate used as fixed), a
     certificate as a weighted prior (at its own degree), a fixed ``--degree``,
@@ -215,7 +238,8 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
     start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
     base = model.Layout(1, terms)
     if fixed is not None:
-        return adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms), []
+        fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms)
+        return fit, [], _fixed_selection("fixed_distortion")
     if cert is not None and cert["use"] == "prior":
         # the prior speaks of the coefficients of its own degree: that degree is fitted
         if degree is not None and degree != cert["degree"]:
@@ -227,7 +251,7 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
         prior = (np.arange(layout.a_slice.start, layout.a_slice.stop), cert["A"],
                  np.linalg.inv(np.asarray(cert["A_cov"])))
         fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
-        return fit, [adjust.trial_record(obs, fit)]
+        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("prior")
     if degree is not None:
         layout = model.Layout(degree, terms)
         p0 = adjust.with_degree(start, base, degree)
@@ -235,10 +259,35 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
             p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
                                                     degree)[6:]
         fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
-        return fit, [adjust.trial_record(obs, fit)]
+        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("fixed_degree")
     fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
                                           terms=terms, A0=cert["A"] if cert else None)
-    return fit, trials
+    return fit, trials, adjust.selection_of(trials, cam.max_degree)
+
+
+def _systematic_part(solution, obs, fit, A_cov):
+    """A fixed distortion is not free of error: its covariance enters the unknowns as a systematic part.
+
+    ``parameters.std`` stays the plate's own (random) part; ``std_systematic``
+    is what the error of the applied distortion adds (``adjust.systematic_covariance``),
+    ``std_total`` both together; the camera constant and principal point get ``std_total`` too.
+    """
+    C = adjust.systematic_covariance(obs, fit, A_cov)
+    conv = np.array([np.degrees(1.0) if n in model.ANGLE_NAMES else 1.0 for n in fit.names])
+    sys_std = np.sqrt(np.diag(C)) * conv
+    par = solution["parameters"]
+    par["std_systematic"] = sys_std.tolist()
+    par["std_total"] = np.hypot(np.asarray(par["std"], float), sys_std).tolist()
+    tot = dict(zip(fit.names, par["std_total"]))
+    solution["camera_constant_mm"]["std_total"] = tot["c"]
+    solution["principal_point_mm"]["std_total_x"], solution["principal_point_mm"]["std_total_y"] = tot["x0"], tot["y0"]
+    solution["distortion"]["A_cov"] = [list(map(float, r)) for r in A_cov]
+    solution["distortion"]["A_std"] = np.sqrt(np.diag(np.asarray(A_cov, float))).tolist()
+
+
+def _fixed_selection(how: str) -> dict:
+    """``distortion.selection`` where no search ran (the degree or the distortion was given)."""
+    return {"stopped_by": how, "negligible_degree": None, "max_degree_reached": False}
 
 
 def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:

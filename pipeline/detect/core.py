@@ -1,10 +1,11 @@
 """Star images on a scan -> star table: the detection stage, array in, table out, in tiles.
 
 1. One sampled pass over the scan (:func:`.background.survey`): sky and
-   noise of every box of the mesh, the polarity from the tails (star images
-   fill one tail, noise both), the clip level from the extremes, and the sky
+   noise of every box of the mesh, the clip level from the extremes, and the sky
    on the working scale (photographic density ``-log10(counts)`` for a
    negative scanned in transmission, else the counts, turned bright-on-dark).
+   The automatic polarity: star-like peaks on both signs of a few windows
+   (:mod:`.polarity`), one vote per image, not tail pixels.
 2. The scan is cut into overlapping tiles (cores on a grid, a halo of
    :data:`HALO_PX` around each) processed by a thread pool; per tile:
    conversion to float32 on the working scale, matched filter, threshold
@@ -40,14 +41,20 @@ from scipy.spatial import cKDTree
 
 from pipeline.detect import artefacts as af
 from pipeline.detect.background import BackgroundMesh, mesh_from_stats, survey
+from pipeline.detect.polarity import decide as decide_from_votes
+from pipeline.detect.polarity import vote as vote_polarity
 from pipeline.detect.centroid import (
     border_stats, extract_stamps, fit_gaussians, fit_psf_pairs, gaussian_shape, shape_errors,
     windowed_centroid)
 from pipeline.detect.segment import (
     FWHM_PER_SIGMA, component_moments, filtered_noise_gain, find_peaks, kernel_noise_gain,
-    label_sparse, matched_filter, split_peaks, threshold_indices)
+    label_sparse, matched_filter_cv, split_peaks, threshold_indices)
 
 POLARITIES = ("auto", "negative", "positive")
+# The matched filter of the tiles: OpenCV's sepFilter2D, 3.1x faster than our
+# numpy one on a 2,176^2 tile and equal to float32 rounding (bench/detect.py);
+# the labelling stays ours (label_sparse, 20x faster than OpenCV's on a full mask).
+FILTER = matched_filter_cv
 SCALES = ("auto", "linear", "density")
 DEFAULT_FWHM_PX = 3.0
 BLOCK = 8            # threshold maps are constant over BLOCK x BLOCK pixels
@@ -56,6 +63,7 @@ DEFAULT_TILE_PX = 2048
 N_PILOT = 4          # tiles that fix the kernel FWHM on a large scan
 FAINT_SNR = 25.0     # below this matched-filter S/N the shape is fixed to the tile's PSF
 SHAPE_SNR = 8.0      # from this S/N on, a free fit measures the source's own shape (for flags)
+NOISE_SNR_FRACTION = 0.5  # fitted S/N below this fraction of the threshold: NOISE | ARTEFACT
 FREE_POSITION = np.array([True, True, True, True, False, False, False])   # x0, y0, A, B
 # Deblending of close pairs (merged into one component, no dip between them):
 DEBLEND_SNR = 30.0   # only sources at least this bright are tried
@@ -71,7 +79,9 @@ def decide_polarity(n_bright, n_dark):
     """``"positive"`` (stars bright on the sky) when the bright tail holds more pixels, else ``"negative"``.
 
     ``n_bright, n_dark``: pixels beyond +-5 noise sigma of their sky; star
-    images fill one tail, noise fills both equally.
+    images fill one tail, noise fills both equally. Only the fallback of the
+    automatic choice now (no star-like image on either side): bright
+    artefacts of a negative fill the bright tail (:mod:`.polarity` decides).
     """
     return "positive" if n_bright >= n_dark else "negative"
 
@@ -388,7 +398,7 @@ def _process_tile(ctx, tile, fwhm_px):
     raw_win = ctx.raw[R0:R1, C0:C1]
     # The working scale exists only block by block inside the filter; stamps
     # are converted from the raw window.
-    filtered = matched_filter(raw_win, fwhm_px, convert=ctx.work)
+    filtered = FILTER(raw_win, fwhm_px, convert=ctx.work)
     level_b, rms_b = _block_maps(ctx.mesh, R0, R1, C0, C1)
     gain = _tile_gain(ctx, raw_win, filtered, level_b, rms_b, fwhm_px)
     n_cols = C1 - C0
@@ -787,15 +797,28 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     else:
         sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
     mode_raw, sig_raw = sv.raw[0], sv.raw[1]
+    votes, confidence = None, None
+    n_hi, n_lo = sv.n_bright, sv.n_dark
     if polarity == "auto":
-        pol, n_hi, n_lo = decide_polarity(sv.n_bright, sv.n_dark), sv.n_bright, sv.n_dark
+        # Star-like images vote (one each), not tail pixels: a negative's
+        # clear scratches and pinholes fill the bright tail (issue 15).
+        mesh_raw = mesh_from_stats(sv.raw, sv.geometry, (n_rows, n_cols))
+        votes = vote_polarity(raw, mesh_raw, fwhm_px=float(fwhm_px) if fwhm_px else DEFAULT_FWHM_PX,
+                              k_sigma=float(threshold_sigma))
+        del mesh_raw
+        if votes["n_bright"] + votes["n_dark"] > 0:
+            pol, confidence = decide_from_votes(votes["n_bright"], votes["n_dark"])
+        else:
+            pol, confidence = decide_polarity(sv.n_bright, sv.n_dark), 0.5
     else:
-        pol, n_hi, n_lo = polarity, -1, -1
+        pol = polarity
     sign = 1.0 if pol == "positive" else -1.0
     if scale == "density" and sign > 0:
         raise PlateError("<image>", "the density scale is for negatives (stars dark in transmission)")
     if say:
-        say(f"polarity {pol} (tails: {n_hi} bright, {n_lo} dark of {sv.n_samples} sampled pixels)")
+        how = ("given" if votes is None else
+               f"star-like images {votes['n_bright']} bright, {votes['n_dark']} dark, confidence {confidence:.2f}")
+        say(f"polarity {pol} ({how}; tails: {n_hi} bright, {n_lo} dark of {sv.n_samples} sampled pixels)")
     sky_raw, rms_raw = float(np.median(mode_raw)), float(np.median(sig_raw))
     if saturation is not None:
         sat_level = float(saturation)
@@ -872,6 +895,9 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
                        max_ellipticity)
     tab.meta.update({
         "polarity": pol, "polarity_tail_pixels": [int(n_hi), int(n_lo)],
+        "polarity_source": "given" if votes is None else "star-like images",
+        "polarity_star_images": None if votes is None else [int(votes["n_bright"]), int(votes["n_dark"])],
+        "polarity_confidence": confidence,
         "scale": "density" if density else "linear",
         "pixsize_um": [float(px_um[0]), float(px_um[1])],
         "naxis1": int(n_cols), "naxis2": int(n_rows),
@@ -927,6 +953,12 @@ def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, m
     linear &= (snr >= 10) | very_long
     flags[sharp] |= af.SHARP | af.ARTEFACT
     flags[linear] |= af.LINEAR | af.ARTEFACT
+    # The fit's S/N uses the stamp's own residuals, the detection the noise
+    # map: a source found at k sigma whose fit says below k/2 is a noise
+    # peak where the map under-states the local noise (a real star at the
+    # threshold measures k +- 1). Saturated images are fitted to their wings.
+    noise_peak = (snr < NOISE_SNR_FRACTION * ctx.threshold_sigma) & ~meas["saturated"]
+    flags[noise_peak] |= af.NOISE | af.ARTEFACT
 
     x_mm = (col - (n_cols - 1) / 2.0) * px_um[0] / 1000.0
     y_mm = (row - (n_rows - 1) / 2.0) * px_um[1] / 1000.0
