@@ -443,6 +443,27 @@ def _pooled_residuals(result, red_dir):
     return np.concatenate(xs), np.concatenate(ys), np.concatenate(vxs), np.concatenate(vys), n
 
 
+def _scanner_words(sp) -> str | None:
+    """The scanner's pattern and its significance test in words."""
+    if not sp:
+        return None
+    from pipeline.report_format import pvalue, count
+    dy = np.asarray(sp.get("dy_um") or [0.0], float)
+    amp = f"{np.ptp(dy):.2f} um peak to peak"
+    test = ""
+    if sp.get("p_value") is not None:
+        test = (f" (F test of the spline against a line: F = {sp.get('F', float('nan')):.2f}, "
+                f"p = {pvalue(sp['p_value'])}, level {sp.get('alpha', 0.01):g})")
+    n = f" of {count(sp['n_stars'])} stars" if sp.get("n_stars") else ""
+    if sp.get("significant"):
+        return (f"The residuals{n} show a displacement along the scan axis {sp.get('axis', '')} that the "
+                f"distortion cannot take up, {amp}{test}: distortion.yaml carries it, and reduce --distortion "
+                f"corrects later plates by it.")
+    if sp.get("significant") is False:
+        return f"No pattern of the scanner stands out of the residuals{n}{test}: none is applied ({amp} estimated)."
+    return f"Estimated pattern of the scanner: {amp}."
+
+
 def series_warnings(result) -> list[str]:
     out = list(result.get("warnings") or [])
     st = result.get("status") or {}
@@ -465,6 +486,7 @@ def series_context(result: dict, solutions: list, red_dir=None) -> dict:
               for rec in result["plates"] if "A" in rec]
     curves.append(("pooled", rho, np.asarray(p["curve"]["dr_um"]), np.asarray(p["curve"]["band_um"]), "-"))
     red_dir = red_dir if red_dir is not None else result.get("reductions_dir")
+    ds = result.get("degree_selection") or {}
     pooled = _pooled_residuals(result, red_dir)
     by_plate = {s["plate"]: s for s in solutions}
     plates = []
@@ -493,8 +515,14 @@ def series_context(result: dict, solutions: list, red_dir=None) -> dict:
         "n_pooled_plates": pooled[4] if pooled else 0,
         "n_pooled_stars": len(pooled[0]) if pooled else 0,
         "sp": result.get("scanner_pattern"),
+        "sp_words": _scanner_words(result.get("scanner_pattern")),
+        "degree_selection": ds,
+        "ds_words": _selection_words({"degree": ds.get("degree"), "selection": ds.get("selection") or {},
+                                      "trials": ds.get("trials") or []}) if ds else None,
+        "ds_trials": _trial_rows({"degree": ds.get("degree"), "trials": ds.get("trials") or []}) if ds else [],
         "sp_block": _block({k: v for k, v in result["scanner_pattern"].items()
-                            if not isinstance(v, list)}) if result.get("scanner_pattern") else None,
+                            if not isinstance(v, list) and k != "description"})
+        if result.get("scanner_pattern") else None,
     }
 
 

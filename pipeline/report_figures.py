@@ -503,7 +503,8 @@ def scanner_pattern(sp):
     fig = Figure(figsize=(8.6, 3.6))
     ax = fig.add_subplot()
     ax.plot(x, dy, "-", color="C0", lw=2, label="estimated pattern")
-    ax.fill_between(x, dy - band, dy + band, color="C0", alpha=0.3, lw=0, label="1 sigma")
+    level = "95 % band" if "95" in str(sp.get("description", "")) else "1-sigma band"
+    ax.fill_between(x, dy - band, dy + band, color="C0", alpha=0.3, lw=0, label=level)
     ax.axhline(0, color="0.5", lw=0.8)
     ax.set_xlabel(f"coordinate across the scan axis ({sp.get('axis', '?')}) [mm]")
     ax.set_ylabel("displacement [um]")

@@ -121,7 +121,16 @@ def series_inputs(folder, n_plates=5, seed=11):
         st.write(folder / f"p{k}" / "stars.ecsv", format="ascii.ecsv", overwrite=True)
     result = pool_series(sols)
     result["scanner_pattern"] = {"axis": "y", "x_mm": [-30, 0, 30], "dy_um": [0.5, -0.2, 0.4],
-                                 "band_um": [0.1, 0.1, 0.1], "p": 0.001}
+                                 "band_um": [0.1, 0.1, 0.1], "p_value": 0.0004, "significant": True,
+                                 "alpha": 0.01, "F": 7.5, "n_stars": 1300,
+                                 "description": "displacement along the scan axis y; band_um: 95 % pointwise"}
+    result["degree_selection"] = {"method": "Palman's rule on the joint adjustment (plate-model.md)", "degree": 5,
+                                  "plate_degrees": {s["plate"]: 5 for s in sols},
+                                  "selection": {"stopped_by": "tolerance", "negligible_degree": 7,
+                                                "max_degree_reached": False},
+                                  "trials": [_trial(3, A_TRUE, 1e-3), _trial(5, A_TRUE, 1e-3),
+                                             {**_trial(7, A_TRUE + [1e-6], 1e-3), "after_stop": False,
+                                              "criterion": "tolerance", "top_influence_um": 0.04}]}
     return result, sols
 
 

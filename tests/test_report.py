@@ -115,6 +115,9 @@ def test_series_report_from_pooled_solutions(tmp_path):
     assert "{{" not in page and "None" not in text
     assert "used stars of 5 plates" in text                          # the pooled residual map read them
     assert "The scanner's pattern" in text
+    assert "show a displacement along the scan axis y" in text and "0.70 um peak to peak" in text
+    assert "p = 4.0 × 10⁻⁴, level 0.01" in text and "95 % pointwise" in text
+    assert "Palman's rule on the joint adjustment (plate-model.md): degree 7 was the first whose top term" in text
     assert re.search(r"A1: (homogeneous|varies)", text)            # the homogeneity tests in words
     assert len(_images(page)) == 5                                   # curves, residual map, date, temp, scanner
     # without the star tables: the map is left out with a note, not an error
