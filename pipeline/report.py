@@ -356,7 +356,8 @@ def _series_panels(result, solutions, against: str) -> list[dict]:
         tr = trends.get((name, against))
         band = float(np.sqrt(p["A_std"][j] ** 2 + (p.get("tau2") or [0.0] * len(p["A"]))[j])) \
             if p.get("A_std") else None
-        panels.append({"title": f"{name} [{FILTERS['unit'](model.parameter_unit(name))}]", "x": x, "y": [r["A"][j] for r in recs],
+        panels.append({"title": f"{name} [{FILTERS['unit'](model.parameter_unit(name))}]", "x": x,
+                       "y": [r["A"][j] for r in recs],
                        "yerr": [r["A_std"][j] for r in recs], "mean": p["A"][j], "mean_std": band,
                        "trend": None if tr is None else (tr["x_ref"], tr["value_at_ref"], tr["slope"],
                                                          f"trend, p = {FILTERS['pvalue'](tr['p'])}",
@@ -412,7 +413,8 @@ def _homogeneity_words(result) -> list[str]:
         elif c.get("homogeneous") is False:
             tau = np.sqrt(c["tau2"]) if c.get("tau2") else None
             out.append(f"{c['name']}: varies from plate to plate (p = {pvalue(c['p_homogeneous'])})"
-                       + (f", by about {sig(tau, 2)} {unit_of(c['name'])} (1 sigma) beyond the formal errors." if tau else "."))
+                       + (f", by about {sig(tau, 2)} {unit_of(c['name'])} (1 sigma) beyond the formal errors."
+                          if tau else "."))
     return out
 
 

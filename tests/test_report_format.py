@@ -32,7 +32,8 @@ def test_coefficients_keep_the_digits_their_std_allows():
         text = f.coefficient_pm(v, s).replace("(", "").replace(")", "")
         mant, _, rest = text.partition(" ± ")
         power = rest.split("10")[-1] if "×" in rest else None
-        scale = 10.0 ** int(power.translate(str.maketrans("⁻⁰¹²³⁴⁵⁶⁷⁸⁹", "-0123456789"))) if power else 1.0
+        digits = str.maketrans("⁻⁰¹²³⁴⁵⁶⁷⁸⁹", "-0123456789")
+        scale = 10.0 ** int(power.translate(digits)) if power else 1.0
         assert abs(float(mant) * scale - v) <= 0.1 * s
 
 
