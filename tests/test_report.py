@@ -123,3 +123,15 @@ def test_series_report_from_pooled_solutions(tmp_path):
     # without the star tables: the map is left out with a note, not an error
     page = report.series_report(result, sols)
     assert "were not found" in _text(page) and len(_images(page)) == 4
+
+
+def test_plate_report_of_a_fixed_distortion_draws_its_pooled_band():
+    s = _solution(full=False)
+    d = s["distortion"]
+    d.update(fixed=True, fixed_source="series/distortion.yaml", trials=[], A_std=[0.0, 0.0],
+             A_cov=[[4e-6, 0.0], [0.0, 1e-9]])
+    ctx = report.plate_context(s, _stars())
+    assert ctx["selection_words"] == ("The distortion was held fixed at degree 5 (from series/distortion.yaml).")
+    assert ctx["figures"]["degrees"] is not None
+    page = report.render("plate.html.j2", **ctx)
+    assert "held fixed" in _text(page) and len(_images(page)) == 5
