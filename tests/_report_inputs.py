@@ -79,6 +79,21 @@ def _solution(plate="p1", *, full=True, A=A_TRUE, temp=7.0, epoch="1976-01-01T22
                     "grid": [[0, 1], [2, 3]],
                     "deviation_map": {"x": g.tolist(), "y": g.tolist(), "unit": "mm", "frame": "plate mm",
                                       "dev": (2.5e-4 * np.hypot(*np.meshgrid(g, g)) / 42.5).tolist()}}
+        base = names[:6]
+        s["classical_comparison"] = {
+            "available": True, "verdict": "rank deficient: c and a1 cannot be separated",
+            "decorrelated": {"names": names, "rank": 8, "n_unknowns": 8, "condition": 5.1e4,
+                             "correlation_c": {"A1": 0.56, "A3": -0.5}, "column_cosine_c": {"A1": 0.64, "A3": 0.6}},
+            "classical": {"names": base + ["a1", "a3", "a5"], "rank": 8, "n_unknowns": 9, "condition": 2.4e16,
+                          "correlation_c": None, "column_cosine_c": {"a1": 1.0, "a3": 0.92, "a5": 0.79}},
+            "forms": [{"form": "decorrelated (A1, A3, ... with zero at R)", "n_unknowns": 8, "rank": 8,
+                       "condition": 5.1e4, "sigma_c_um": 0.6, "max_abs_corr_c": 0.56, "max_corr_c_with": "A1"},
+                      {"form": "fair: a1 held, c with a3, a5, ...", "n_unknowns": 8, "rank": 8, "condition": 9e5,
+                       "sigma_c_um": 2.1, "max_abs_corr_c": 0.94, "max_corr_c_with": "a3"},
+                      {"form": "free: a1 free with c (singular)", "n_unknowns": 9, "rank": 8, "condition": 2.4e16,
+                       "sigma_c_um": None, "max_abs_corr_c": None, "max_corr_c_with": None}],
+            "fair": {"a1_held_um_per_cm": -0.9375, "a1_source": "the plate's decorrelated solution",
+                     "max_coordinate_difference_um": 2e-7}}
         s["trails"] = [{"trail": 1, "n_images": 12, "opening_s": 0.5}, {"trail": 2, "n_images": 11, "opening_s": 0.5}]
         s["error_model"] = {"kind": "magnitude law", "ref_um": 1.2, "slope_um_per_mag": 0.1}
         s["targets"] = [{"id": 1, "ra_deg": 10.5, "dec_deg": -3.25}, {"id": 2, "ra_deg": 11.0, "dec_deg": -3.5}]

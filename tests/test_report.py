@@ -69,6 +69,8 @@ def test_plate_report_shows_every_contract_field():
     assert "magnitude law" in text and "10.5" in text            # error model, targets
     assert "trail n_images opening_s" in text                    # issue 12's trails block
     assert "Trails: their stars" in text                         # and the per-trail summary of the stars
+    assert "fair: a1 held, c with a3, a5, ... 8 8 9.00 × 10⁵ 2.1 um 0.940 a3" in text   # the three forms
+    assert "holds a1 at -0.9375 um/cm" in text
     assert "Certificate (prior): degree 5" in text and "moves c by 0.400 um" in text
     assert "std, systematic" in text and "0.72″" in text         # fixed distortion's systematic std
     assert len(_images(page)) == 6                      # plate, residual maps, against, corr, degrees, WCS map
