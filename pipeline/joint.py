@@ -280,8 +280,9 @@ def plate_folders(red_dir) -> dict:
     return {d.load_solution()["plate"]: d for d in reductions(red_dir)}
 
 
-def load_plate_data(red_dir, solutions) -> list[PlateData]:
-    """Read stars.ecsv of each of ``solutions`` from the reduction folder ``red_dir``."""
+def load_plate_data(red_dir, solutions, progress=None) -> list[PlateData]:
+    """Read stars.ecsv of each of ``solutions`` from the reduction folder ``red_dir``
+    (``progress(done, total)`` after each, when given)."""
     folders = plate_folders(red_dir)
     out = []
     for s in solutions:
@@ -289,6 +290,8 @@ def load_plate_data(red_dir, solutions) -> list[PlateData]:
         if folder is None:
             raise PipelineError(f"{red_dir}: no reduction folder for plate {s['plate']}")
         out.append(plate_data_from_stars(s, folder.load_stars()))
+        if progress is not None:
+            progress(len(out), len(solutions))
     return out
 
 

@@ -102,8 +102,10 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
     else:
         from pipeline.detect import detect_stars
         from pipeline.guards import check_scan_values
+        from pipeline.progress import callback
         check_scan_values(plate.image, plate.meta.source)
-        t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity)
+        t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity,
+                         progress=callback("detect: tiles", "tile"))
         if len(t) == 0:
             raise PlateError(plate.meta.source, "no star images detected on the scan")
     if "id" not in t.colnames:

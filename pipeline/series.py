@@ -594,7 +594,8 @@ def joint_solution(red_dir, result, solutions) -> dict:
         raise PipelineError(f"joint adjustment: plate(s) {', '.join(with_terms)} were reduced with plate terms, "
                             f"which the joint adjustment does not model; pool without --joint")
     p = result["pooled"]
-    data = joint.load_plate_data(red_dir, sols)
+    from pipeline.progress import callback
+    data = joint.load_plate_data(red_dir, sols, progress=callback("series: star tables", "plate"))
     fit = joint.joint_adjustment(data, p["R_cm"], p["degree"], A0=p["A"])
     jd = fit.to_dict()
     lo, hi = result.get("rho_range_cm", [0.0, p["curve"]["r_cm"][-1]])
@@ -667,6 +668,7 @@ def run_series(red_dir, *, camera=None, degree=None, joint=False, compare=None, 
         degree, selection = series_degree(red_dir, sols, camera)
     result = pool_series(sols, camera=camera, degree=degree)
     result["left_out"] = left_out
+    result["reductions_dir"] = str(red_dir)  # the report reads each plate's stars.ecsv from it
     from pipeline.scanner import pattern_of_reductions
     result["scanner_pattern"] = pattern_of_reductions(red_dir, sols)     # issue 15: the scanner's own pattern
     result["degree_selection"] = selection or {"method": "given", "degree": degree,
