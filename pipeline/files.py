@@ -144,6 +144,18 @@ def _cannot_write(path, exc: OSError):
     return PipelineError(f"{path}: cannot write ({exc.strerror or exc})")
 
 
+def _ready_beside(path) -> Path:
+    """``path`` as a Path, its folder made and the leftovers of killed runs beside it removed; a file
+    system that refuses is a PipelineError naming it."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        clean_leftovers(path)
+    except OSError as exc:
+        raise _cannot_write(path, exc) from None
+    return path
+
+
 def write_file(path, content, *, mode: int = FILE_MODE) -> Path:
     """Write one file atomically: ``content`` is text, bytes, or a function that writes a given path.
 
@@ -153,12 +165,7 @@ def write_file(path, content, *, mode: int = FILE_MODE) -> Path:
     (permissions, a missing or read-only folder, a full disk) is a
     PipelineError naming the file.
     """
-    path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        clean_leftovers(path)
-    except OSError as exc:
-        raise _cannot_write(path, exc) from None
+    path = _ready_beside(path)
     tmp = _hidden(path, "tmp", "".join(path.suffixes[-1:]))
     try:
         if callable(content):
@@ -305,12 +312,7 @@ def atomic_folder(final, *, replaceable=None):
     exists and must raise when the folder may not be replaced (it holds what
     the pipeline did not make). Leftovers of killed runs are removed first.
     """
-    final = Path(final)
-    try:
-        final.parent.mkdir(parents=True, exist_ok=True)
-        clean_leftovers(final)
-    except OSError as exc:
-        raise _cannot_write(final, exc) from None
+    final = _ready_beside(final)
     if replaceable is not None and os.path.lexists(final):
         replaceable(final)
     tmp = _hidden(final, "tmp")

@@ -289,7 +289,11 @@ def space_motion(cat, epoch_utc):
     for the motion only, exactly as astropy's ``apply_space_motion`` without
     distance. Catalogue epochs are Julian years taken as TDB.
     """
-    t = _as_time(epoch_utc).tdb
+    return _pmsafe(cat, _as_time(epoch_utc).tdb)
+
+
+def _pmsafe(cat, t):
+    """:func:`space_motion` to TDB epoch(s) ``t`` (an astropy Time, one or one per star)."""
     dec1 = np.radians(cat.dec_deg)
     # pmsafe wants d(RA)/dt, not the catalogue's pmRA * cos(dec)
     pmr = cat.pmra_masyr * _MAS2RAD / np.cos(dec1)
@@ -385,19 +389,8 @@ def observed_places_at(cat, star_index, epochs_utc, site: Site, weather: Weather
     astrom = np.empty(len(first), dtype=erfa.dt_eraASTROM)
     for k, i in enumerate(first):
         astrom[k], _ = astrometry_context(t[i], site, weather)
-    tdb = t.tdb
-    ra1 = np.radians(sub.ra_deg)
-    dec1 = np.radians(sub.dec_deg)
-    pmr = sub.pmra_masyr * _MAS2RAD / np.cos(dec1)
-    pmd = sub.pmdec_masyr * _MAS2RAD
-    plx_ok = sub.plx_mas > 0
-    px1 = np.where(plx_ok, sub.plx_mas, 0.0) / 1000.0
-    ep1b = (np.asarray(sub.epoch_jyear, dtype=np.float64) - 2000.0) * 365.25
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*distance overridden.*", category=erfa.ErfaWarning)
-        ra2, dec2, _, _, px2, _ = erfa.pmsafe(ra1, dec1, pmr, pmd, px1, sub.rv_kms, _DJ00, ep1b,
-                                              tdb.jd1, tdb.jd2)
-    az, alt = _observe(ra2, dec2, np.where(plx_ok, px2, 0.0), astrom[inverse])
+    ra2, dec2, px2 = _pmsafe(sub, t.tdb)
+    az, alt = _observe(ra2, dec2, px2, astrom[inverse])
     return ObservedPlaces(id=np.asarray(sub.id), az_deg=az, alt_deg=alt, enu=enu_vectors(az, alt),
                           mag=np.asarray(sub.mag))
 

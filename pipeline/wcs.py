@@ -138,10 +138,11 @@ def _fit_sip(u, v, xi, eta, order):
     return cd, A, B, AP, BP
 
 
-def _sip_header(ra0, dec0, crpix, cd, A, B, AP, BP, order) -> fits.Header:
+def _linear_header(ctype, ra0, dec0, crpix, cd) -> fits.Header:
+    """The keywords a SIP and a TPV header share: projection type, reference point and CD matrix."""
     h = fits.Header()
     h["WCSAXES"] = 2
-    h["CTYPE1"], h["CTYPE2"] = "RA---TAN-SIP", "DEC--TAN-SIP"
+    h["CTYPE1"], h["CTYPE2"] = ctype
     h["CUNIT1"], h["CUNIT2"] = "deg", "deg"
     h["CRVAL1"], h["CRVAL2"] = float(ra0), float(dec0)
     h["CRPIX1"], h["CRPIX2"] = float(crpix[0]), float(crpix[1])
@@ -149,6 +150,11 @@ def _sip_header(ra0, dec0, crpix, cd, A, B, AP, BP, order) -> fits.Header:
         for j in range(2):
             h[f"CD{i + 1}_{j + 1}"] = float(cd[i, j])
     h["RADESYS"] = "ICRS"
+    return h
+
+
+def _sip_header(ra0, dec0, crpix, cd, A, B, AP, BP, order) -> fits.Header:
+    h = _linear_header(("RA---TAN-SIP", "DEC--TAN-SIP"), ra0, dec0, crpix, cd)
     for name, coef in (("A", A), ("B", B), ("AP", AP), ("BP", BP)):
         h[f"{name}_ORDER"] = order
         for (p, q), c in sorted(coef.items()):
@@ -157,16 +163,7 @@ def _sip_header(ra0, dec0, crpix, cd, A, B, AP, BP, order) -> fits.Header:
 
 
 def _tpv_header(ra0, dec0, crpix, cd, pv1, pv2) -> fits.Header:
-    h = fits.Header()
-    h["WCSAXES"] = 2
-    h["CTYPE1"], h["CTYPE2"] = "RA---TPV", "DEC--TPV"
-    h["CUNIT1"], h["CUNIT2"] = "deg", "deg"
-    h["CRVAL1"], h["CRVAL2"] = float(ra0), float(dec0)
-    h["CRPIX1"], h["CRPIX2"] = float(crpix[0]), float(crpix[1])
-    for i in range(2):
-        for j in range(2):
-            h[f"CD{i + 1}_{j + 1}"] = float(cd[i, j])
-    h["RADESYS"] = "ICRS"
+    h = _linear_header(("RA---TPV", "DEC--TPV"), ra0, dec0, crpix, cd)
     for ax, pv in ((1, pv1), (2, pv2)):
         for k, c in sorted(pv.items()):
             h[f"PV{ax}_{k}"] = float(c)

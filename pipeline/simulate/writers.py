@@ -60,6 +60,27 @@ def _write_stars_ecsv(path: Path, cols: dict, meta: dict) -> None:
     t.write(path, format="ascii.ecsv", overwrite=True)
 
 
+def _truth_columns(rows: dict, source: dict, row_source, extra: dict | None = None) -> dict:
+    """The truth table of a star list's ``rows``: ``row_source`` is each row's entry of ``source`` (the
+    plate's stars or a fixed camera's trail images), -1 for a spurious row; ``extra`` columns follow
+    the measured coordinates."""
+    real = row_source >= 0
+    pick = np.where(real, row_source, 0)
+
+    def take(col, fill):
+        return np.where(real, source[col][pick], fill)
+
+    return {
+        "list_id": rows["id"], "catalog_id": take("catalog_id", -1),
+        "x_true_mm": rows["x_true_mm"], "y_true_mm": rows["y_true_mm"], "x_mm": rows["x_mm"], "y_mm": rows["y_mm"],
+        **(extra or {}),
+        "tau_deg": take("tau_deg", np.nan), "az_deg": take("az_deg", np.nan),
+        "alt_deg": take("alt_deg", np.nan), "mag": rows["mag"],
+        "sigma_um": rows["sigma_um"], "displacement_um": rows["displacement_um"],
+        "spurious": rows["spurious"], "outlier": rows["outlier"], "saturated": np.zeros(len(row_source), bool),
+    }
+
+
 def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
     rng = np.random.default_rng([int(cfg["seed"]), index, 1])
     sl = cfg["starlist"]
@@ -77,22 +98,7 @@ def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Came
     (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
 
     star = rows["star"]
-    real = star >= 0
-    pick = np.where(real, star, 0)
-
-    def from_star(col, fill):
-        return np.where(real, stars[col][pick], fill)
-
-    cols = {
-        "list_id": rows["id"],
-        "catalog_id": np.where(real, stars["catalog_id"][pick], -1),
-        "x_true_mm": rows["x_true_mm"], "y_true_mm": rows["y_true_mm"],
-        "x_mm": rows["x_mm"], "y_mm": rows["y_mm"],
-        "tau_deg": from_star("tau_deg", np.nan), "az_deg": from_star("az_deg", np.nan),
-        "alt_deg": from_star("alt_deg", np.nan), "mag": rows["mag"],
-        "sigma_um": rows["sigma_um"], "displacement_um": rows["displacement_um"],
-        "spurious": rows["spurious"], "outlier": rows["outlier"], "saturated": np.zeros(len(star), bool),
-    }
+    cols = _truth_columns(rows, stars, star)
     truth.update({
         "noise_um": sl["noise_um"], "noise_slope_um_per_mag": sl["noise_slope_um_per_mag"],
         "noise_ref_mag": sl["noise_ref_mag"], "pixel_size_um": None,
@@ -199,28 +205,16 @@ def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, ind
                     "exptime": round(float(openings[-1, 1] - openings[0, 0]), 4)})
     (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
 
-    real = rows["image"] >= 0
-    pick = np.where(real, rows["image"], 0)
-
-    def from_img(col, fill):
-        return np.where(real, images[col][pick], fill)
-
-    cols = {
-        "list_id": rows["id"], "catalog_id": from_img("catalog_id", -1),
-        "x_true_mm": rows["x_true_mm"], "y_true_mm": rows["y_true_mm"], "x_mm": rows["x_mm"], "y_mm": rows["y_mm"],
-        "t_s": t_s, "opening": rows["opening"], "regular_opening": regular[rows["opening"]], "trail": rows["trail"],
-        "tau_deg": from_img("tau_deg", np.nan), "az_deg": from_img("az_deg", np.nan),
-        "alt_deg": from_img("alt_deg", np.nan), "mag": rows["mag"],
-        "sigma_um": rows["sigma_um"], "displacement_um": rows["displacement_um"],
-        "spurious": rows["spurious"], "outlier": rows["outlier"], "saturated": np.zeros(len(real), bool),
-    }
+    cols = _truth_columns(rows, images, rows["image"],
+                          {"t_s": t_s, "opening": rows["opening"], "regular_opening": regular[rows["opening"]],
+                           "trail": rows["trail"]})
     truth.update({
         "noise_um": sl["noise_um"], "noise_slope_um_per_mag": sl["noise_slope_um_per_mag"],
         "noise_ref_mag": sl["noise_ref_mag"], "pixel_size_um": None, "tracking": "fixed",
         "exptime_s": sidecar["exptime"],
         "shutter_s": openings.tolist(), "shutter_regular_index": regular.tolist(),
         "n_trails": int(len(np.unique(images["star"]))), "n_on_plate": int(len(images["x_mm"])),
-        "n_entries": int(len(real)), "n_missing": int(len(rows["missing"])),
+        "n_entries": int(len(rows["image"])), "n_missing": int(len(rows["missing"])),
         "n_spurious": int(rows["spurious"].sum()), "n_outliers": int(rows["outlier"].sum()),
     })
     _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trails"})
