@@ -231,10 +231,11 @@ def _trail_rows(stars) -> list[dict]:
     for k in np.unique(trail[np.asarray([str(v) not in ("", "-1", "None", "--") for v in trail])]):
         m = trail == k
         u = m & used
+        tm = t[m][np.isfinite(t[m])] if t is not None else np.empty(0)  # dashes left without an opening: no epoch
         rows.append({"trail": k.item() if hasattr(k, "item") else k, "n": int(m.sum()), "n_used": int(u.sum()),
                      "rms": float(np.sqrt(np.mean(np.r_[vx[u], vy[u]] ** 2))) if u.any() else None,
-                     "t0": float(np.nanmin(t[m])) if t is not None else None,
-                     "t1": float(np.nanmax(t[m])) if t is not None else None})
+                     "t0": float(tm.min()) if tm.size else None,
+                     "t1": float(tm.max()) if tm.size else None})
     return rows
 
 

@@ -118,11 +118,13 @@ def cmd_truth(args) -> int:
     except (KeyError, TypeError, ZeroDivisionError) as exc:
         raise PipelineError(f"{args.dir}: a reduction or truth file of an unexpected shape "
                             f"({type(exc).__name__}: {exc})") from None
-    hdr = f"{'plate':<12}{'kind':<10}{'deg':>4}{'used':>6}{'c/σ':>7}{'x0/σ':>7}{'y0/σ':>7}" \
+    w = max([12] + [len(r["plate"]) + 2 for r in rows])  # plate names of any length keep the columns
+    k = max([10] + [len(r["kind"]) + 2 for r in rows])
+    hdr = f"{'plate':<{w}}{'kind':<{k}}{'deg':>4}{'used':>6}{'c/σ':>7}{'x0/σ':>7}{'y0/σ':>7}" \
           f"{'curve um':>9}{'/band':>6}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
     print(hdr)
     for r in rows:
-        print(f"{r['plate']:<12}{r['kind']:<10}{r['degree']:>4}{r['n_used']:>6}{r['c_err_sigma']:>7.2f}"
+        print(f"{r['plate']:<{w}}{r['kind']:<{k}}{r['degree']:>4}{r['n_used']:>6}{r['c_err_sigma']:>7.2f}"
               f"{r['x0_err_sigma']:>7.2f}{r['y0_err_sigma']:>7.2f}{r['curve_err_um']:>9.3f}"
               f"{'-' if r['curve_err_sigma'] is None else format(r['curve_err_sigma'], '.1f'):>6}{r['rms_um']:>8.3f}"
               f"{r['noise_um']:>7.3f}{r['rms_ratio']:>7.3f}  {'yes' if r['ok'] else 'NO'}")
