@@ -153,6 +153,8 @@ def run(args) -> int:
     from pipeline.files import write_file
     write_file(out, text.getvalue())
     write_file(cov_path(out), buf.getvalue())
+    from pipeline.report import targets_report
+    write_file(out.with_suffix(".html"), targets_report(args.reduction, table))  # the plate's report + targets
     if "pass_fit" in table.meta:
         pf = table.meta["pass_fit"]
         print(f"{out}: a pass of {len(targets)} images, degree {pf['degree']}, {len(table)} directions at the "

@@ -327,6 +327,31 @@ def plate_report_from_files(folder, plate_file=None) -> str:
     return render("plate.html.j2", **plate_context(solution, stars, image=image))
 
 
+TARGET_COLUMNS = ("id", "t_s", "ra_deg", "dec_deg", "sigma_ra_cosdec", "sigma_dec", "sigma_dec_orient",
+                  "az_deg", "alt_deg", "outside_format", "extrapolated")
+
+
+def targets_report(folder, directions) -> str:
+    """The plate's report with the targets' table (``measure``): the reduction folder and its directions."""
+    from astropy.table import Table
+
+    folder = Path(folder)
+    solution = json.loads((folder / "solution.json").read_text())
+    stars = Table.read(folder / "stars.ecsv", format="ascii.ecsv")
+    cols = [c for c in TARGET_COLUMNS if c in directions.colnames]
+
+    def shown(c, v):  # a direction to 1e-7 deg (0.4 mas), its errors in arcsec; the rest as it is
+        v = v.item() if hasattr(v, "item") else v
+        if isinstance(v, float) and c.endswith("_deg"):
+            return f"{v:.7f}"
+        if isinstance(v, float) and c.startswith("sigma_"):
+            return f'{v:.3f}"'
+        return v
+
+    solution["targets"] = [{c: shown(c, row[c]) for c in cols} for row in directions]
+    return render("plate.html.j2", **plate_context(solution, stars))
+
+
 # ---------------------------------------------------------------------------------------------
 # series
 # ---------------------------------------------------------------------------------------------

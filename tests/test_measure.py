@@ -80,6 +80,11 @@ def test_measure_command_on_held_out_stars(held_out):
     assert np.allclose(d["sigma_dec"]**2, d["sigma_dec_meas"]**2 + d["sigma_dec_orient"]**2, rtol=1e-9)
     assert cov[0, 3] != 0 and np.allclose(cov, cov.T)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+    # beside the table, the plate's report with the targets' table: one row per target, its id and place
+    page = (root / "dir" / "ts-002.html").read_text()
+    assert '<section id="targets">' in page
+    assert page.count("<tr>", page.index('id="targets"'), page.index("</section>", page.index('id="targets"'))) \
+        == len(d) + 1
 
 
 def _refit_without(fit, obs, drop):
