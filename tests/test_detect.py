@@ -583,8 +583,9 @@ def test_single_stars_not_split():
 
 
 def test_psf_pair_fit_recovers_a_known_pair():
-    from pipeline.detect.centroid import _pair_model, fit_psf_pairs, gaussian_shape
-    from pipeline.detect.core import _abc_from_shape
+    from pipeline.detect.centroid import gaussian_shape
+    from pipeline.detect.pairs import _pair_model, fit_psf_pairs
+    from pipeline.detect.deblend import _abc_from_shape
     abc = _abc_from_shape(3.2, 0.3, 37.0)
     _, _, fwhm, ell, theta = gaussian_shape(np.array([[0.0, 0.0, 1.0, 0.0, *abc]]))
     assert (fwhm[0], ell[0], theta[0]) == pytest.approx((3.2, 0.3, 37.0))

@@ -6,7 +6,8 @@ a batch when one star's normal matrix was singular. Both fits now run
 """
 import numpy as np
 
-from pipeline.detect.centroid import _pair_model, damped_solve, fit_gaussians, fit_psf_pairs
+from pipeline.detect.centroid import damped_solve, fit_gaussians
+from pipeline.detect.pairs import _pair_model, fit_psf_pairs
 
 S = 1.3
 ABC = np.array([1.0 / S ** 2, 0.0, 1.0 / S ** 2])

@@ -1,8 +1,8 @@
 """Plate in, star table out: ``python -m pipeline detect PLATE --out STARS.ecsv``.
 
-I/O is kept thin: the plate is read by :func:`pipeline.io.read_plate` when that
-module exists, else by a minimal FITS/TIFF reader here; everything else is
-:func:`pipeline.detect.detect_stars` on the array.
+I/O is kept thin: the plate is read by :func:`pipeline.io.read_plate` (FITS
+scans memory-mapped by :func:`pipeline.io.open_fits_memmap`); everything else
+is :func:`pipeline.detect.detect_stars` on the array.
 """
 from __future__ import annotations
 
@@ -27,43 +27,11 @@ def _pixsize_from_keys(keys, source):
     raise PlateError(source, "no pixel size: neither PIXSIZE1/2 (um) nor SCANRES1/2 (dpi) is given")
 
 
-def _read_fits_image(path):
-    from astropy.io import fits
-
-    try:
-        hdul = fits.open(path, memmap=True)
-    except (OSError, ValueError) as err:
-        raise PlateError(path, f"cannot read FITS: {err}") from None
-    with hdul:
-        for hdu in hdul:
-            if hdu.is_image and hdu.data is not None and hdu.data.ndim == 2:
-                # .data applies BZERO/BSCALE (uint16 stays uint16 for BZERO = 32768).
-                return np.array(hdu.data), dict(hdu.header)
-    raise PlateError(path, "no 2-D image in the primary HDU or any image extension")
-
-
-def _read_tiff_image(path):
-    import tifffile
-
-    side = path.with_suffix(".yaml")
-    if not side.exists():
-        raise PlateError(path, f"TIFF scan without its keyword sidecar {side.name}")
-    try:
-        img = tifffile.imread(path)
-        from pipeline.config import parse_yaml
-        keys = parse_yaml(side.read_text()) or {}
-    except Exception as err:  # noqa: BLE001 - any reader failure is the user's file
-        raise PlateError(path, f"cannot read scan: {err}") from None
-    if img.ndim != 2:
-        raise PlateError(path, f"expected a single-channel 2-D scan, got shape {img.shape}")
-    return img, keys
-
-
 def read_scan(path):
     """The image and pixel size of a scanned plate.
 
-    Uses ``pipeline.io.read_plate`` when available; otherwise reads FITS
-    (primary or first image HDU) or TIFF with a YAML sidecar itself.
+    The plate is read by :func:`pipeline.io.read_plate` (FITS, or TIFF with
+    its YAML sidecar).
 
     Returns
     -------
@@ -75,32 +43,21 @@ def read_scan(path):
     path = Path(path)
     if not path.exists():
         raise PlateError(path, "no such file")
-    try:
-        from pipeline.io import read_plate  # the I/O stage, when present
-    except ImportError:
-        read_plate = None
-    if read_plate is not None:
-        plate = read_plate(path)
-        image = getattr(plate, "image", None)
-        if image is None:
-            raise PlateError(path, "not a scanned image (a star list needs no detection)")
-        meta = getattr(plate, "meta", None)
-        keys = dict(meta) if isinstance(meta, dict) else (dict(vars(meta)) if meta is not None else {})
-        px = keys.get("pixsize_um")
-        if px is None:
-            px = _pixsize_from_keys(keys, path)
-        px = tuple(float(v) for v in np.broadcast_to(np.asarray(px, dtype=float), (2,)))
-        if "plate" in keys:
-            keys["PLATENUM"] = keys["plate"]
-        return image, px, keys
-    suffix = path.suffix.lower()
-    if suffix in (".fits", ".fit", ".fts"):
-        image, keys = _read_fits_image(path)
-    elif suffix in (".tif", ".tiff"):
-        image, keys = _read_tiff_image(path)
-    else:
-        raise PlateError(path, f"unknown scan format '{suffix}' (FITS or TIFF expected)")
-    return image, _pixsize_from_keys(keys, path), keys
+    from pipeline.io import read_plate
+
+    plate = read_plate(path)
+    image = getattr(plate, "image", None)
+    if image is None:
+        raise PlateError(path, "not a scanned image (a star list needs no detection)")
+    meta = getattr(plate, "meta", None)
+    keys = dict(meta) if isinstance(meta, dict) else (dict(vars(meta)) if meta is not None else {})
+    px = keys.get("pixsize_um")
+    if px is None:
+        px = _pixsize_from_keys(keys, path)
+    px = tuple(float(v) for v in np.broadcast_to(np.asarray(px, dtype=float), (2,)))
+    if "plate" in keys:
+        keys["PLATENUM"] = keys["plate"]
+    return image, px, keys
 
 
 def detect_plate(plate_image_path, **kwargs):
