@@ -90,7 +90,7 @@ LENSES = {5: [1.0e-2, -4.0e-5], 7: [3.0e-2, -3.0e-4, 8.0e-7]}  # top terms 4-7 s
 
 def degree_selection(rng, n_stars=1000, trials=200, noise_um=1.5):
     """Monte Carlo of Palman's rule (plate-model.md) over ``trials`` plates per lens."""
-    from pipeline.report import distortion_band_um
+    from pipeline.propagate import distortion_band_um
 
     print(f"\n2. Degree selection (Palman's rule: I_n < 0.1 um or |t| < 1.96), {n_stars} stars, {noise_um} um, "
           f"{trials} plates per lens, max_degree 9")

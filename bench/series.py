@@ -44,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import pipeline  # noqa: E402,F401  (IERS settings)
 from pipeline import adjust, joint, model, series  # noqa: E402
-from pipeline.report import distortion_band_um  # noqa: E402
+from pipeline.propagate import distortion_band_um  # noqa: E402
 from pipeline.simulate import geometry, load_series  # noqa: E402
 from pipeline.simulate.run import _catalog_spec, draw_plate_truth, plate_stars, resolve_camera  # noqa: E402
 

@@ -1,5 +1,8 @@
 """The orientation adjustment of one plate: Gauss-Newton, data snooping, degree selection.
 
+(Over 500 lines on purpose: the three share the ``Fit`` record, the normal equations and the
+snooping loop; split, each half would reach into the other's internals.)
+
 Observations are the measured plate coordinates of identified stars; the
 unknowns are those of ``pipeline.model.Layout``. Weights are
 ``p = 1 / sigma^2`` from the per-star position uncertainties.

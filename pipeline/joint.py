@@ -306,7 +306,7 @@ def compare_with_pooled(joint: dict, pooled: dict, rho_min_cm: float, rho_max_cm
     the pooled std, and on a grid over the radii that carry stars the curve
     difference with both 1-sigma bands.
     """
-    from pipeline.report import distortion_band_um
+    from pipeline.propagate import distortion_band_um
 
     if joint["degree"] != pooled["degree"] or joint["R_cm"] != pooled["R_cm"]:
         raise PipelineError("joint and pooled distortions of different degree or R cannot be compared")

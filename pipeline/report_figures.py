@@ -1,5 +1,8 @@
 """The figures of the reports: matplotlib figures in, ``data:image/png`` URIs out (one self-contained page).
 
+(Over 500 lines on purpose: one short function per figure, sharing one style and one PNG encoder;
+the file is a catalogue of figures, read one function at a time.)
+
 Each function draws one figure from plain arrays or the dicts of
 solution.json / series.json and returns its data URI, or None when there is
 nothing to draw. Figures are made with :class:`matplotlib.figure.Figure`

@@ -32,7 +32,7 @@ CURVE_SIGMA = 3.0
 def _curve_errors(rho_min, rho_max, R_cm, A_est, A_true, A_cov=None, n=200):
     """Largest |estimated - true| curve (um), that error in units of its band, and whether every
     radius passes (within CURVE_BOUND_UM, or within CURVE_SIGMA bands where the band is wider)."""
-    from pipeline.report import distortion_band_um
+    from pipeline.propagate import distortion_band_um
 
     rho = np.linspace(rho_min, rho_max, n)
     err = np.abs(model.radial_distortion_um(rho, R_cm, A_est) - model.radial_distortion_um(rho, R_cm, A_true))

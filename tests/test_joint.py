@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.series import series_config, simulate_direct, synthetic_plates  # noqa: E402
 from pipeline import joint, model, series  # noqa: E402
-from pipeline.report import distortion_band_um  # noqa: E402
+from pipeline.propagate import distortion_band_um  # noqa: E402
 from pipeline.simulate import simulate_series, true_distortion_um  # noqa: E402
 
 A_TRUE = np.array([1.0e-2, -2.0e-5, 2.0e-8])

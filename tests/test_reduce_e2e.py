@@ -10,7 +10,7 @@ from astropy.table import Table
 
 from pipeline import model
 from pipeline.cli import main
-from pipeline.report import distortion_band_um
+from pipeline.propagate import distortion_band_um
 from pipeline.simulate import simulate_series, true_distortion_um
 
 SOLUTION_KEYS = {"plate", "camera", "epoch_utc", "n_detected", "n_matched", "n_used", "rms_um", "sigma0_um",
