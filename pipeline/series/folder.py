@@ -1,0 +1,83 @@
+"""The series folder: series.json, series.csv, series.parquet, distortion.yaml, report.html."""
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import yaml
+
+from pipeline import model
+from pipeline.errors import PipelineError
+from pipeline.files import atomic_folder, dump_json
+
+
+SERIES_CSV_COLUMNS = ("plate", "epoch_utc", "used", "reason", "degree_selected", "n_used", "rms_um", "sigma0_um",
+                      "camera_constant_mm", "camera_constant_std_mm", "x0_mm", "y0_mm", "std_x0_mm", "std_y0_mm",
+                      "temperature_c", "mahalanobis2")
+
+
+def series_rows(result, solutions) -> list[dict]:
+    """One row per plate for series.csv / series.parquet."""
+    by_plate = {s["plate"]: s for s in solutions}
+    D = result["pooled"]["degree"]
+    rows = []
+    for rec in result["plates"]:
+        s = by_plate[rec["plate"]]
+        row = {
+            "plate": rec["plate"], "epoch_utc": rec["epoch_utc"], "used": rec["used"], "reason": rec["reason"] or "",
+            "degree_selected": rec["degree_selected"], "n_used": s["n_used"], "rms_um": s["rms_um"],
+            "sigma0_um": s["sigma0_um"], "camera_constant_mm": s["camera_constant_mm"]["value"],
+            "camera_constant_std_mm": s["camera_constant_mm"]["std"], "x0_mm": s["principal_point_mm"]["x"],
+            "y0_mm": s["principal_point_mm"]["y"], "std_x0_mm": s["principal_point_mm"]["std_x"],
+            "std_y0_mm": s["principal_point_mm"]["std_y"],
+            "temperature_c": s.get("metadata", {}).get("weather", {}).get("temperature_c"),
+            "mahalanobis2": rec.get("mahalanobis2"),
+        }
+        for j in range((D - 1) // 2):
+            row[f"A{2 * j + 1}"] = rec["A"][j] if "A" in rec else None
+            row[f"A{2 * j + 1}_std"] = rec["A_std"][j] if "A_std" in rec else None
+        rows.append(row)
+    return rows
+
+
+def _csv_text(rows) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def distortion_yaml(result) -> str:
+    p = result["pooled"]
+    doc = {"camera": result["camera"], "R_cm": p["R_cm"], "degree": p["degree"], "A": p["A"], "A_cov": p["A_cov"],
+           "n_plates": result["n_used"],
+           "units": {"R_cm": "cm", "A": [model.parameter_unit(f"A{2 * j + 1}") for j in range(len(p["A"]))]}}
+    sp = result.get("scanner_pattern") or {}
+    if sp.get("significant"):       # a fixed correction of every later scan, like the distortion (issue 15)
+        doc["scanner_pattern"] = {k: sp[k] for k in ("axis", "x_mm", "dy_um")}
+    return "# Pooled systematic distortion: reduce --distortion applies it as a fixed correction.\n" + \
+        yaml.safe_dump(doc, sort_keys=False)
+
+
+def write_series(result, solutions, out_dir) -> Path:
+    """series.json, series.csv, series.parquet, distortion.yaml, report.html into ``out_dir``, all or nothing."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pipeline.report import series_report
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "series.json").exists():
+        raise PipelineError(f"{out_dir}: exists and is not a series folder; it would be replaced: "
+                            f"choose another --out")
+    rows = series_rows(result, solutions)
+    with atomic_folder(out_dir) as tmp:
+        (tmp / "series.json").write_text(dump_json(result))
+        (tmp / "series.csv").write_text(_csv_text(rows))
+        pq.write_table(pa.Table.from_pylist(rows), tmp / "series.parquet")
+        (tmp / "distortion.yaml").write_text(distortion_yaml(result))
+        (tmp / "report.html").write_text(series_report(result, solutions))
+    return Path(out_dir)

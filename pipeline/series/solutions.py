@@ -1,0 +1,54 @@
+"""The solutions a series is made from: read, screened (outdated, suspect), their common degree."""
+from __future__ import annotations
+
+from collections import Counter
+
+from pipeline.errors import PipelineError
+
+
+def load_solutions(red_dir) -> list[dict]:
+    """All ``<plate>/solution.json`` under a reduction folder (pipeline/paths.py), sorted by epoch."""
+    from pipeline.paths import reductions
+
+    sols = [d.load_solution() for d in reductions(red_dir)]
+    if not sols:
+        raise PipelineError(f"{red_dir}: no */solution.json found")
+    return sorted(sols, key=lambda s: s["epoch_utc"])
+
+
+def screen_solutions(solutions, *, include_suspect=False) -> tuple[list[dict], list[dict]]:
+    """(solutions to pool, [{"plate", "reasons"}] left out): outdated ones always, suspect ones by default.
+
+    Outdated: the input changed or vanished since the reduction (its
+    checksum, pipeline/provenance.py). Suspect: ``status`` (pipeline/status.py;
+    recomputed for solutions written before the field), but for the plate's own
+    degree reaching max_degree (``status.series_reasons``).
+    """
+    from pipeline.provenance import outdated
+    from pipeline.status import series_reasons, solution_status
+
+    keep, left = [], []
+    for s in solutions:
+        reasons = []
+        why = outdated(s)
+        if why:
+            reasons.append(f"outdated: {why}")
+        status = s.get("status") or solution_status(s)
+        if not include_suspect:
+            reasons += [f"suspect: {r}" for r in series_reasons(status)]
+        (left if reasons else keep).append(s if not reasons else {"plate": s["plate"], "reasons": reasons})
+    return keep, left
+
+
+def common_degree(solutions) -> int:
+    degrees = [s["distortion"]["degree"] for s in solutions if not s["distortion"]["fixed"]]
+    if not degrees:
+        raise PipelineError("no plate of the series has a free distortion to pool")
+    counts = Counter(degrees)
+    top = max(counts.values())
+    return max(d for d, c in counts.items() if c == top)
+
+
+def _trial(sol, degree):
+    return next((t for t in sol["distortion"]["trials"] if t["degree"] == degree), None)
+
