@@ -1,0 +1,22 @@
+"""One plate from file to solution: read, detect, identify, observed places, adjust, write.
+
+The mathematics lives in the stage modules; this package only strings them
+together, by job:
+
+==============  ================================================================
+``inputs``      the camera, a fixed distortion file, the certificate, the weather, the measured stars
+``plate``       ``reduce_plate``: the glue from file to ``Reduction``
+``solution``    the adjustment the options ask for; solution.json's blocks and the star table
+``folder``      the reduction folder (``write_reduction``), timings split off into run.json
+``command``     the ``reduce`` command
+==============  ================================================================
+
+The layout of a reduction folder is ``pipeline.paths.ReductionDir`` (also
+importable here as ``PlateDir``). Every public name is importable from
+``pipeline.reduce`` as before the split.
+"""
+from pipeline.paths import PlateDir, ReductionDir  # noqa: F401  (PlateDir: the earlier name, still imported)
+from pipeline.reduce.command import add_parser, run, summary_line  # noqa: F401
+from pipeline.reduce.folder import TIMING_KEYS, reduction_dir, split_timings, write_reduction  # noqa: F401
+from pipeline.reduce.inputs import load_distortion, resolve_camera, star_table, weather_for  # noqa: F401
+from pipeline.reduce.plate import MIN_ALTITUDE_DEG, Reduction, reduce_plate  # noqa: F401

@@ -1,0 +1,70 @@
+"""The ``reduce`` command: every plate reduced on its own, one line each."""
+from __future__ import annotations
+
+from pipeline import wcs
+from pipeline.errors import PipelineError, PlateError
+from pipeline.io import plate_stem
+from pipeline.reduce.folder import reduction_dir, write_reduction
+from pipeline.reduce.plate import reduce_plate
+
+
+def summary_line(folder, solution: dict) -> str:
+    """The one line ``reduce`` prints per plate; a suspect solution says so, with its reasons."""
+    s = solution
+    top = " (max_degree reached)" if (s["distortion"].get("selection") or {}).get("max_degree_reached") else ""
+    line = (f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}{top}, "
+            f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
+    st = s.get("status") or {}
+    if st.get("value") == "suspect":
+        line += " -- SUSPECT: " + "; ".join(st.get("reasons", []))
+    return line
+
+
+def add_parser(subparsers):
+    r = subparsers.add_parser("reduce", help="reduce plates: identification, orientation, distortion")
+    r.add_argument("plates", nargs="+", metavar="PLATE", help="FITS/TIFF scans or CSV/ECSV star lists")
+    r.add_argument("--camera", help="camera config (name in configs/cameras/ or path); default: TELESCOP")
+    r.add_argument("--degree", type=int, help="fix the odd distortion degree instead of selecting it")
+    r.add_argument("--distortion", help="distortion.yaml of a series: applied as a fixed correction")
+    r.add_argument("--catalog", help="catalogue .npz (default catalogs/data/hip2.npz)")
+    r.add_argument("--out", required=True, help="output folder: one sub-folder per plate")
+    wcs.add_reduce_options(r)
+    from pipeline.batch import add_db_option
+    add_db_option(r)
+    r.set_defaults(func=run)
+    return r
+
+
+def run(args) -> int:
+    """``reduce PLATE... --out DIR``: every plate reduced on its own; 1 if any failed, each failure one line."""
+    import sys
+    import traceback
+
+    failed = 0
+    seen = {}
+    for plate in args.plates:
+        stem = plate_stem(plate)
+        try:
+            if stem in seen:
+                raise PlateError(plate, f"same name as {seen[stem]}: both would be reduced into "
+                                        f"{reduction_dir(args.out, plate).root}; rename one or reduce them "
+                                        f"into different --out folders")
+            seen[stem] = plate
+            reduction_dir(args.out, plate).check_replaceable([plate])  # before the work, not after it
+            red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
+                               catalog_path=args.catalog, **wcs.reduce_options(args))
+            folder = write_reduction(red, args.out)
+            if getattr(args, "db", None) is not None:  # results database (pipeline/db)
+                from pipeline.db import ingest_reduction, resolve_url
+                ingest_reduction(resolve_url(args.db, default_dir=args.out), folder)
+            print(summary_line(folder, red.solution))
+        except PipelineError as exc:
+            failed += 1
+            msg = str(exc)
+            print(msg if msg.startswith(str(plate)) else f"{plate}: {msg}", file=sys.stderr)
+        except Exception as exc:  # one bad plate never stops the batch
+            failed += 1
+            print(f"{plate}: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+            if getattr(args, "debug", False):
+                traceback.print_exc()
+    return 1 if failed else 0

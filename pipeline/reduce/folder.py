@@ -1,0 +1,64 @@
+"""The reduction folder OUT/<plate>/ (pipeline/paths.py): written all or nothing; timings split off into run.json."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from pipeline.files import dump_json
+from pipeline.io import plate_stem
+from pipeline.paths import ReductionDir
+from pipeline.reduce.plate import Reduction
+from pipeline.status import solution_status
+
+
+TIMING_KEYS = ("seconds", "build_seconds")
+
+
+def split_timings(solution: dict) -> tuple[dict, dict]:
+    """(solution without timing fields, {dotted key: seconds}): the run-dependent part goes to run.json."""
+    timings = {}
+
+    def strip(d, prefix):
+        out = {}
+        for k, v in d.items():
+            if k in TIMING_KEYS or k.endswith("_seconds"):
+                timings[prefix + k] = v
+            elif isinstance(v, dict):
+                out[k] = strip(v, f"{prefix}{k}.")
+            else:
+                out[k] = v
+        return out
+
+    return strip(solution, ""), timings
+
+
+def reduction_dir(out_dir, source) -> ReductionDir:
+    """The reduction folder of a plate file in ``out_dir``."""
+    return ReductionDir(out_dir, plate_stem(source))
+
+
+def write_reduction(red: Reduction, out_dir) -> Path:
+    """Write the reduction folder OUT/<plate>/ (pipeline/paths.py), all or nothing.
+
+    Refuses (PipelineError) a folder the pipeline did not make and one that
+    holds the input; solution.json is a function of the inputs alone, the
+    run's timings and host go to run.json.
+    """
+    import platform
+    import socket
+
+    from pipeline.report import plate_report
+
+    d = reduction_dir(out_dir, red.solution["source"])
+    red.solution["status"] = solution_status(red.solution)  # again: a later stage may have added warnings
+    solution, timings = split_timings(red.solution)
+    run = {"host": socket.gethostname(), "python": platform.python_version(),
+           "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "timings_s": timings}
+    with d.writing(run, inputs=[red.solution["source"]]) as tmp:
+        (tmp / d.solution.name).write_text(dump_json(solution))
+        red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)
+        (tmp / d.report.name).write_text(plate_report(red))
+        for name, data in red.files.items():
+            (tmp / name).write_bytes(data if isinstance(data, bytes) else data.encode())
+    return d.root
+

@@ -1,0 +1,101 @@
+"""What a plate's reduction starts from: its camera, a fixed distortion, the certificate, the weather, the measured stars."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+from pipeline import certificate, places
+from pipeline.config import CAMERA_DIR, Camera, load_camera, load_yaml
+from pipeline.errors import ConfigError, PlateError
+from pipeline.io import Plate
+
+
+def resolve_camera(meta, camera=None) -> Camera:
+    """The camera of a plate: ``--camera`` (name or path) or its TELESCOP keyword."""
+    if isinstance(camera, Camera):
+        return camera
+    if camera is not None:
+        return load_camera(camera)
+    if meta.telescop:
+        path = CAMERA_DIR / f"{meta.telescop}.yaml"
+        if path.is_file():
+            return load_camera(path)
+        raise PlateError(meta.source, f"TELESCOP '{meta.telescop}' names no camera config ({path} missing); "
+                                      f"give --camera")
+    raise PlateError(meta.source, "no camera: the plate has no TELESCOP keyword and no --camera was given")
+
+
+def load_distortion(path, camera: Camera) -> dict:
+    """A pooled distortion (``distortion.yaml`` of the series stage) to apply as a fixed correction."""
+    path = Path(path)
+    d = load_yaml(path, what="distortion file")
+    if "A" not in d or "R_cm" not in d:
+        raise ConfigError(path, "a distortion file needs keys R_cm and A")
+    if abs(float(d["R_cm"]) - camera.R_cm) > 1e-9:
+        raise ConfigError(path, f"R_cm {d['R_cm']} differs from the camera's {camera.R_cm}: not comparable")
+    A_cov = d.get("A_cov")
+    if A_cov is not None:
+        A_cov = np.asarray(A_cov, float)
+        if A_cov.shape != (len(d["A"]), len(d["A"])) or not np.all(np.isfinite(A_cov)):
+            raise ConfigError(path, f"A_cov must be a {len(d['A'])} x {len(d['A'])} matrix of numbers")
+        A_cov = A_cov.tolist()
+    out = {"source": str(path), "R_cm": float(d["R_cm"]), "A": [float(a) for a in d["A"]], "A_cov": A_cov,
+           "degree": int(d.get("degree", 2 * len(d["A"]) + 1)), "camera": d.get("camera")}
+    if d.get("scanner_pattern") is not None:       # issue 15: the scanner's pattern, a fixed correction
+        from pipeline.scanner import check_pattern
+        out["scanner_pattern"] = check_pattern(d["scanner_pattern"], path)
+    return out
+
+
+def _certificate(cam: Camera) -> dict | None:
+    """The camera's laboratory certificate in the decorrelated form of its R, or None."""
+    c = cam.certificate
+    if not c:
+        return None
+    conv = certificate.to_constrained(c["r_mm"], c["dr_um"], R_cm=cam.R_cm, degree=c["degree"],
+                                      sigma_um=c["sigma_um"], c_mm=cam.c_mm)
+    return {"use": c["use"], **conv}
+
+
+def weather_for(meta, camera: Camera) -> places.Weather:
+    p = meta.pressure_hpa if meta.pressure_hpa is not None else places.standard_pressure_hpa(meta.height_m)
+    return places.Weather(pressure_hpa=p, temperature_c=meta.temperature_c, humidity_pct=meta.humidity_pct,
+                          wavelength_um=camera.wavelength_um)
+
+
+def star_table(plate: Plate, camera: Camera, log=None) -> Table:
+    """The measured stars of a plate: its star list, or the detections on its scan."""
+    if plate.kind == "starlist":
+        t = plate.stars.copy()
+    elif plate.meta.tracking == "fixed":  # a ballistic camera's scan: dashes, trails, openings (issue 12)
+        from pipeline.trails import scan_dashes
+        t = scan_dashes(plate, camera)
+    else:
+        from pipeline.detect import detect_stars
+        from pipeline.guards import check_scan_values
+        from pipeline.progress import callback
+        check_scan_values(plate.image, plate.meta.source)
+        t = detect_stars(plate.image, pixsize_um=plate.meta.pixsize_um, polarity=camera.polarity,
+                         progress=callback("detect: tiles", "tile"))
+        if len(t) == 0:
+            raise PlateError(plate.meta.source, "no star images detected on the scan")
+    if "id" not in t.colnames:
+        t["id"] = np.arange(1, len(t) + 1)
+    for col in ("sigma_x_um", "sigma_y_um"):
+        if col not in t.colnames:
+            t[col] = np.full(len(t), camera.position_sigma_um)
+    return t
+
+
+def _usable(t: Table) -> np.ndarray:
+    """Detections that may be stars (artefacts and edge images left out of the identification)."""
+    ok = np.ones(len(t), bool)
+    for col in ("artefact", "edge", "left_out"):  # left_out: a dash without a confident opening
+        if col in t.colnames:
+            ok &= ~np.asarray(t[col], bool)
+    if "fwhm_px" in t.colnames:  # single bright pixels of a digital sensor (issue 16)
+        from pipeline.detect.hotpixels import single_pixel_sources
+        ok &= ~single_pixel_sources(t["fwhm_px"])
+    return ok

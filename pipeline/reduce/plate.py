@@ -1,0 +1,227 @@
+"""One plate from file to solution: read, detect, identify, observed places, adjust (the glue).
+
+The mathematics lives in the stage modules; this module only strings them
+together.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+from pipeline import adjust, classical, directions, identify, model, places, wcs
+from pipeline.catalog import field_stars, open_catalog
+from pipeline.config import Camera
+from pipeline.errors import PipelineError, PlateError
+from pipeline.io import Plate, read_plate
+from pipeline.reduce.inputs import _certificate, _usable, load_distortion, resolve_camera, star_table, weather_for
+from pipeline.reduce.solution import _adjust, _provenance, _result_table, _solution, _systematic_part
+from pipeline.status import solution_status
+
+MIN_ALTITUDE_DEG = 5.0  # below it the refraction model is not trusted
+
+
+@dataclass
+class Reduction:
+    plate: Plate
+    camera: Camera
+    stars: Table                     # every detection with match, residuals, flags
+    fit: adjust.Fit
+    trials: list
+    ident: identify.Identification
+    obs: adjust.Observations
+    solution: dict
+    fixed_distortion: dict | None = None
+    files: dict = field(default_factory=dict)  # more outputs {name: bytes | text}: plate.wcs, stars.reg
+
+
+def _approximate_axis(meta, site, weather):
+    """(az, alt, ra, dec) degrees of the approximate axis from OBJCTAZ/OBJCTALT or RA/DEC, or None."""
+    if meta.axis_az_deg is not None:
+        az0, alt0 = meta.axis_az_deg, meta.axis_alt_deg
+        ra0, dec0 = places.observed_to_icrs(az0, alt0, meta.epoch, site, weather)
+    elif meta.ra_deg is not None:
+        ra0, dec0 = meta.ra_deg, meta.dec_deg
+        az0, alt0 = places.icrs_to_observed(ra0, dec0, meta.epoch, site, weather)
+    else:
+        return None
+    return tuple(float(np.squeeze(v)) for v in (az0, alt0, ra0, dec0))
+
+
+def _identify_blind(meta, cam, cat, index, xy, flux, site, weather):
+    """No axis: the asterism index over the whole sky (pipeline/blind.py); (catalogue, places, identification)."""
+    from pipeline import blind
+
+    try:
+        ident = blind.identify_blind(xy, flux, catalog=cat, cone_index=index, epoch_utc=meta.epoch, site=site,
+                                     weather=weather, camera=cam, emulsion=cam.emulsion_model)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"blind identification failed: {exc}") from None
+    return ident.catalog, ident.places, ident
+
+
+def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_path=None, wcs_kind="tpv",
+                 wcs_header=False) -> Reduction:
+    """Reduce one plate file; raises PlateError (or PipelineError) naming the file on any failure."""
+    t0 = time.perf_counter()
+    plate = read_plate(path)
+    meta = plate.meta
+    cam = resolve_camera(meta, camera)
+    if degree is not None and (degree < 1 or degree % 2 == 0):
+        raise PipelineError(f"--degree must be odd and >= 1, got {degree}")
+    fixed = load_distortion(distortion, cam) if distortion else None
+    stars = star_table(plate, cam)
+    if fixed and fixed.get("scanner_pattern"):
+        from pipeline.scanner import correct_positions
+        xc, yc = correct_positions(np.asarray(stars["x_mm"]), np.asarray(stars["y_mm"]), fixed["scanner_pattern"])
+        stars["x_mm"][:], stars["y_mm"][:] = xc, yc
+    site = places.Site(meta.lat_deg, meta.lon_deg, meta.height_m)
+    weather = weather_for(meta, cam)
+
+    usable = np.flatnonzero(_usable(stars))
+    xy = np.c_[np.asarray(stars["x_mm"])[usable], np.asarray(stars["y_mm"])[usable]]
+    flux = np.asarray(stars["flux"])[usable] if "flux" in stars.colnames else None
+    cat, index = open_catalog(catalog_path)
+    half = np.asarray(cam.plate_size_mm) / 2
+    axis = _approximate_axis(meta, site, weather)
+    if axis is None:
+        if "t_s" in stars.colnames:
+            raise PlateError(meta.source, "per-image epochs (t_s) need an approximate axis: OBJCTAZ/OBJCTALT or "
+                                          "RA/DEC")
+        sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather)
+    else:
+        az0, alt0, ra0, dec0 = axis
+        radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
+        if "t_s" in stars.colnames:  # a fixed camera: the sky turns under it during the exposure
+            radius += 15.05 / 3600.0 * float(np.nanmax(np.abs(np.asarray(stars["t_s"], float))))
+        sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
+        if cam.mag_limit is None:  # no depth given: the brightest stars, three per detection (docs/identify.md)
+            sub = sub.subset(np.arange(min(len(sub), 3 * len(xy))))
+    if axis is not None and "t_s" in stars.colnames:
+        sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
+    elif axis is not None:
+        obs_places = places.observed_places(sub, meta.epoch, site, weather)
+        keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
+        sub, obs_places = sub.subset(keep), obs_places.subset(keep)
+        if len(sub) < 6:
+            raise PlateError(meta.source, f"only {len(sub)} catalogue stars above {MIN_ALTITUDE_DEG} deg in the "
+                                          f"field")
+        try:
+            ident = identify.identify(xy, obs_places.enu, obs_places.mag, c_mm=cam.c_mm, half_plate_mm=half,
+                                      axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux,
+                                      axis_uncertainty_deg=cam.axis_uncertainty_deg, R_cm=cam.R_cm)
+        except (identify.IdentificationError, np.linalg.LinAlgError) as exc:
+            # a singular trial adjustment: the stars matched do not fix the orientation (wrong epoch, field)
+            raise PlateError(meta.source, f"identification failed: {exc}") from None
+    det = usable[ident.det_index]
+    obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
+                              np.asarray(stars["sigma_x_um"], float)[det],
+                              np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
+    cert = _certificate(cam)
+    if fixed is None and cert is not None and cert["use"] == "fixed":
+        fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
+                 "degree": cert["degree"], "camera": cam.name}
+    try:
+        fit, trials, selection = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise PlateError(meta.source, f"adjustment failed: {exc}") from None
+
+    emodel = {"source": "none", "model": None}
+    if meta.pixsize_um:  # centroids of a scan: their formal errors -> the error model (pipeline/errormodel.py)
+        from pipeline import errormodel
+        try:
+            (fit, trials, selection), obs, emodel = errormodel.refit_with_model(
+                obs, (fit, trials, selection),
+                lambda o: _adjust(o, ident, cam, degree=degree, fixed=fixed, cert=cert),
+                camera_model=errormodel.from_config(cam.error_model), pixel_um=float(meta.pixsize_um[0]),
+                phase=[np.asarray(stars[c], float)[det] - np.rint(np.asarray(stars[c], float)[det])
+                       for c in ("col", "row")] if "col" in stars.colnames else None)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            emodel = {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]}
+    table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
+    for col, s in (("sigma_model_x_um", obs.sigma_x_um), ("sigma_model_y_um", obs.sigma_y_um)):
+        table[col] = np.full(len(table), np.nan)   # the errors the adjustment used (sigma_x_um: formal)
+        table[col][det] = s
+        table[col].unit = "um"
+    solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
+    solution["distortion"]["selection"] = selection
+    if fixed is not None and fixed.get("A_cov") is not None:
+        _systematic_part(solution, obs, fit, fixed["A_cov"])
+    if "t_s" in stars.colnames:
+        _epoch_columns(table, meta, solution)
+    if meta.orientation_sets:
+        solution["orientation_sets"] = _orientation_sets(meta, stars, det, obs, fit)
+    solution["certificate"] = cert
+    solution["error_model"] = emodel
+    if fixed and fixed.get("scanner_pattern"):
+        solution["scanner_pattern"] = {"applied": True, "source": fixed["source"]}
+    if cert is not None and fit.A_fixed is None and fit.layout.n_distortion:
+        # Palman's practice holds a1 at the certificate's value: the fair classical form
+        a1 = float(model.expanded_coefficients(cam.R_cm, cert["A"])[0])
+        solution["classical_comparison"] = classical.compare_forms(obs, fit, a1_held=a1,
+                                                                   a1_source=f"certificate of {cam.source}")
+    solution.update(directions.solution_blocks(fit, obs, fixed, plate))
+    directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
+    files = wcs.reduction_files(solution, table, kind=wcs_kind, scan_header_too=wcs_header)
+    solution["provenance"] = _provenance(path, cam, fixed, catalog_path, meta.epoch)
+    solution["input_sha256"] = solution["provenance"]["inputs"][Path(path).name]
+    solution.setdefault("warnings", [])
+    solution["status"] = solution_status(solution)
+    return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
+
+
+def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):
+    """Per-image epochs (a fixed camera): identification on the trails, each image at its own t_s."""
+    from pipeline.trails import epochs
+
+    t = stars[usable]
+    trail = np.asarray(t["trail"]) if "trail" in t.colnames else None
+    try:
+        m = epochs.identify_images(np.c_[np.asarray(t["x_mm"], float), np.asarray(t["y_mm"], float)],
+                                   np.asarray(t["t_s"], float), trail,
+                                   np.asarray(t["flux"]) if "flux" in t.colnames else None, field=field,
+                                   epoch=meta.epoch, site=site, weather=weather, camera=cam, half_mm=half,
+                                   axis=axis[:2], min_alt_deg=MIN_ALTITUDE_DEG)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"identification failed: {exc}") from None
+    return m.catalog, m.places, m.ident
+
+
+def _orientation_sets(meta, stars, det, obs, fit):
+    """Separate orientations per set of exposures (sidecar ``orientation_sets``), common c, x0, y0, A."""
+    from pipeline.trails import sets
+
+    if "t_s" not in stars.colnames:
+        raise PlateError(meta.source, "orientation_sets need the images' epochs (column t_s)")
+    k = sets.set_index(np.asarray(stars["t_s"], float)[det], meta.orientation_sets)
+    if np.any(k < 0):
+        t_bad = float(np.asarray(stars["t_s"], float)[det][np.flatnonzero(k < 0)[0]])
+        raise PlateError(meta.source, f"an image at t_s = {t_bad} s lies in none of the orientation_sets")
+    if len(np.unique(k[fit.used])) != len(meta.orientation_sets):
+        raise PlateError(meta.source, "an orientation set holds no used image")
+    res = sets.fit_orientation_sets(obs, k, fit.params, fit.parity, fit.R_cm, used=fit.used, A_fixed=fit.A_fixed,
+                                    terms=fit.terms)
+    res["intervals_s"] = meta.orientation_sets
+    return res
+
+
+def _epoch_columns(table, meta, solution):
+    """t_s, trail, opening in stars.ecsv and the per-trail summary in the solution (issue 12)."""
+    from pipeline.trails import epochs
+
+    if "trail" not in table.colnames:  # one trail per catalogue star, -1 unmatched
+        table["trail"] = np.where(np.asarray(table["catalog_id"]) >= 0, table["catalog_id"], -1)
+    if "opening" not in table.colnames:
+        table["opening"] = epochs.opening_index(table["t_s"], meta.shutter_s)
+    table["t_s"].unit = "s"
+    solution["trails"] = epochs.trail_summary(table)
+    if "assignment" in table.colnames:  # a scan: how many dashes got their opening
+        st, n = np.unique(np.asarray(table["assignment"]), return_counts=True)
+        solution["trails"]["dashes"] = {str(k): int(v) for k, v in zip(st, n)}
+    solution["epochs"] = {"tracking": meta.tracking, "reference": "DATE-OBS", "t_s_min": float(np.nanmin(table["t_s"])),
+                          "t_s_max": float(np.nanmax(table["t_s"])),
+                          "n_openings": int(len(np.unique(np.asarray(table["t_s"])[np.isfinite(table["t_s"])]))),
+                          "shutter_s": meta.shutter_s.tolist() if meta.shutter_s is not None else None}

@@ -1,0 +1,186 @@
+"""The adjustment the options ask for, and what is built from it: solution.json's blocks and the star table."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from astropy.table import Table
+
+from pipeline import adjust, classical, model, places, provenance
+from pipeline.config import Camera
+from pipeline.errors import PipelineError
+
+
+def _provenance(path, cam: Camera, fixed, catalog_path, epoch) -> dict:
+    """What the solution was made from (pipeline/provenance.py): versions, checksums, Earth-orientation coverage."""
+    from pipeline.catalog import default_catalog_path
+
+    cat = Path(catalog_path) if catalog_path is not None else default_catalog_path()
+    return {**provenance.versions(),
+            "input_path": str(Path(path).resolve()),
+            "inputs": provenance.input_checksums(path),
+            "camera_config_sha256": provenance.sha256_json(cam.to_dict()),
+            "distortion_sha256": provenance.sha256_json(fixed["A"]) if fixed else None,
+            "catalog": cat.name, "catalog_sha256": provenance.sha256_cached(cat),
+            "earth_orientation": places.eop_coverage(epoch)}
+
+
+def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
+    """The adjustment the options ask for: (Fit, trial records, the contract's ``selection``).
+
+    A fixed distortion (``--distortion`` or a certificate used as fixed), a
+    certificate as a weighted prior (at its own degree), a fixed ``--degree``,
+    or Palman's degree selection; a certificate is the starting value otherwise.
+    """
+    terms = model.normalise_terms(cam.terms)
+    start = np.r_[ident.params[:6], np.zeros(2 * len(terms))]
+    base = model.Layout(1, terms)
+    if fixed is not None:
+        fit = adjust.fit_plate(obs, start, ident.parity, cam.R_cm, A_fixed=fixed["A"], terms=terms)
+        return fit, [], _fixed_selection("fixed_distortion")
+    if cert is not None and cert["use"] == "prior":
+        # the prior speaks of the coefficients of its own degree: that degree is fitted
+        if degree is not None and degree != cert["degree"]:
+            raise PipelineError(f"--degree {degree} differs from the certificate's degree {cert['degree']} "
+                                f"used as a prior")
+        layout = model.Layout(cert["degree"], terms)
+        p0 = adjust.with_degree(start, base, cert["degree"])
+        p0[layout.a_slice] = cert["A"]
+        prior = (np.arange(layout.a_slice.start, layout.a_slice.stop), cert["A"],
+                 np.linalg.inv(np.asarray(cert["A_cov"])))
+        fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
+        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("prior")
+    if degree is not None:
+        layout = model.Layout(degree, terms)
+        p0 = adjust.with_degree(start, base, degree)
+        if cert is not None:
+            p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
+                                                    degree)[6:]
+        fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
+        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("fixed_degree")
+    fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
+                                          terms=terms, A0=cert["A"] if cert else None)
+    return fit, trials, adjust.selection_of(trials, cam.max_degree)
+
+
+def _systematic_part(solution, obs, fit, A_cov):
+    """A fixed distortion is not free of error: its covariance enters the unknowns as a systematic part.
+
+    ``parameters.std`` stays the plate's own (random) part; ``std_systematic``
+    is what the error of the applied distortion adds (``adjust.systematic_covariance``),
+    ``std_total`` both together; the camera constant and principal point get ``std_total`` too.
+    """
+    C = adjust.systematic_covariance(obs, fit, A_cov)
+    conv = np.array([np.degrees(1.0) if n in model.ANGLE_NAMES else 1.0 for n in fit.names])
+    sys_std = np.sqrt(np.diag(C)) * conv
+    par = solution["parameters"]
+    par["std_systematic"] = sys_std.tolist()
+    par["std_total"] = np.hypot(np.asarray(par["std"], float), sys_std).tolist()
+    tot = dict(zip(fit.names, par["std_total"]))
+    solution["camera_constant_mm"]["std_total"] = tot["c"]
+    solution["principal_point_mm"]["std_total_x"], solution["principal_point_mm"]["std_total_y"] = tot["x0"], tot["y0"]
+    solution["distortion"]["A_cov"] = [list(map(float, r)) for r in A_cov]
+    solution["distortion"]["A_std"] = np.sqrt(np.diag(np.asarray(A_cov, float))).tolist()
+
+
+def _fixed_selection(how: str) -> dict:
+    """``distortion.selection`` where no search ran (the degree or the distortion was given)."""
+    return {"stopped_by": how, "negligible_degree": None, "max_degree_reached": False}
+
+
+def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:
+    """Every detection with its identification, axis angle, residuals and flags."""
+    n = len(stars)
+    t = stars.copy()
+    j = ident.cat_index
+
+    def full(values, fill=np.nan, dtype=float):
+        a = np.full(n, fill, dtype=dtype)
+        a[det] = values
+        return a
+
+    t["matched"] = full(True, False, bool)
+    t["catalog_id"] = full(sub.id[j], -1, np.int64)
+    t["mag"] = full(sub.mag[j])
+    t["az_deg"] = full(obs_places.az_deg[j])
+    t["alt_deg"] = full(obs_places.alt_deg[j])
+    t["tau_deg"] = full(model.axis_angle_deg(obs.e, *fit.params[:2]))
+    xc, yc = model.project(fit.params, obs.e, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
+    t["x_calc_mm"], t["y_calc_mm"] = full(xc), full(yc)
+    t["vx_um"], t["vy_um"] = full(fit.vx_um), full(fit.vy_um)
+    t["wx"], t["wy"] = full(fit.wx), full(fit.wy)
+    t["redundancy_x"], t["redundancy_y"] = full(fit.rx), full(fit.ry)
+    t["weight_x"] = full(1.0 / obs.sigma_x_um**2)
+    t["weight_y"] = full(1.0 / obs.sigma_y_um**2)
+    t["used"] = full(fit.used, False, bool)
+    t["rejected"] = full(~fit.used, False, bool)
+    units = {"x_mm": "mm", "y_mm": "mm", "sigma_x_um": "um", "sigma_y_um": "um", "mag": "mag", "az_deg": "deg",
+             "alt_deg": "deg", "tau_deg": "deg", "x_calc_mm": "mm", "y_calc_mm": "mm", "vx_um": "um",
+             "vy_um": "um", "weight_x": "1/um2", "weight_y": "1/um2"}
+    for col, unit in units.items():
+        t[col].unit = unit
+    t.meta["description"] = ("every measured star: matched to the catalogue (catalog_id >= 0) or not; "
+                             "residuals observed - computed; wx, wy standardised residuals; "
+                             "rejected: removed by data snooping")
+    return t
+
+
+def _param_block(fit):
+    return {"names": list(fit.names), "values": [fit.value(n) for n in fit.names],
+            "std": [fit.stddev(n) for n in fit.names], "units": [model.parameter_unit(n) for n in fit.names]}
+
+
+def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict:
+    chi2, dof, p_global = fit.global_test()
+    rho = adjust.star_radii_cm(obs, fit)
+    t_top, p_top = fit.top_significance()
+    corr = fit.correlation()
+    if fixed is not None:
+        degree, A, A_std = fixed["degree"], list(fixed["A"]), [0.0] * len(fixed["A"])
+    else:
+        degree, A = fit.layout.degree, [float(a) for a in fit.A]
+        A_std = [fit.stddev(n) for n in model.distortion_names(degree)]
+    return {
+        "plate": meta.plate,
+        "camera": cam.name,
+        "epoch_utc": meta.epoch.utc.isot,
+        "source": meta.source,
+        "kind": "image" if meta.pixsize_um else "starlist",
+        "n_detected": int(len(stars)),
+        "n_matched": int(len(ident.det_index)),
+        "n_used": fit.n_used,
+        "n_rejected": int((~fit.used).sum()),
+        "rms_um": fit.rms_um,
+        "sigma0_um": fit.sigma0_um,
+        "variance_factor": fit.variance_factor,
+        "global_test": {"chi2": chi2, "dof": dof, "p": p_global},
+        "camera_constant_mm": {"value": fit.value("c"), "std": fit.stddev("c")},
+        "principal_point_mm": {"x": fit.value("x0"), "y": fit.value("y0"),
+                               "std_x": fit.stddev("x0"), "std_y": fit.stddev("y0")},
+        "axis": {"azimuth_deg": fit.value("azimuth") % 360.0, "altitude_deg": fit.value("altitude"),
+                 "swing_deg": fit.value("swing") % 360.0, "parity": int(fit.parity),
+                 "std_azimuth_deg": fit.stddev("azimuth"), "std_altitude_deg": fit.stddev("altitude"),
+                 "std_swing_deg": fit.stddev("swing")},
+        "distortion": {
+            "R_cm": cam.R_cm, "degree": degree, "A": A, "A_std": A_std,
+            "a": [float(a) for a in model.expanded_coefficients(cam.R_cm, A)],
+            "fixed": fixed is not None, "fixed_source": fixed["source"] if fixed else None,
+            "top_t": t_top, "top_p": p_top,
+            "degree_significant": adjust.significant_degree(trials),
+            "rho_max_cm": float(rho.max()),
+            "rho_min_cm": float(rho.min()),
+            "trials": trials,
+        },
+        "parameters": _param_block(fit),
+        "plate_terms": list(fit.terms),
+        "correlation": {"names": list(fit.names), "matrix": np.nan_to_num(corr).tolist()},
+        "weakest": fit.weakest(),
+        "classical_comparison": classical.compare_forms(obs, fit),
+        "identification": ident.to_dict(),
+        "adjustment": {"iterations": fit.n_iter, "converged": fit.converged, "k_crit": adjust.K_CRIT,
+                       "snooping_rounds": fit.snooping_rounds, "linearisation_um": fit.linearisation_um,
+                       "sigma_ref_um": fit.sigma_ref_um},
+        "metadata": meta.to_dict(),
+        "camera_config": cam.to_dict(),
+        "seconds": round(seconds, 3),
+    }
