@@ -103,7 +103,7 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
     rho_max = max(s["distortion"].get("rho_max_cm", R) for s in solutions if s["camera"] == camera)
     rho_min = min(s["distortion"].get("rho_min_cm", 0.0) for s in solutions if s["camera"] == camera)
     rho = np.linspace(0.0, rho_max, 121)
-    from pipeline.report import distortion_band_um
+    from pipeline.propagate import distortion_band_um
     used_sols = [s for s, rec in zip(solutions, plates) if rec["used"]]
     return {
         "camera": camera,
