@@ -288,8 +288,10 @@ class SimulationDir:
 def up_to_date(out_dir, plate_path) -> bool:
     """Whether ``OUT/<stem>/`` holds a solution of exactly this input (checksums of plate and sidecar).
 
-    For a re-run that skips what is done (``batch``) and for any reader that must
-    not take an outdated solution for a current one.
+    For a reader holding a plate file that must not take an outdated solution for
+    a current one. ``batch`` skips by make's rule instead (modification times,
+    :func:`pipeline.batch.is_stale`); ``series`` asks :func:`pipeline.provenance.outdated`
+    of the solution's own recorded input.
     """
     from pipeline.io import plate_stem
     from pipeline.provenance import input_checksums
