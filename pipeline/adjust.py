@@ -7,6 +7,20 @@ Observations are the measured plate coordinates of identified stars; the
 unknowns are those of ``pipeline.model.Layout``. Weights are
 ``p = 1 / sigma^2`` from the per-star position uncertainties.
 
+Correlated errors (an elongated image, a fixed camera's dash: ``corr_xy``):
+each star's pair of rows, residuals and design alike, is first decorrelated
+by ``Observations.decorrelate``,
+
+    x~ = x,    y~ = (y - k x) / s,    k = r sigma_y / sigma_x,  s = sqrt(1 - r^2),
+
+which leaves x~ and y~ uncorrelated with variances sigma_x^2 and sigma_y^2;
+with the weights ``p`` above this is whitening by the Cholesky factor ``L``
+of the star's covariance ``C = [[sx^2, r sx sy], [r sx sy, sy^2]] = L L'``
+(``diag(1/sx, 1/sy) T = L^-1``). Everything below (normal equations, v'Pv,
+covariance, redundancy numbers, standardised residuals, data snooping) is of
+the decorrelated rows, hence uses the full 2x2 covariance. Without a
+correlation (None or all zero) the rows are used as they are.
+
 Conventions of the reported figures (docs/adjustment.md):
 
 * ``variance_factor`` = v'Pv / dof, dimensionless; 1 when the a-priori
@@ -21,6 +35,13 @@ Conventions of the reported figures (docs/adjustment.md):
   ``r = 1 - h``; a star is rejected when a coordinate exceeds ``k_crit``
   (3.29: alpha0 = 0.001 two-sided), the worst ones first, and re-admitted when
   it fits again. Rejected stars stay in the output with their flag.
+* With correlated errors ``Fit.vx_um, vy_um`` stay the residuals observed -
+  computed; ``wx, wy`` and ``rx, ry`` are those of the decorrelated components:
+  ``wx`` of x, ``wy`` of the part of y's residual that x's does not predict
+  (``vy - k vx``, rescaled to sigma_y), each N(0, 1) for a sound star and
+  uncorrelated with the other but for the hat matrix's small cross term;
+  ``rx + ry`` is the star's redundancy, and ``(wx^2 rx + wy^2 ry) vf`` its
+  ``v' C^-1 v``.
 """
 from __future__ import annotations
 
@@ -38,16 +59,54 @@ T_CRIT = 1.96               # |t| below it: the top term is not significant (5 %
 
 @dataclass
 class Observations:
-    """Identified stars of one plate: measured (x, y) mm, their sigmas um, observed directions (N,3 ENU)."""
+    """Identified stars of one plate: measured (x, y) mm, their sigmas um, observed directions (N,3 ENU);
+    ``corr_xy`` (N,) the correlation of each star's x and y errors (None: uncorrelated)."""
 
     x_mm: np.ndarray
     y_mm: np.ndarray
     sigma_x_um: np.ndarray
     sigma_y_um: np.ndarray
     e: np.ndarray
+    corr_xy: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.corr_xy is not None:
+            r = np.asarray(self.corr_xy, float)
+            if r.shape != np.shape(self.x_mm):
+                raise ValueError(f"corr_xy of shape {r.shape} for {len(self.x_mm)} stars")
+            if not np.all(np.abs(r) < 1):  # also nan
+                raise ValueError("corr_xy must lie strictly between -1 and 1")
+            self.corr_xy = r
 
     def __len__(self):
         return len(self.x_mm)
+
+    @property
+    def correlated(self) -> bool:
+        """Whether any star's x and y errors are correlated."""
+        return self.corr_xy is not None and bool(np.any(self.corr_xy != 0))
+
+    def subset(self, mask) -> "Observations":
+        """The stars selected by ``mask`` (bool or index array)."""
+        return Observations(self.x_mm[mask], self.y_mm[mask], self.sigma_x_um[mask], self.sigma_y_um[mask],
+                            self.e[mask], None if self.corr_xy is None else self.corr_xy[mask])
+
+    def decorrelate(self, ax, ay):
+        """Each star's x and y rows made uncorrelated, their variances kept: ``(ax, (ay - k ax) / s)``.
+
+        ``ax, ay``: residuals (N,) or design rows (N, u) of x and y, any units (k = r sigma_y / sigma_x
+        is dimensionless, s = sqrt(1 - r^2)). Weighted by ``1/sigma_x^2, 1/sigma_y^2`` afterwards they
+        are whitened by the Cholesky factor of each star's covariance (module docstring). Without a
+        correlation the rows are returned as they are (the same objects).
+        """
+        if not self.correlated:
+            return ax, ay
+        r = self.corr_xy
+        k = r * self.sigma_y_um / self.sigma_x_um
+        s = np.sqrt(1.0 - r * r)
+        if np.ndim(ay) == 2:
+            k, s = k[:, None], s[:, None]
+        return ax, (ay - k * ax) / s
 
 
 @dataclass
@@ -63,9 +122,9 @@ class Fit:
     used: np.ndarray              # bool (N,): star kept
     vx_um: np.ndarray             # residual observed - computed, um, every star
     vy_um: np.ndarray
-    wx: np.ndarray                # standardised residuals (|w| > K_CRIT flagged)
-    wy: np.ndarray
-    rx: np.ndarray                # redundancy numbers (used stars; nan otherwise)
+    wx: np.ndarray                # standardised residuals (|w| > K_CRIT flagged); decorrelated components
+    wy: np.ndarray                # where corr_xy is given (module docstring)
+    rx: np.ndarray                # redundancy numbers (used stars; nan otherwise), of the same components
     ry: np.ndarray
     variance_factor: float
     sigma_ref_um: float
@@ -207,7 +266,7 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
     """
     sx_mm, sy_mm = obs.sigma_x_um[used] / 1000.0, obs.sigma_y_um[used] / 1000.0
     p = np.r_[1 / sx_mm**2, 1 / sy_mm**2]
-    sub = Observations(obs.x_mm[used], obs.y_mm[used], obs.sigma_x_um[used], obs.sigma_y_um[used], obs.e[used])
+    sub = obs.subset(used)
     params = np.array(params0, float)
     if prior is not None:
         Jp, yp, _ = _prior_rows(prior, len(params))
@@ -215,11 +274,13 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
 
     def residuals(par):
         x, y = model.project(par, sub.e, parity, R_cm, A_fixed, terms)
-        v = np.r_[sub.x_mm - x, sub.y_mm - y]
+        vx, vy = sub.decorrelate(sub.x_mm - x, sub.y_mm - y)
+        v = np.r_[vx, vy]
         return v if prior is None else np.r_[v, yp - Jp @ par]
 
     def design(par):
         _, _, Jx, Jy = _stack(sub, par, parity, R_cm, A_fixed, terms)
+        Jx, Jy = sub.decorrelate(Jx, Jy)
         return np.vstack([Jx, Jy] if prior is None else [Jx, Jy, Jp])
 
     def cost(par):
@@ -256,16 +317,19 @@ def gauss_newton(obs: Observations, used, params0, parity, R_cm, A_fixed=None, m
 def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=(), prior=None):
     """Residuals (um), redundancy numbers, variance factor and standardised residuals.
 
-    A prior's pseudo-observations count in v'Pv and in the degrees of freedom.
+    A prior's pseudo-observations count in v'Pv and in the degrees of freedom. The residuals returned are
+    observed - computed; the rest is of the decorrelated components (``Observations.decorrelate``).
     """
     x, y, Jx, Jy = _stack(obs, params, parity, R_cm, A_fixed, terms)
     sx, sy = obs.sigma_x_um / 1000.0, obs.sigma_y_um / 1000.0
     vx, vy = (obs.x_mm - x) * 1000.0, (obs.y_mm - y) * 1000.0
+    ux, uy = obs.decorrelate(vx, vy)
+    Jx, Jy = obs.decorrelate(Jx, Jy)
     hx = np.einsum("ij,jk,ik->i", Jx, Ninv, Jx) / sx**2
     hy = np.einsum("ij,jk,ik->i", Jy, Ninv, Jy) / sy**2
     n_par = len(params)
     dof = 2 * int(used.sum()) - n_par
-    vtpv = np.sum((vx[used] / obs.sigma_x_um[used]) ** 2 + (vy[used] / obs.sigma_y_um[used]) ** 2)
+    vtpv = np.sum((ux[used] / obs.sigma_x_um[used]) ** 2 + (uy[used] / obs.sigma_y_um[used]) ** 2)
     if prior is not None:
         Jp, yp, _ = _prior_rows(prior, n_par)
         r = yp - Jp @ params  # already whitened: dimensionless, like v/sigma of the stars
@@ -276,8 +340,8 @@ def _diagnostics(obs, params, Ninv, used, parity, R_cm, A_fixed, terms=(), prior
     # used stars: r = 1 - h; rejected ones are predicted, their residual variance grows: 1 + h
     rx = np.where(used, 1 - hx, 1 + hx)
     ry = np.where(used, 1 - hy, 1 + hy)
-    wx = vx / (obs.sigma_x_um * s * np.sqrt(np.clip(rx, 1e-9, None)))
-    wy = vy / (obs.sigma_y_um * s * np.sqrt(np.clip(ry, 1e-9, None)))
+    wx = ux / (obs.sigma_x_um * s * np.sqrt(np.clip(rx, 1e-9, None)))
+    wy = uy / (obs.sigma_y_um * s * np.sqrt(np.clip(ry, 1e-9, None)))
     return vx, vy, rx, ry, wx, wy, vf, dof
 
 
@@ -360,7 +424,7 @@ def systematic_covariance(obs: Observations, fit: Fit, A_cov) -> np.ndarray:
     u = fit.used
     full = np.r_[fit.params[:6], A, fit.params[6:]]
     Jx, Jy = model.jacobian(full, obs.e[u], fit.parity, fit.R_cm, None, fit.terms)
-    J = np.vstack([Jx, Jy])
+    J = np.vstack(obs.subset(u).decorrelate(Jx, Jy))
     p = np.r_[1 / obs.sigma_x_um[u] ** 2, 1 / obs.sigma_y_um[u] ** 2]
     a = np.arange(6, 6 + len(A))
     x = np.r_[np.arange(6), np.arange(6 + len(A), J.shape[1])]

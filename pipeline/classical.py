@@ -41,7 +41,8 @@ def classical_design(obs: adjust.Observations, fit: adjust.Fit, n_coeff: int):
     # x = x0 + xi (1 + (a1 + a3 rho^2 + ...)/1e4): d/da_k = xi rho^(2k) / 1e4
     cols_x = [xi * rho2**k / 1e4 for k in range(n_coeff)]
     cols_y = [fit.parity * eta * rho2**k / 1e4 for k in range(n_coeff)]
-    J = np.vstack([np.c_[Jx[:, :6], np.array(cols_x).T], np.c_[Jy[:, :6], np.array(cols_y).T]])
+    J = np.vstack(obs.subset(u).decorrelate(np.c_[Jx[:, :6], np.array(cols_x).T],
+                                            np.c_[Jy[:, :6], np.array(cols_y).T]))
     p = np.r_[1 / (obs.sigma_x_um[u] / 1000) ** 2, 1 / (obs.sigma_y_um[u] / 1000) ** 2]
     return J, p
 
@@ -105,18 +106,20 @@ def fit_fair(obs: adjust.Observations, fit: adjust.Fit, a1_um_per_cm: float, max
     params = np.r_[fit.params[:6], a[1:]]
     params[3] *= (1 + a[0] / 1e4) / (1 + a1_um_per_cm / 1e4)  # c takes the linear part the held a1 leaves
     p = np.r_[1 / (obs.sigma_x_um[u] / 1000) ** 2, 1 / (obs.sigma_y_um[u] / 1000) ** 2]
-    obs_xy = np.r_[obs.x_mm[u], obs.y_mm[u]]
-    for _ in range(max_iter):
+    sub = obs.subset(u)  # the decorrelated rows of the plate's own adjustment (correlated images)
+
+    def rows(params):
         x, y, Jx, Jy = fair_model(params, e, fit.parity, a1_um_per_cm)
-        J = np.vstack([Jx, Jy])
-        dx, Ninv = adjust._normal_solve(J, p, obs_xy - np.r_[x, y])
+        return x, y, np.vstack(sub.decorrelate(Jx, Jy)), np.r_[sub.decorrelate(sub.x_mm - x, sub.y_mm - y)]
+
+    for _ in range(max_iter):
+        x, y, J, v = rows(params)
+        dx, Ninv = adjust._normal_solve(J, p, v)
         params = params + dx
         if np.all(np.abs(dx) <= 1e-12 * np.maximum(1.0, np.abs(params))):
             break
-    x, y, Jx, Jy = fair_model(params, e, fit.parity, a1_um_per_cm)
-    J = np.vstack([Jx, Jy])
+    x, y, J, v = rows(params)
     _, Ninv = adjust._normal_solve(J, p, np.zeros(len(p)))
-    v = obs_xy - np.r_[x, y]
     vf = float(v @ (p * v)) / (len(p) - len(params))
     return params, vf * Ninv, x, y, J, p
 
@@ -143,7 +146,7 @@ def compare_forms(obs: adjust.Observations, fit: adjust.Fit, a1_held=None, a1_so
     u = fit.used
     Jx, Jy = model.jacobian(fit.params, obs.e[u], fit.parity, fit.R_cm, None, fit.terms)
     p = np.r_[1 / (obs.sigma_x_um[u] / 1000) ** 2, 1 / (obs.sigma_y_um[u] / 1000) ** 2]
-    N_dec, _ = _scaled_normal(np.vstack([Jx, Jy]), p)
+    N_dec, _ = _scaled_normal(np.vstack(obs.subset(u).decorrelate(Jx, Jy)), p)
     dec = _summary(N_dec, list(fit.names))
     n_a = fit.layout.n_distortion + 1
     J, p = classical_design(obs, fit, n_a)

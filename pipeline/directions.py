@@ -307,7 +307,7 @@ def joint_covariance(fit, obs, fixed) -> dict:
         idx_p = np.setdiff1d(np.arange(len(values)), idx_A)
         u = fit.used
         Jx, Jy = model.jacobian(values, obs.e[u], fit.parity, fit.R_cm, None, terms)
-        J = np.r_[Jx, Jy]
+        J = np.r_[obs.subset(u).decorrelate(Jx, Jy)]  # the fit's own weights (correlated images: whitened)
         w = 1.0 / (np.r_[obs.sigma_x_um[u], obs.sigma_y_um[u]] / 1000.0) ** 2
         Jp, JA = J[:, idx_p], J[:, idx_A]
         N = Jp.T @ (Jp * w[:, None])

@@ -23,6 +23,19 @@ sigma_i^2 r_i``). The standard errors of the components come from the
 inverse of the REML information ``S_kl = 1/2 sum_i w_i^2 T_k,i T_l,i r_i^2``
 (the diagonal part of ``tr(W T_k W Q_vv W T_l W Q_vv)``).
 
+Correlated formal errors (a dash: ``corr_xy``) are modelled as each star's
+covariance ``Sigma_i = s_floor^2 I + k^2 C_i`` (an isotropic, uncorrelated
+floor; the formal part keeps its correlation), so the model's correlation is
+``k^2 r sx sy / (sx_m sy_m)``. The estimator is then the same fixed point
+with 2x2 blocks, ``W_i = Sigma_i^-1`` and ``Q_i`` the star's block of
+``Q_vv``:
+
+    theta_k <- theta_k * sum_i v_i' W_i T_k,i W_i v_i / sum_i tr(W_i T_k,i W_i Q_i),
+
+``T_1,i = I``, ``T_2,i = C_i``, information ``S_kl = 1/2 sum_i tr(W_i T_k,i
+W_i Q_i W_i T_l,i W_i Q_i)``. At the fixed point ``v'Wv = tr(W Q_vv) = n - u``:
+the adjustment with the model's covariance has a variance factor of 1.
+
 The formal errors stay beside the model (``sigma_x_um`` of the star table);
 the adjustment is repeated with the model's errors. A per-plate estimate
 makes the plate's variance factor ~1 by construction: what it then tests is
@@ -61,6 +74,12 @@ class ErrorModel:
         s = np.asarray(sigma_formal_um, float)
         return np.sqrt(self.s_floor_um**2 + self.k**2 * s**2)
 
+    def correlation(self, sigma_x_um, sigma_y_um, corr_xy) -> np.ndarray:
+        """Correlation of the modelled x and y errors of images with these formal sigmas (um) and
+        correlation: the covariance ``s_floor^2 I + k^2 C_formal`` (the floor uncorrelated)."""
+        sx, sy = np.asarray(sigma_x_um, float), np.asarray(sigma_y_um, float)
+        return self.k**2 * np.asarray(corr_xy, float) * sx * sy / (self.sigma_um(sx) * self.sigma_um(sy))
+
     def to_dict(self) -> dict:
         return {"model": MODEL, "source": self.source, "s_floor_um": self.s_floor_um,
                 "s_floor_std_um": self.s_floor_std_um, "k": self.k, "k_std": self.k_std,
@@ -68,8 +87,8 @@ class ErrorModel:
                 "converged": self.converged, "notes": list(self.notes)}
 
 
-def estimate_components(v_um, sigma_formal_um, design_um, *, max_iter: int = 200, tol: float = 1e-8,
-                        min_spread: float = 0.15) -> ErrorModel:
+def estimate_components(v_um, sigma_formal_um, design_um, corr_xy=None, *, max_iter: int = 200,
+                        tol: float = 1e-8, min_spread: float = 0.15) -> ErrorModel:
     """Estimate ``s_floor`` and ``k`` from residuals of a least-squares adjustment.
 
     Parameters
@@ -77,6 +96,7 @@ def estimate_components(v_um, sigma_formal_um, design_um, *, max_iter: int = 200
     v_um : (n,) residuals observed - computed at the solution, um (x and y stacked).
     sigma_formal_um : (n,) formal standard errors of the same observations, um.
     design_um : (n, u) partial derivatives of the computed observations by the unknowns, um per unit.
+    corr_xy : (n/2,) correlation of the formal errors of each star's x (row i) and y (row n/2 + i), or None.
     max_iter, tol : iterations of the fixed point at most, and the relative change that stops it.
     min_spread : below this coefficient of variation of ``sigma_formal^2`` the two components cannot be
         told apart (all stars alike): ``k`` alone is estimated, the floor set to 0 (noted).
@@ -103,6 +123,16 @@ def estimate_components(v_um, sigma_formal_um, design_um, *, max_iter: int = 200
     theta[0] = np.mean(s2) if two else 1.0
     if two:
         theta = np.array([0.5 * np.mean(s2), 0.5])
+    if corr_xy is not None:
+        theta, S, redundancy, it, converged = _fixed_point_blocks(l, A, _formal_blocks(sigma_formal_um, corr_xy),
+                                                                  theta, two, max_iter, tol)
+    else:
+        theta, S, redundancy, it, converged = _fixed_point(l, A, T, theta, max_iter, tol)
+    return _components(theta, S, two, notes, n, redundancy, it, converged)
+
+
+def _fixed_point(l, A, T, theta, max_iter, tol):
+    """Förstner's fixed point for uncorrelated observations: (theta, information S, redundancy, it, converged)."""
     converged = False
     for it in range(1, max_iter + 1):
         var = T @ theta
@@ -127,6 +157,60 @@ def estimate_components(v_um, sigma_formal_um, design_um, *, max_iter: int = 200
     h = np.einsum("ij,jk,ik->i", A, np.linalg.inv(A.T @ A_w), A) * w
     r = 1.0 - h
     S = 0.5 * np.einsum("ik,il->kl", (w * r)[:, None] * T, (w * r)[:, None] * T)
+    return theta, S, float(r.sum()), it, converged
+
+
+def _formal_blocks(sigma_formal_um, corr_xy):
+    """Formal covariances (m, 2, 2), um^2, of the stars whose x then y errors are ``sigma_formal_um``."""
+    s = np.asarray(sigma_formal_um, float)
+    m = len(s) // 2
+    r = np.asarray(corr_xy, float)
+    if len(s) != 2 * m or r.shape != (m,):
+        raise ValueError(f"corr_xy of shape {r.shape} for {len(s)} stacked observations")
+    C = np.empty((m, 2, 2))
+    C[:, 0, 0], C[:, 1, 1] = s[:m] ** 2, s[m:] ** 2
+    C[:, 0, 1] = C[:, 1, 0] = r * s[:m] * s[m:]
+    return C
+
+
+def _fixed_point_blocks(l, A, C, theta, two, max_iter, tol):
+    """The fixed point with each star's 2x2 covariance ``theta_1 I + theta_2 C_i`` (``theta C_i`` alone
+    when not ``two``); same returns as ``_fixed_point``."""
+    m = len(C)
+    Ts = ([np.broadcast_to(np.eye(2), C.shape)] if two else []) + [C]
+    Ab = np.stack([A[:m], A[m:]], axis=1)                       # (m, 2, u): star i's x and y rows
+    lb = np.c_[l[:m], l[m:]]
+
+    def state(theta):
+        Sig = sum(t * T for t, T in zip(theta, Ts))
+        W = Sig[:, ::-1, ::-1] * np.array([[1.0, -1.0], [-1.0, 1.0]])   # the 2x2 inverses, written out
+        W /= (Sig[:, 0, 0] * Sig[:, 1, 1] - Sig[:, 0, 1] * Sig[:, 1, 0])[:, None, None]
+        WA = W @ Ab
+        Ninv = np.linalg.inv(Ab.reshape(-1, Ab.shape[2]).T @ WA.reshape(-1, Ab.shape[2]))
+        v = lb - Ab @ (Ninv @ (WA.reshape(-1, Ab.shape[2]).T @ lb.ravel()))
+        WQ = W @ (Sig - (Ab @ Ninv) @ Ab.transpose(0, 2, 1))   # W_i Q_i, Q_i star i's block of Q_vv
+        return W, v, WQ
+
+    converged = False
+    for it in range(1, max_iter + 1):
+        W, v, WQ = state(theta)
+        Wv = np.einsum("iab,ib->ia", W, v)
+        num = np.array([np.einsum("ia,iab,ib->", Wv, T, Wv) for T in Ts])
+        den = np.array([np.einsum("iab,iba->", W @ T, WQ) for T in Ts])
+        new = theta * num / den
+        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * np.max(np.abs(theta))))
+        theta = new
+        if done:
+            converged = True
+            break
+    W, v, WQ = state(theta)
+    M = [W @ T @ WQ for T in Ts]
+    S = 0.5 * np.array([[np.einsum("iab,iba->", Mk, Ml) for Ml in M] for Mk in M])
+    return theta, S, float(np.einsum("iaa->", WQ)), it, converged
+
+
+def _components(theta, S, two, notes, n, redundancy, it, converged) -> ErrorModel:
+    """The ErrorModel of the fixed point's components and their information matrix."""
     try:
         cov = np.linalg.inv(S)
     except np.linalg.LinAlgError:
@@ -147,11 +231,12 @@ def estimate_components(v_um, sigma_formal_um, design_um, *, max_iter: int = 200
     if two and s_floor < 2.0 * (s_floor_std if np.isfinite(s_floor_std) else 0.0):
         notes.append("floor not significant (< 2 std)")
     return ErrorModel(s_floor_um=s_floor, k=k, s_floor_std_um=float(s_floor_std), k_std=float(k_std), n_obs=n,
-                      redundancy=float(r.sum()), iterations=it, converged=converged, source="plate", notes=notes)
+                      redundancy=redundancy, iterations=it, converged=converged, source="plate", notes=notes)
 
 
 def plate_design(obs, fit):
-    """Residuals (um), formal errors (um) and design matrix (um per unit) of a fit's used stars, x then y."""
+    """Residuals (um), formal errors (um), design matrix (um per unit) of a fit's used stars, x then y, and
+    their correlations (None when uncorrelated): ``estimate_components``'s arguments."""
     from pipeline import adjust
 
     _, _, Jx, Jy = adjust._stack(obs, fit.params, fit.parity, fit.R_cm, fit.A_fixed, fit.terms)
@@ -159,14 +244,22 @@ def plate_design(obs, fit):
     v = np.r_[fit.vx_um[u], fit.vy_um[u]]
     s = np.r_[obs.sigma_x_um[u], obs.sigma_y_um[u]]
     A = np.r_[Jx[u], Jy[u]] * 1000.0
-    return v, s, A
+    return v, s, A, (obs.corr_xy[u] if obs.correlated else None)
 
 
 def with_sigmas(obs, sigma_x_um, sigma_y_um):
-    """A copy of the observations with other standard errors."""
+    """A copy of the observations with other standard errors (the correlation kept)."""
     import dataclasses
 
     return dataclasses.replace(obs, sigma_x_um=np.asarray(sigma_x_um, float), sigma_y_um=np.asarray(sigma_y_um, float))
+
+
+def modelled(obs, em: ErrorModel):
+    """A copy of the observations (formal errors) with the errors of the model ``em``, correlation included."""
+    out = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
+    if obs.corr_xy is not None:
+        out.corr_xy = em.correlation(obs.sigma_x_um, obs.sigma_y_um, obs.corr_xy)
+    return out
 
 
 def from_config(d: dict | None) -> ErrorModel | None:
@@ -184,6 +277,7 @@ def phase_bias(v_um, sigma_um, phase):
     ``phase``: measured position minus the nearest pixel centre, px (-0.5..0.5), stacked like ``v_um``.
     On undersampled images a Gaussian centroid is pulled toward or away from the pixel centre
     (bench/pixel_phase.py); the sine is the first Fourier term of that periodic error, odd in the phase."""
+    # each coordinate on its own (a correlation with the other one leaves ``a`` unbiased, only less precise)
     v = np.asarray(v_um, float)
     w = 1.0 / np.asarray(sigma_um, float) ** 2
     sn = np.sin(2.0 * np.pi * np.asarray(phase, float))
@@ -241,7 +335,7 @@ def refit_with_model(obs, result, adjust_fn, *, camera_model: ErrorModel | None 
     em = camera_model
     obs_m = obs
     if em is not None:
-        obs_m = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
+        obs_m = modelled(obs, em)
         result = adjust_fn(obs_m)
         fit = result[0]
     else:
@@ -252,7 +346,7 @@ def refit_with_model(obs, result, adjust_fn, *, camera_model: ErrorModel | None 
             em = estimate_components(*plate_design(obs, fit))
             if prev is not None:
                 em.iterations += prev.iterations
-            obs_m = with_sigmas(obs, em.sigma_um(obs.sigma_x_um), em.sigma_um(obs.sigma_y_um))
+            obs_m = modelled(obs, em)
             result = adjust_fn(obs_m)
             fit = result[0]
             if prev is not None and abs(em.k - prev.k) < 0.02 * max(em.k, 1e-9) and \

@@ -115,9 +115,9 @@ def _plate_system(pd: PlateData, own, A, R_cm):
     params = np.r_[own, A]
     o = pd.obs
     x, y = model.project(params, o.e, pd.parity, R_cm)
-    Jx, Jy = model.jacobian(params, o.e, pd.parity, R_cm)
+    Jx, Jy = o.decorrelate(*model.jacobian(params, o.e, pd.parity, R_cm))  # correlated images: whitened
     px, py = 1e6 / o.sigma_x_um**2, 1e6 / o.sigma_y_um**2       # 1/mm^2
-    vx, vy = o.x_mm - x, o.y_mm - y
+    vx, vy = o.decorrelate(o.x_mm - x, o.y_mm - y)
     N = Jx.T @ (Jx * px[:, None]) + Jy.T @ (Jy * py[:, None])
     b = Jx.T @ (px * vx) + Jy.T @ (py * vy)
     vtpv = float(vx @ (px * vx) + vy @ (py * vy))
@@ -127,7 +127,8 @@ def _plate_system(pd: PlateData, own, A, R_cm):
 def _cost(pd: PlateData, own, A, R_cm) -> float:
     x, y = model.project(np.r_[own, A], pd.obs.e, pd.parity, R_cm)
     o = pd.obs
-    return float(np.sum(((o.x_mm - x) * 1000 / o.sigma_x_um) ** 2 + ((o.y_mm - y) * 1000 / o.sigma_y_um) ** 2))
+    vx, vy = o.decorrelate(o.x_mm - x, o.y_mm - y)
+    return float(np.sum((vx * 1000 / o.sigma_x_um) ** 2 + (vy * 1000 / o.sigma_y_um) ** 2))
 
 
 def _scaled_cho(N, what):
@@ -268,8 +269,13 @@ def plate_data_from_stars(solution: dict, stars) -> PlateData:
     col = {c: np.asarray(stars[c], float)[used] for c in need[:-1]}
     if not np.all(np.isfinite(col["az_deg"]) & np.isfinite(col["alt_deg"])):
         raise PipelineError(f"stars of plate {solution['plate']}: a used star has no observed direction")
-    obs = adjust.Observations(col["x_mm"], col["y_mm"], col["sigma_x_um"], col["sigma_y_um"],
-                              np.asarray(enu_vectors(col["az_deg"], col["alt_deg"]), float))
+    # the formal errors and their correlation (elongated images), as sigma_x_um, sigma_y_um are
+    corr = np.asarray(stars["corr_xy"], float)[used] if "corr_xy" in stars.colnames else None
+    try:
+        obs = adjust.Observations(col["x_mm"], col["y_mm"], col["sigma_x_um"], col["sigma_y_um"],
+                                  np.asarray(enu_vectors(col["az_deg"], col["alt_deg"]), float), corr)
+    except ValueError as exc:
+        raise PipelineError(f"stars of plate {solution['plate']}: {exc}") from None
     return PlateData(solution["plate"], obs, int(solution["axis"]["parity"]), start_parameters(solution))
 
 

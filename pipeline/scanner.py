@@ -175,6 +175,8 @@ def residuals_of(stars):
     if "matched" in names:
         use &= np.asarray(stars["matched"], dtype=bool)
     cols = [np.asarray(stars[c], dtype=float)[use] for c in ("x_mm", "y_mm", "vx_um", "vy_um")]
+    # corr_xy (elongated images) is not needed: the pattern is fitted to one coordinate's residuals, whose
+    # variance is that coordinate's sigma^2 whatever its correlation with the other
     for c in ("sigma_x_um", "sigma_y_um"):
         cols.append(np.asarray(stars[c], dtype=float)[use] if c in names else np.ones(use.sum()))
     return tuple(cols)

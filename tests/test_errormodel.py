@@ -111,3 +111,45 @@ def test_pixel_phase_amplitude_and_its_error():
     assert np.median(std) == pytest.approx(a.std(), rel=0.15)
     a0, _, t0 = errormodel.phase_bias(np.zeros(10) + 1e-9, np.ones(10), np.zeros(10))
     assert a0 == 0.0 and t0 == 0.0
+
+
+def test_components_of_correlated_errors_recovered_and_honest():
+    """Elongated images (formal ellipses up to 4:1 at any angle, corr_xy): the block estimator recovers the
+    floor and k with honest errors, and at its fixed point the model's covariance gives v'Wv = n - u."""
+    rng = np.random.default_rng(11)
+    m, u = 250, 8
+    A = rng.normal(0, 1, (2 * m, u))
+    th, along = rng.uniform(0, np.pi, m), rng.uniform(0.2, 2.0, m)
+    across = along * rng.uniform(0.25, 1.0, m)
+    c, s_ = np.cos(th), np.sin(th)
+    C = np.empty((m, 2, 2))
+    C[:, 0, 0], C[:, 1, 1] = (along * c) ** 2 + (across * s_) ** 2, (along * s_) ** 2 + (across * c) ** 2
+    C[:, 0, 1] = C[:, 1, 0] = (along**2 - across**2) * c * s_
+    sx, sy = np.sqrt(C[:, 0, 0]), np.sqrt(C[:, 1, 1])
+    r = C[:, 0, 1] / (sx * sy)
+    floor, k = 0.4, 1.6
+    L = np.linalg.cholesky(floor**2 * np.eye(2) + k**2 * C)
+    s = np.r_[sx, sy]
+    est = []
+    for _ in range(50):
+        noise = np.einsum("iab,ib->ia", L, rng.standard_normal((m, 2)))
+        y = A @ rng.normal(0, 1, u) + np.r_[noise[:, 0], noise[:, 1]]
+        x, *_ = np.linalg.lstsq(A / s[:, None], y / s, rcond=None)
+        em = errormodel.estimate_components(y - A @ x, s, A, r)
+        assert em.converged
+        est.append((em.s_floor_um, em.k, em.s_floor_std_um, em.k_std))
+    est = np.array(est)
+    n = len(est)
+    assert abs(est[:, 0].mean() - floor) < 3 * est[:, 0].std() / np.sqrt(n) + 0.01
+    assert abs(est[:, 1].mean() - k) < 3 * est[:, 1].std() / np.sqrt(n) + 0.005
+    assert np.median(est[:, 2]) == pytest.approx(est[:, 0].std(), rel=0.35)
+    assert np.median(est[:, 3]) == pytest.approx(est[:, 1].std(), rel=0.35)
+    # the fixed point: the last sample's model makes the variance factor of the correlated adjustment 1
+    Sig = em.s_floor_um**2 * np.eye(2) + em.k**2 * C
+    W = np.zeros((2 * m, 2 * m))
+    i = np.arange(m)
+    Wi = np.linalg.inv(Sig)
+    W[i, i], W[m + i, m + i], W[i, m + i], W[m + i, i] = Wi[:, 0, 0], Wi[:, 1, 1], Wi[:, 0, 1], Wi[:, 1, 0]
+    v = y - A @ np.linalg.solve(A.T @ W @ A, A.T @ W @ y)
+    assert v @ W @ v == pytest.approx(2 * m - u, rel=1e-6)
+    assert em.redundancy == pytest.approx(2 * m - u, rel=1e-9)

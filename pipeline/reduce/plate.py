@@ -119,7 +119,8 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     det = usable[ident.det_index]
     obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
                               np.asarray(stars["sigma_x_um"], float)[det],
-                              np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
+                              np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index],
+                              _correlation(stars, det, meta.source))
     cert = _certificate(cam)
     if fixed is None and cert is not None and cert["use"] == "fixed":
         fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
@@ -146,6 +147,9 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         table[col] = np.full(len(table), np.nan)   # the errors the adjustment used (sigma_x_um: formal)
         table[col][det] = s
         table[col].unit = "um"
+    if obs.corr_xy is not None:                    # and their correlation (corr_xy: formal)
+        table["corr_model_xy"] = np.full(len(table), np.nan)
+        table["corr_model_xy"][det] = obs.corr_xy
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["distortion"]["selection"] = selection
     if fixed is not None and fixed.get("A_cov") is not None:
@@ -171,6 +175,16 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution.setdefault("warnings", [])
     solution["status"] = solution_status(solution)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
+
+
+def _correlation(stars, det, source):
+    """``corr_xy`` of the identified stars (elongated images: a fixed camera's dashes), or None."""
+    if "corr_xy" not in stars.colnames:
+        return None
+    r = np.asarray(stars["corr_xy"], float)[det]
+    if not np.all(np.abs(r) < 1):
+        raise PlateError(source, "column corr_xy must lie strictly between -1 and 1 for every identified star")
+    return r
 
 
 def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):

@@ -120,7 +120,8 @@ def _result_table(stars, det, ident, sub, obs_places, fit, obs) -> Table:
     for col, unit in units.items():
         t[col].unit = unit
     t.meta["description"] = ("every measured star: matched to the catalogue (catalog_id >= 0) or not; "
-                             "residuals observed - computed; wx, wy standardised residuals; "
+                             "residuals observed - computed; wx, wy standardised residuals (with corr_xy: of the decorrelated "
+                             "components x and y - k x, whose weights weight_x, weight_y are; docs/adjustment.md); "
                              "rejected: removed by data snooping")
     return t
 

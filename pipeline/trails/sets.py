@@ -13,7 +13,8 @@ lens and the plate did not change).
 
 The adjustment is Gauss-Newton on the partial derivatives of
 :func:`pipeline.model.jacobian`, its orientation columns routed to each
-set's own three unknowns; it starts from, and keeps the images and the degree
+set's own three unknowns, the images' correlated errors (``corr_xy``)
+decorrelated as in :mod:`pipeline.adjust`; it starts from, and keeps the images and the degree
 of, the single-orientation reduction (its data snooping and degree choice).
 The difference of each set's orientation from the first one's is tested
 jointly (chi-square, 3 dof): a significant one says the camera moved.
@@ -67,32 +68,35 @@ def fit_orientation_sets(obs, sets, params0, parity, R_cm, *, used=None, A_fixed
         return np.r_[x[N_ORIENT * k:N_ORIENT * (k + 1)], x[N_ORIENT * K:]]
 
     def residuals_and_design():
-        rows_v, rows_A, rows_w = [], [], []
+        """Rows of every set: residuals (mm, decorrelated like adjust's), design, weights, plain residuals."""
+        rows_v, rows_A, rows_w, rows_raw = [], [], [], []
         for k in range(K):
             sel = used & (sets == k)
             if not sel.any():
                 continue
             p = params_of(k)
-            e = obs.e[sel]
-            xc, yc = model.project(p, e, parity, R_cm, A_fixed, terms)
-            jx, jy = model.jacobian(p, e, parity, R_cm, A_fixed, terms)
-            for v, J, s in ((obs.x_mm[sel] - xc, jx, sx[sel]), (obs.y_mm[sel] - yc, jy, sy[sel])):
+            sub = obs.subset(sel)
+            xc, yc = model.project(p, sub.e, parity, R_cm, A_fixed, terms)
+            jx, jy = model.jacobian(p, sub.e, parity, R_cm, A_fixed, terms)
+            raw = (sub.x_mm - xc, sub.y_mm - yc)
+            for v, J, s in zip(sub.decorrelate(*raw), sub.decorrelate(jx, jy), (sx[sel], sy[sel])):
                 A = np.zeros((len(v), N_ORIENT * K + n_common))
                 A[:, N_ORIENT * k:N_ORIENT * (k + 1)] = J[:, :N_ORIENT]
                 A[:, N_ORIENT * K:] = J[:, N_ORIENT:]
                 rows_v.append(v)
                 rows_A.append(A)
                 rows_w.append(1.0 / s**2)
-        return np.concatenate(rows_v), np.vstack(rows_A), np.concatenate(rows_w)
+            rows_raw.extend(raw)
+        return np.concatenate(rows_v), np.vstack(rows_A), np.concatenate(rows_w), np.concatenate(rows_raw)
 
     for _ in range(n_iter):
-        v, A, w = residuals_and_design()
+        v, A, w, _ = residuals_and_design()
         N = A.T @ (A * w[:, None])
         dx = np.linalg.solve(N, A.T @ (w * v))
         x = x + dx
         if np.max(np.abs(dx)) < tol:
             break
-    v, A, w = residuals_and_design()
+    v, A, w, raw = residuals_and_design()
     N = A.T @ (A * w[:, None])
     dof = len(v) - len(x)
     vf = float(np.sum(w * v * v) / dof)
@@ -123,6 +127,6 @@ def fit_orientation_sets(obs, sets, params0, parity, R_cm, *, used=None, A_fixed
     for i, name in enumerate(names[N_ORIENT:]):
         j = N_ORIENT * K + i
         common[name] = {"value": float(x[j]), "std": float(std[j]), "unit": model.parameter_unit(name)}
-    vv = v * 1000.0
+    vv = raw * 1000.0
     return {"n_sets": K, "sets": out_sets, "common": common, "variance_factor": vf, "dof": int(dof),
             "rms_um": float(np.sqrt(np.mean(vv**2))), "difference_test": tests}
