@@ -131,10 +131,22 @@ def estimate_components(v_um, sigma_formal_um, design_um, corr_xy=None, *, max_i
     return _components(theta, S, two, notes, n, redundancy, it, converged)
 
 
+def _iterate(ratio, theta, max_iter, tol):
+    """``theta_k <- theta_k num_k / den_k`` (``ratio(theta) -> (num, den)``) until it changes by less than
+    ``tol`` relative: (theta, iterations, converged)."""
+    for it in range(1, max_iter + 1):
+        num, den = ratio(theta)
+        new = theta * num / den
+        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * np.max(np.abs(theta))))
+        theta = new
+        if done:
+            return theta, it, True
+    return theta, max_iter, False
+
+
 def _fixed_point(l, A, T, theta, max_iter, tol):
     """Förstner's fixed point for uncorrelated observations: (theta, information S, redundancy, it, converged)."""
-    converged = False
-    for it in range(1, max_iter + 1):
+    def ratio(theta):
         var = T @ theta
         w = 1.0 / var
         Aw = A * w[:, None]
@@ -143,14 +155,9 @@ def _fixed_point(l, A, T, theta, max_iter, tol):
         v = l - A @ (Ninv @ (Aw.T @ l))
         h = np.einsum("ij,jk,ik->i", A, Ninv, A) * w           # hat-matrix diagonal
         r = 1.0 - h                                             # redundancy numbers
-        num = (w**2 * v**2) @ T
-        den = (w * r) @ T
-        new = theta * num / den
-        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * np.max(np.abs(theta))))
-        theta = new
-        if done:
-            converged = True
-            break
+        return (w**2 * v**2) @ T, (w * r) @ T
+
+    theta, it, converged = _iterate(ratio, theta, max_iter, tol)
     var = T @ theta
     w = 1.0 / var
     A_w = A * w[:, None]
@@ -191,18 +198,13 @@ def _fixed_point_blocks(l, A, C, theta, two, max_iter, tol):
         WQ = W @ (Sig - (Ab @ Ninv) @ Ab.transpose(0, 2, 1))   # W_i Q_i, Q_i star i's block of Q_vv
         return W, v, WQ
 
-    converged = False
-    for it in range(1, max_iter + 1):
+    def ratio(theta):
         W, v, WQ = state(theta)
         Wv = np.einsum("iab,ib->ia", W, v)
-        num = np.array([np.einsum("ia,iab,ib->", Wv, T, Wv) for T in Ts])
-        den = np.array([np.einsum("iab,iba->", W @ T, WQ) for T in Ts])
-        new = theta * num / den
-        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * np.max(np.abs(theta))))
-        theta = new
-        if done:
-            converged = True
-            break
+        return (np.array([np.einsum("ia,iab,ib->", Wv, T, Wv) for T in Ts]),
+                np.array([np.einsum("iab,iba->", W @ T, WQ) for T in Ts]))
+
+    theta, it, converged = _iterate(ratio, theta, max_iter, tol)
     W, v, WQ = state(theta)
     M = [W @ T @ WQ for T in Ts]
     S = 0.5 * np.array([[np.einsum("iab,iba->", Mk, Ml) for Ml in M] for Mk in M])

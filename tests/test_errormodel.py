@@ -12,25 +12,30 @@ def _problem(rng, n=300, u=8):
     return A, s_formal
 
 
+def _monte_carlo(A, s, noise, rng, n, floor, k, rel, corr=None):
+    """Estimates of n problems y = A x + noise(), fitted with the formal errors s: unbiased within the Monte
+    Carlo's own error, and the reported standard errors match the scatter within ``rel``."""
+    est = []
+    for _ in range(n):
+        y = A @ rng.normal(0, 1, A.shape[1]) + noise()
+        x, *_ = np.linalg.lstsq(A / s[:, None], y / s, rcond=None)
+        em = errormodel.estimate_components(y - A @ x, s, A, corr)
+        assert em.converged
+        est.append((em.s_floor_um, em.k, em.s_floor_std_um, em.k_std))
+    est = np.array(est)
+    assert abs(est[:, 0].mean() - floor) < 3 * est[:, 0].std() / np.sqrt(n) + 0.01
+    assert abs(est[:, 1].mean() - k) < 3 * est[:, 1].std() / np.sqrt(n) + 0.005
+    assert np.median(est[:, 2]) == pytest.approx(est[:, 0].std(), rel=rel)
+    assert np.median(est[:, 3]) == pytest.approx(est[:, 1].std(), rel=rel)
+    return y, em
+
+
 def test_components_recovered_and_their_errors_honest():
     rng = np.random.default_rng(5)
     A, s = _problem(rng)
     floor, k = 0.4, 1.6
     sig = np.sqrt(floor**2 + k**2 * s**2)
-    est = []
-    for _ in range(150):
-        y = A @ rng.normal(0, 1, A.shape[1]) + rng.normal(0, sig)
-        x, *_ = np.linalg.lstsq(A / s[:, None], y / s, rcond=None)
-        em = errormodel.estimate_components(y - A @ x, s, A)
-        assert em.converged
-        est.append((em.s_floor_um, em.k, em.s_floor_std_um, em.k_std))
-    est = np.array(est)
-    n = len(est)
-    # unbiased within the Monte Carlo's own error, and the reported standard errors match the scatter
-    assert abs(est[:, 0].mean() - floor) < 3 * est[:, 0].std() / np.sqrt(n) + 0.01
-    assert abs(est[:, 1].mean() - k) < 3 * est[:, 1].std() / np.sqrt(n) + 0.005
-    assert np.median(est[:, 2]) == pytest.approx(est[:, 0].std(), rel=0.25)
-    assert np.median(est[:, 3]) == pytest.approx(est[:, 1].std(), rel=0.25)
+    _monte_carlo(A, s, lambda: rng.normal(0, sig), rng, 150, floor, k, rel=0.25)
 
 
 def test_equal_formal_errors_give_k_alone():
@@ -130,20 +135,12 @@ def test_components_of_correlated_errors_recovered_and_honest():
     floor, k = 0.4, 1.6
     L = np.linalg.cholesky(floor**2 * np.eye(2) + k**2 * C)
     s = np.r_[sx, sy]
-    est = []
-    for _ in range(50):
-        noise = np.einsum("iab,ib->ia", L, rng.standard_normal((m, 2)))
-        y = A @ rng.normal(0, 1, u) + np.r_[noise[:, 0], noise[:, 1]]
-        x, *_ = np.linalg.lstsq(A / s[:, None], y / s, rcond=None)
-        em = errormodel.estimate_components(y - A @ x, s, A, r)
-        assert em.converged
-        est.append((em.s_floor_um, em.k, em.s_floor_std_um, em.k_std))
-    est = np.array(est)
-    n = len(est)
-    assert abs(est[:, 0].mean() - floor) < 3 * est[:, 0].std() / np.sqrt(n) + 0.01
-    assert abs(est[:, 1].mean() - k) < 3 * est[:, 1].std() / np.sqrt(n) + 0.005
-    assert np.median(est[:, 2]) == pytest.approx(est[:, 0].std(), rel=0.35)
-    assert np.median(est[:, 3]) == pytest.approx(est[:, 1].std(), rel=0.35)
+
+    def noise():
+        n = np.einsum("iab,ib->ia", L, rng.standard_normal((m, 2)))
+        return np.r_[n[:, 0], n[:, 1]]
+
+    y, em = _monte_carlo(A, s, noise, rng, 50, floor, k, rel=0.35, corr=r)
     # the fixed point: the last sample's model makes the variance factor of the correlated adjustment 1
     Sig = em.s_floor_um**2 * np.eye(2) + em.k**2 * C
     W = np.zeros((2 * m, 2 * m))
