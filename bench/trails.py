@@ -11,12 +11,14 @@ the FITS file, so its peak resident memory (``ru_maxrss``) is its own:
 * ``trails``: ``pipeline.trails.scan_dashes`` (detection of the dashes, the
   trails, the opening of each dash) and then the whole reduction
   (``reduce_plate``: identification on the trails, adjustment with every image
-  at its own epoch);
+  at its own epoch, every dash placed by the adjusted plate, adjustment again);
 * ``point detection``: ``pipeline.detect.detect_stars`` on the same scan
   (what a point-image plate costs to detect; it does not know dashes).
 
-It prints the counts (dashes detected, assigned, left out; trails), the
-check of every assigned dash against the truth, and the ratios.
+It prints the counts (dashes detected, assigned, left out; trails) of the
+geometric assignment alone and of the reduction's final one, the check of
+every assigned dash against the truth (right: a true dash of that opening
+within 0.1 mm), and the ratios.
 """
 from __future__ import annotations
 
@@ -67,11 +69,14 @@ def _run_trails(path, q):
     t_detect = time.perf_counter() - t0
     red = reduce_plate(path, camera=str(OUT / "bc4-bench.yaml"))
     st = red.solution["trails"]
+    fin = red.stars
     q.put({"seconds_dashes_assigned": t_detect, "seconds_total": time.perf_counter() - t0,
            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-           "n_dashes": len(t), "status": {k: int(v) for k, v in zip(*np.unique(t["assignment"], return_counts=True))},
+           "n_dashes": len(t), "status": {str(k): int(v) for k, v in zip(*np.unique(t["assignment"], return_counts=True))},
            "x": np.asarray(t["x_mm"]).tolist(), "y": np.asarray(t["y_mm"]).tolist(),
-           "opening": np.asarray(t["opening"]).tolist(), "n_trails": st["n_trails"], "n_used": red.solution["n_used"],
+           "opening": np.asarray(t["opening"]).tolist(), "final_opening": np.asarray(fin["opening"]).tolist(),
+           "final_status": {str(k): int(v) for k, v in zip(*np.unique(fin["assignment"], return_counts=True))},
+           "opening_check": st.get("opening_check"), "n_trails": st["n_trails"], "n_used": red.solution["n_used"],
            "rms_um": red.solution["rms_um"], "degree": red.solution["distortion"]["degree"]})
 
 
@@ -131,12 +136,17 @@ def main(argv=None) -> int:
           f"on the plate (25 openings, one skipped)")
 
     r = _in_process(_run_trails, path)
-    d, j = cKDTree(np.c_[truth["x_true_mm"], truth["y_true_mm"]]).query(np.c_[r["x"], r["y"]])
-    op = np.asarray(r["opening"])
-    asg = op >= 0
-    right = asg & (d < 0.05) & (op == np.asarray(truth["opening"])[j])
-    print(f"trails: {r['n_dashes']} dashes detected, {asg.sum()} assigned ({right.sum()} with the right opening), "
-          f"{(~asg).sum()} left out {r['status']}")
+    # an assigned dash is right when a true dash of that opening lies within 0.1 mm (a blend of two stars'
+    # dashes of one opening sits between them) and wrong otherwise
+    true_open = np.asarray(truth["opening"])
+    near = cKDTree(np.c_[truth["x_true_mm"], truth["y_true_mm"]]).query_ball_point(np.c_[r["x"], r["y"]], 0.1)
+    for label, key in (("geometry alone (trails)", "opening"), ("with the adjusted plate", "final_opening")):
+        op = np.asarray(r[key])
+        asg = op >= 0
+        right = np.array([o >= 0 and bool(np.any(true_open[q] == o)) for o, q in zip(op, near)])
+        print(f"{label}: {r['n_dashes']} dashes detected, {asg.sum()} assigned ({right.sum()} with the right "
+              f"opening, {(asg & ~right).sum()} wrong), {(~asg).sum()} left out")
+    print(f"        geometry {r['status']}; final {r['final_status']}; the adjusted plate {r['opening_check']}")
     print(f"        {r['n_trails']} trails identified, {r['n_used']} images used, rms {r['rms_um']:.2f} um, "
           f"degree {r['degree']}")
     print(f"        dashes+trails+openings {r['seconds_dashes_assigned']:.1f} s, with the reduction "

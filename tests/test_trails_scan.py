@@ -79,6 +79,75 @@ def test_two_collinear_trails_are_not_joined_into_a_wrong_one(rng=np.random.defa
     assert np.array_equal(a.opening[ok], truth[ok])
 
 
+def test_a_neighbouring_trail_does_not_cut_a_trail_at_its_time_mark(rng=np.random.default_rng(8)):
+    # two parallel trails 25 um apart across and 0.15 mm along: across the skipped opening (two steps,
+    # 0.21 mm) the neighbour's dash lies nearer along the axis than the trail's own next dash
+    v = np.array([0.02, 0.005])
+    u = v / np.hypot(*v)
+    n = np.array([-u[1], u[0]])
+    ops = list(range(10))
+    a_tr = _trail((0.0, 0.0), v, ops, rng)
+    b_tr = _trail(0.15 * u + 0.025 * n, v, ops, rng)
+    a, truth, tr = _assign([(*a_tr, ops), (*b_tr, ops)])
+    assert len(np.unique(tr)) == 2 and np.all(tr[:10] == tr[0]) and np.all(tr[10:] == tr[10])
+    assert np.all(a.status == "assigned") and np.array_equal(a.opening, truth)
+
+
+def test_half_a_trail_is_not_read_backwards_when_its_other_half_is_a_trail_of_its_own(
+        rng=np.random.default_rng(9)):
+    # a trail at the format's lower edge, moving out of it, cut in two at its skipped opening (as a lost
+    # dash there cuts it): the part after the skip fits the sequence forwards, where the part before is
+    # found, and backwards, where the openings before would lie off the plate. The part before is no
+    # missing dash against it; the sense comes from the neighbouring trails
+    v = np.array([0.02, -0.01])
+    ops = list(range(10))
+    p0 = np.array([0.0, -10.0 + 0.25 - v[1] * T_MID[-1]])  # the last dash 0.25 mm inside the edge
+    parts = [_trail(p0 + (0.0, dy), v, ops, rng) for dy in (0.0, 6.0, 9.0)]
+    xy = np.concatenate([p[0] for p in parts])
+    L = np.concatenate([p[2] for p in parts])
+    # the grouping is bypassed (this tests the alignment's score): the edge trail as two trails
+    trail = np.r_[np.zeros(3, int), np.ones(7, int), np.full(10, 2), np.full(10, 3)]
+    a = assign_openings(xy[:, 0], xy[:, 1], L, trail, SHUTTER, half_plate_mm=(10.0, 10.0))
+    assert np.all(a.status == "assigned")
+    assert np.array_equal(a.opening, np.tile(ops, 3))
+
+
+def test_flux_outliers_leave_blends_and_foreign_dashes():
+    from pipeline.trails.assign import flux_outliers, renumber_trails
+    trail = np.array([0, 0, 0, 0, 1, 1, 2, 2, -1])
+    flux = np.array([100.0, 103.0, 170.0, 55.0, 100.0, 300.0, 100.0, 140.0, 1.0])
+    out = flux_outliers(trail, flux)
+    # trail 0: median 101.5, 170 > 1.6x and 55 < 1/1.6x; trail 1: median 200, 100 and 300 within 1.6x?
+    # no: 300 < 320 and 100 < 125 -> 100 is out; trail 2: median 120, both within
+    assert out.tolist() == [False, False, True, True, True, False, False, False, False]
+    t2 = trail.copy()
+    t2[out] = -1
+    assert renumber_trails(t2).tolist() == [0, 0, -1, -1, -1, -1, 1, 1, -1]
+
+
+def test_the_adjusted_plate_places_each_dash_on_one_star_and_opening(rng=np.random.default_rng(10)):
+    from pipeline.trails.confirm import Predicted, match_dashes, reconcile, trails_by_star
+    # two stars, 5 openings, 0.5 mm apart along x; star 1's opening 4 coincides with star 0's opening 0
+    # shifted by 3 um: a dash there is a blend of both and is left out
+    xy0 = np.c_[np.arange(5) * 0.5, np.zeros(5)]
+    xy1 = np.c_[np.arange(5) * 0.5 - 2.0 + 0.003, np.zeros(5)]
+    pred = Predicted(np.r_[np.zeros(5, int), np.ones(5, int)], np.r_[np.arange(5), np.arange(5)], np.r_[xy0, xy1])
+    dashes = np.r_[xy0[1:] + rng.normal(0, 0.002, (4, 2)), xy1[:3] + rng.normal(0, 0.002, (3, 2)),
+                   [[0.0015, 0.0]], [[3.0, 3.0]]]
+    star, opening, dist = match_dashes(dashes, 0.012, pred)
+    assert star.tolist() == [0, 0, 0, 0, 1, 1, 1, -1, -1]
+    assert opening.tolist() == [1, 2, 3, 4, 0, 1, 2, -1, -1]
+    assert np.isfinite(dist[:8]).all() and dist[7] < 0.002
+    # the geometry had star 0's trail one opening late, and star 1's dashes left out
+    geo = np.array([2, 3, 4, -1, -1, -1, -1, -1, 5])
+    out, status, counts = reconcile(geo, np.array(["assigned"] * 3 + ["ambiguous"] * 5 + ["assigned"]), star,
+                                    opening)
+    assert out.tolist() == [1, 2, 3, 4, 0, 1, 2, -1, 5]
+    assert counts == {"confirmed": 0, "corrected": 3, "recovered": 4}
+    assert status.tolist() == ["assigned"] * 7 + ["ambiguous", "assigned"]
+    assert trails_by_star(np.array([7, 7, 7, -1, -1, -1, 3, -1, 9]), star).tolist() == [7, 7, 7, 7, 3, 3, 3, -1, 9]
+
+
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory):
     root = tmp_path_factory.mktemp("trailscan")

@@ -100,6 +100,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
         if cam.mag_limit is None:  # no depth given: the brightest stars, three per detection (docs/identify.md)
             sub = sub.subset(np.arange(min(len(sub), 3 * len(xy))))
+    field_cat = sub if axis is not None else None
     if axis is not None and "t_s" in stars.colnames:
         sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
     elif axis is not None:
@@ -117,30 +118,40 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
             # a singular trial adjustment: the stars matched do not fix the orientation (wrong epoch, field)
             raise PlateError(meta.source, f"identification failed: {exc}") from None
     det = usable[ident.det_index]
-    obs = adjust.Observations(np.asarray(stars["x_mm"], float)[det], np.asarray(stars["y_mm"], float)[det],
-                              np.asarray(stars["sigma_x_um"], float)[det],
-                              np.asarray(stars["sigma_y_um"], float)[det], obs_places.enu[ident.cat_index])
+    obs = _observations(stars, det, obs_places.enu[ident.cat_index])
     cert = _certificate(cam)
     if fixed is None and cert is not None and cert["use"] == "fixed":
         fixed = {"source": f"certificate of {cam.source}", "R_cm": cam.R_cm, "A": cert["A"],
                  "degree": cert["degree"], "camera": cam.name}
-    try:
-        fit, trials, selection = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        raise PlateError(meta.source, f"adjustment failed: {exc}") from None
 
-    emodel = {"source": "none", "model": None}
-    if meta.pixsize_um:  # centroids of a scan: their formal errors -> the error model (pipeline/errormodel.py)
-        from pipeline import errormodel
+    def adjust_all(obs, det):
+        """The adjustment, then (a scan's centroids) again with the error model; (fit, trials, selection), obs,
+        error model."""
         try:
-            (fit, trials, selection), obs, emodel = errormodel.refit_with_model(
-                obs, (fit, trials, selection),
-                lambda o: _adjust(o, ident, cam, degree=degree, fixed=fixed, cert=cert),
-                camera_model=errormodel.from_config(cam.error_model), pixel_um=float(meta.pixsize_um[0]),
-                phase=[np.asarray(stars[c], float)[det] - np.rint(np.asarray(stars[c], float)[det])
-                       for c in ("col", "row")] if "col" in stars.colnames else None)
+            result = _adjust(obs, ident, cam, degree=degree, fixed=fixed, cert=cert)
         except (np.linalg.LinAlgError, ValueError) as exc:
-            emodel = {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]}
+            raise PlateError(meta.source, f"adjustment failed: {exc}") from None
+        emodel = {"source": "none", "model": None}
+        if meta.pixsize_um:  # centroids of a scan: their formal errors -> the error model (pipeline/errormodel.py)
+            from pipeline import errormodel
+            try:
+                result, obs, emodel = errormodel.refit_with_model(
+                    obs, result, lambda o: _adjust(o, ident, cam, degree=degree, fixed=fixed, cert=cert),
+                    camera_model=errormodel.from_config(cam.error_model), pixel_um=float(meta.pixsize_um[0]),
+                    phase=[np.asarray(stars[c], float)[det] - np.rint(np.asarray(stars[c], float)[det])
+                           for c in ("col", "row")] if "col" in stars.colnames else None)
+            except (np.linalg.LinAlgError, ValueError) as exc:
+                emodel = {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]}
+        return result, obs, emodel
+
+    (fit, trials, selection), obs, emodel = adjust_all(obs, det)
+    if "assignment" in stars.colnames and field_cat is not None:
+        # a fixed camera's scan: the adjusted plate tells each dash's star and opening (pipeline/trails/confirm.py),
+        # and the plate is adjusted again on every dash so placed
+        stars, det, sub, obs_places, ident = _confirm_openings(meta, stars, field_cat, fit, ident, site, weather,
+                                                               half)
+        obs = _observations(stars, det, obs_places.enu)
+        (fit, trials, selection), obs, emodel = adjust_all(obs, det)
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     for col, s in (("sigma_model_x_um", obs.sigma_x_um), ("sigma_model_y_um", obs.sigma_y_um)):
         table[col] = np.full(len(table), np.nan)   # the errors the adjustment used (sigma_x_um: formal)
@@ -171,6 +182,56 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution.setdefault("warnings", [])
     solution["status"] = solution_status(solution)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
+
+
+def _observations(stars, det, enu) -> adjust.Observations:
+    """The adjustment's observations: the rows ``det`` of the star table and their directions (N, 3 ENU)."""
+    col = lambda name: np.asarray(stars[name], float)[det]  # noqa: E731
+    return adjust.Observations(col("x_mm"), col("y_mm"), col("sigma_x_um"), col("sigma_y_um"), enu)
+
+
+def _confirm_openings(meta, stars, field, fit, ident, site, weather, half, k_sigma=5.0):
+    """Every dash of a fixed camera's scan placed by the adjusted plate: the star table with its openings
+    confirmed, corrected or recovered, the images to adjust (rows), their catalogue stars and places at their
+    own epochs, and the identification over them."""
+    import dataclasses
+
+    from astropy.time import TimeDelta
+
+    from pipeline.trails import confirm
+
+    t_mid = np.asarray(meta.shutter_s, float).mean(axis=1)
+    pred = confirm.predict_dashes(fit, field, meta.epoch, t_mid, site, weather, half, MIN_ALTITUDE_DEG)
+    ok = np.ones(len(stars), bool)
+    for c in ("artefact", "edge", "blend"):
+        if c in stars.colnames:
+            ok &= ~np.asarray(stars[c], bool)
+    rows = np.flatnonzero(ok)
+    sig_um = np.hypot(np.asarray(stars["sigma_x_um"], float), np.asarray(stars["sigma_y_um"], float))[rows]
+    tol_mm = k_sigma * np.sqrt(sig_um**2 + 2 * fit.rms_um**2) / 1000.0
+    xy = np.c_[np.asarray(stars["x_mm"], float), np.asarray(stars["y_mm"], float)]
+    s_r, o_r, _ = confirm.match_dashes(xy[rows], tol_mm, pred)
+    star = np.full(len(stars), -1)
+    opening = np.full(len(stars), -1)
+    star[rows], opening[rows] = s_r, o_r
+    new_open, status, counts = confirm.reconcile(np.asarray(stars["opening"]), np.asarray(stars["assignment"]),
+                                                 star, opening)
+    t = stars.copy()
+    t["opening"] = new_open
+    t["t_s"] = np.where(new_open >= 0, t_mid[np.maximum(new_open, 0)], np.nan)
+    t["assignment"] = status
+    t["left_out"] = status != "assigned"
+    t["trail"] = confirm.trails_by_star(np.asarray(stars["trail"]), star)
+    t["opening_by"] = np.where(star >= 0, "model", np.where(new_open >= 0, "trail", "")).astype(str)
+    t.meta["opening_check"] = counts
+    det = np.flatnonzero(star >= 0)
+    if len(det) < 6:
+        raise PlateError(meta.source, f"only {len(det)} dashes placed by the adjusted plate")
+    epochs = meta.epoch + TimeDelta(t_mid[opening[det]], format="sec")
+    img_places = places.observed_places_at(field, star[det], epochs, site, weather)
+    ident = dataclasses.replace(ident, det_index=det, cat_index=np.arange(len(det)),
+                                method=f"{ident.method}; every dash placed by the adjusted plate")
+    return t, det, field.subset(star[det]), img_places, ident
 
 
 def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):
@@ -221,6 +282,8 @@ def _epoch_columns(table, meta, solution):
     if "assignment" in table.colnames:  # a scan: how many dashes got their opening
         st, n = np.unique(np.asarray(table["assignment"]), return_counts=True)
         solution["trails"]["dashes"] = {str(k): int(v) for k, v in zip(st, n)}
+        if "opening_check" in table.meta:  # what the adjusted plate confirmed, corrected, recovered
+            solution["trails"]["opening_check"] = table.meta["opening_check"]
     solution["epochs"] = {"tracking": meta.tracking, "reference": "DATE-OBS", "t_s_min": float(np.nanmin(table["t_s"])),
                           "t_s_max": float(np.nanmax(table["t_s"])),
                           "n_openings": int(len(np.unique(np.asarray(table["t_s"])[np.isfinite(table["t_s"])]))),

@@ -23,7 +23,8 @@ def scan_dashes(plate, camera):
     import numpy as np
 
     from pipeline.errors import PlateError
-    from pipeline.trails.assign import assign_openings, group_dashes, local_length
+    from pipeline.trails.assign import (assign_openings, flux_outliers, group_dashes, local_length,
+                                        renumber_trails)
     from pipeline.trails.dashes import detect_dashes
 
     meta = plate.meta
@@ -49,9 +50,16 @@ def scan_dashes(plate, camera):
     length[good] = local_length(t["x_mm"][good], t["y_mm"][good], np.asarray(t["length_um"])[good] / 1000.0)
     trail[good] = group_dashes(t["x_mm"][good], t["y_mm"][good], t["angle_deg"][good], length[good],
                                period_s=period, open_s=open_s)
+    # a dash with far more light than its trail's others holds a second star's dash (two trails crossing, or
+    # a close pair): its centroid is neither star's; one with far less is another star's: both leave the trail
+    over = flux_outliers(trail, np.asarray(t["flux"], float))
+    t["blend"] |= over
+    trail[over] = -1
+    trail = renumber_trails(trail)
     a = assign_openings(t["x_mm"], t["y_mm"], length, trail, sh,
                         half_plate_mm=np.asarray(camera.plate_size_mm) / 2,
-                        sigma_mm=float(np.median(np.hypot(t["sigma_x_um"], t["sigma_y_um"]))) / 1000 / np.sqrt(2))
+                        sigma_mm=float(np.median(np.hypot(t["sigma_x_um"], t["sigma_y_um"]))) / 1000 / np.sqrt(2),
+                        covering=np.asarray(t["artefact"]) | np.asarray(t["edge"]) | np.asarray(t["blend"]))
     t["trail"] = a.trail
     t["opening"] = a.opening
     t["t_s"] = a.t_s

@@ -3,10 +3,14 @@
 Grouping. A dash is elongated along the diurnal motion; its length is the
 motion during one opening, so the distance to the next dash of its trail is
 about ``length * period / open`` (the *spacing*, one regular step of the
-shutter). Two dashes are linked when each is the other's nearest dash on that
-side along its own axis, their separation lies along both their axes (within
-``max_angle_deg``) and spans one or two steps (two: a skipped opening or a
-dash lost in detection). The linked chains are the trails.
+shutter). A link between two dashes is admissible when their separation lies
+along both their local axes (within ``max_angle_deg``) and spans one or two
+steps (two: a skipped opening or a dash lost in detection). Links are taken
+shortest first, each side of a dash once: a neighbouring trail's dash that
+lies nearer along the axis than the trail's own next one across its skipped
+opening is by then held by its own trail's shorter link. The chains are the
+trails. (``flux_outliers`` then takes out dashes with far more or less light
+than their trail's others: blends and foreign dashes.)
 
 Openings. The dashes of a trail, in order along it, lie at ``s = a + b t_k``
 (``t_k`` the middle of opening ``k``, ``b`` the trail's speed on the plate,
@@ -17,16 +21,22 @@ shortest interval between openings) of a distinct opening and the speed
 agrees with the dashes' length (``|b| open_s`` within ``length_tolerance`` of
 their median length), every dash lies on the fitted motion (a quadratic in
 time from four dashes on: the projection's scale changes along a long trail)
-to its measuring precision, and the speed from one dash to the next changes smoothly (within
-``speed_tolerance``: two collinear trails joined, or a blend, break it). Each admissible alignment predicts where the trail's
-other openings would have left dashes; those that fall inside the format
-without a dash count against it. The alignment with the fewest such missing
-dashes wins when the next best has at least ``margin`` more; the skipped
-opening, a trail entering or leaving the format and the order along the
-trail make that so for most trails. A trail left ambiguous in its direction
-alone takes the direction of motion of its nearest resolved neighbours (the
-diurnal motion varies smoothly over the plate). Any other trail is flagged
-and left out, never guessed.
+to its measuring precision, and the speed from one dash to the next changes
+smoothly (within ``speed_tolerance``: two collinear trails joined, or a blend,
+break it). Each admissible alignment predicts where the trail's other
+openings would have left dashes (along and across the trail: its arc); one
+that falls inside the format where the scan has no image counts against it.
+An image there (the trail's other part, cut off by a lost dash; or a blend or
+artefact that may hide the dash) does not. The alignment with the fewest
+missing dashes wins when the next best has at least ``margin`` more; the
+skipped opening, a trail entering or leaving the format and the order along
+the trail make that so for most trails. A trail left ambiguous in its
+direction alone takes the direction of motion of its nearest resolved
+neighbours (the diurnal motion varies smoothly over the plate). Any other
+trail is flagged and left out, never guessed.
+
+Once the plate is adjusted, ``confirm.py`` checks and completes this for the
+dashes of identified stars.
 """
 from __future__ import annotations
 
@@ -60,6 +70,39 @@ def local_length(x_mm, y_mm, length_mm, k=25) -> np.ndarray:
         return L.copy()
     _, nb = cKDTree(p).query(p, k=min(k, len(p)))
     return np.median(L[np.atleast_2d(nb.T).T], axis=1) if len(p) > 1 else L.copy()
+
+
+def flux_outliers(trail, flux, ratio=1.6, min_dashes=2) -> np.ndarray:
+    """Dashes (bool (N,)) whose flux differs from the median of their trail's dashes by more than a factor
+    ``ratio``.
+
+    A star's dashes hold the same light to a few per cent (the openings are equal; only the extinction
+    changes over a trail): one with half as much again is a blend with another star's dash, one with far
+    less a fainter star's dash linked to the trail.
+    """
+    trail = np.asarray(trail)
+    flux = np.asarray(flux, float)
+    out = np.zeros(len(trail), bool)
+    on = np.flatnonzero(trail >= 0)
+    if len(on) == 0:
+        return out
+    ids, inv, n = np.unique(trail[on], return_inverse=True, return_counts=True)
+    order = np.argsort(inv, kind="stable")
+    med = np.array([np.median(g) for g in np.split(flux[on][order], np.cumsum(n)[:-1])])
+    out[on] = (n[inv] >= min_dashes) & ((flux[on] > ratio * med[inv]) | (flux[on] < med[inv] / ratio))
+    return out
+
+
+def renumber_trails(trail) -> np.ndarray:
+    """Trails numbered 0, 1, ... again, a trail left with a single dash dissolved (-1)."""
+    trail = np.asarray(trail)
+    out = np.full(len(trail), -1)
+    on = trail >= 0
+    ids, inv, n = np.unique(trail[on], return_inverse=True, return_counts=True)
+    keep = n >= 2
+    new = np.where(keep, np.cumsum(keep) - 1, -1)
+    out[on] = new[inv]
+    return out
 
 
 def _union_find(n, pairs):
@@ -104,36 +147,41 @@ def group_dashes(x_mm, y_mm, angle_deg, length_mm, *, period_s, open_s, max_angl
     spacing = np.asarray(length_mm, float) * period_s / open_s
     tree = cKDTree(p)
     sin_max = np.sin(np.radians(max_angle_deg))
-    best = np.full((n, 2), -1)
-    best_d = np.full((n, 2), np.inf)
+    # every admissible link, with the side of each end it occupies (0: ahead along that dash's axis)
     cand = tree.query_ball_point(p, r=max_steps * spacing * 1.3)
+    ei, ej, ed = [], [], []
     for i, js in enumerate(cand):
-        if len(js) < 2:
+        js = np.asarray(js, dtype=np.int64)
+        js = js[js > i]
+        if len(js) == 0:
             continue
-        js = np.asarray(js)
-        js = js[js != i]
         d = p[js] - p[i]
         dist = np.hypot(d[:, 0], d[:, 1])
         sp = 0.5 * (spacing[i] + spacing[js])
-        along_i = d @ ax[i]
         cross_i = np.abs(d[:, 0] * ax[i, 1] - d[:, 1] * ax[i, 0])
         cross_j = np.abs(d[:, 0] * ax[js, 1] - d[:, 1] * ax[js, 0])
         ok = ((dist > 0.75 * sp) & (dist < max_steps * sp) & (cross_i < sin_max * dist + max_offset_mm)
               & (cross_j < sin_max * dist + max_offset_mm))
-        for side, sel in ((0, ok & (along_i > 0)), (1, ok & (along_i < 0))):
-            if sel.any():
-                k = np.argmin(np.where(sel, dist, np.inf))
-                best[i, side], best_d[i, side] = js[k], dist[k]
+        ei.append(np.full(ok.sum(), i))
+        ej.append(js[ok])
+        ed.append(dist[ok])
+    if not ei:
+        return np.full(n, -1)
+    ei, ej, ed = np.concatenate(ei), np.concatenate(ej), np.concatenate(ed)
+    dvec = p[ej] - p[ei]
+    side_i = np.where(np.einsum("ij,ij->i", dvec, ax[ei]) > 0, 0, 1)
+    side_j = np.where(np.einsum("ij,ij->i", -dvec, ax[ej]) > 0, 0, 1)
+    # shortest links first, each side of a dash taken once: a dash of a neighbouring trail that lies
+    # nearer along the axis than the next dash of one's own trail is already taken by its own trail's
+    # link, which is shorter (where a plain nearest-neighbour rule would cut the trail there)
+    slot = np.zeros((n, 2), bool)
     pairs = []
-    for i in range(n):
-        for side in (0, 1):
-            j = best[i, side]
-            if j < 0:
-                continue
-            # mutual: i is j's nearest on the side facing i
-            back = 0 if (p[i] - p[j]) @ ax[j] > 0 else 1
-            if best[j, back] == i and i < j:
-                pairs.append((i, j))
+    for k in np.argsort(ed, kind="stable"):
+        i, j, si, sj = ei[k], ej[k], side_i[k], side_j[k]
+        if slot[i, si] or slot[j, sj]:
+            continue
+        slot[i, si] = slot[j, sj] = True
+        pairs.append((i, j))
     root = _union_find(n, pairs)
     linked = np.zeros(n, bool)
     for i, j in pairs:
@@ -146,7 +194,8 @@ def group_dashes(x_mm, y_mm, angle_deg, length_mm, *, period_s, open_s, max_angl
 
 def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, speed_tolerance=0.04,
                 sigma_mm=0.002):
-    """Admissible (openings (n,), a, b) of dashes at sorted positions ``s`` along a trail."""
+    """Admissible alignments of dashes at sorted positions ``s`` (mm) along a trail: (openings (n,), coef),
+    ``coef`` the motion ``s(t) = coef[0] + coef[1] t (+ coef[2] t^2)``, mm and s."""
     K = len(t_mid)
     dt_min = np.min(np.diff(t_mid)) if K > 1 else 1.0
     out, seen = [], set()
@@ -202,12 +251,13 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                 key = tuple(k.tolist())
                 if key not in seen:
                     seen.add(key)
-                    out.append((k, a, b))
+                    out.append((k, coef))
     return out
 
 
 def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, time_tolerance=0.2,
-                    length_tolerance=0.35, margin=2, edge_margin_mm=0.2, sigma_mm=0.002) -> Assignment:
+                    length_tolerance=0.35, margin=2, edge_margin_mm=0.2, sigma_mm=0.002,
+                    covering=None) -> Assignment:
     """The opening of every dash of every trail (see the module docstring), or the reason it is left out.
 
     Parameters
@@ -217,6 +267,8 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
     shutter_s : (K, 2) openings [open, close], s after DATE-OBS
     half_plate_mm : (2,) half the format: predicted dashes outside it (within ``edge_margin_mm``) are not missed
     sigma_mm : a dash position's standard error, mm (the allowance of the speed check)
+    covering : (N,) bool, images that may hide a dash within half a spacing (blends, artefacts, edge
+        images): a predicted dash there is not counted missing
     """
     x, y = np.asarray(x_mm, float), np.asarray(y_mm, float)
     L = np.asarray(length_mm, float)
@@ -232,6 +284,11 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
     vel = np.full((len(ids), 2), np.nan)
     centre = np.zeros((len(ids), 2))
     pending = {}
+    finite = np.isfinite(x) & np.isfinite(y)
+    every = cKDTree(np.c_[x[finite], y[finite]])
+    hide = finite & (np.zeros(n, bool) if covering is None else np.asarray(covering, bool))
+    hiding = cKDTree(np.c_[x[hide], y[hide]]) if hide.any() else None
+    dt_min = float(np.min(np.diff(t_mid)))
     for ti in ids:
         sel = np.flatnonzero(trail == ti)
         p = np.c_[x[sel], y[sel]]
@@ -248,10 +305,24 @@ def assign_openings(x_mm, y_mm, length_mm, trail, shutter_s, *, half_plate_mm, t
             status[sel] = "inconsistent"
             continue
         scored = []
-        for k, a, b in cands:
+        perp = np.array([-axis[1], axis[0]])
+        q = (p[order] - c) @ perp                  # across the axis: the diurnal arc's curvature
+        for k, coef in cands:
+            b = coef[1]
             others = np.setdiff1d(np.arange(len(t_mid)), k)
-            pos = c + np.outer(a + b * t_mid[others], axis)
-            missing = int(np.sum((np.abs(pos[:, 0]) < half[0]) & (np.abs(pos[:, 1]) < half[1])))
+            deg = len(coef) - 1
+            qc = np.polyfit(t_mid[k], q, deg)
+            t_o = t_mid[others]
+            along = np.polyval(coef[::-1], t_o)
+            pos = c + np.outer(along, axis) + np.outer(np.polyval(qc, t_o), perp)
+            inside = (np.abs(pos[:, 0]) < half[0]) & (np.abs(pos[:, 1]) < half[1])
+            # a predicted dash counts as missing only where the scan has no dash at all: the trail's other
+            # part, cut off by a lost dash or a foreign link, is found there and does not count against it
+            found = np.isfinite(every.query(pos, distance_upper_bound=0.1 * abs(b) * dt_min + 0.02)[0])
+            # nor where a blend, an artefact or an edge image covers the place: the dash may be inside it
+            if hiding is not None:
+                found |= np.isfinite(hiding.query(pos, distance_upper_bound=0.5 * abs(b) * dt_min)[0])
+            missing = int(np.sum(inside & ~found))
             scored.append((missing, k, b * axis))
         scored.sort(key=lambda r: r[0])
         pending[ti] = (sel, scored)
