@@ -1,5 +1,6 @@
 """Fixed-camera star lists (chopped trails, per-image epochs): simulate, reduce, check against truth."""
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -33,18 +34,38 @@ def reduced(tmp_path_factory):
     return root
 
 
-@pytest.mark.parametrize("plate", ["tt-001", "tt-nt"])
-def test_fixed_camera_list_meets_the_truth_checks(reduced, plate):
-    row = compare_plate(reduced / "out" / plate, reduced / "data" / "truth")
+@pytest.fixture(scope="module")
+def reduced_blind(reduced):
+    """The same two lists without OBJCTAZ/OBJCTALT: the axis from a blind solution at one epoch."""
+    out = reduced / "blind"
+    out.mkdir()
+    for p in ("tt-001", "tt-nt"):
+        shutil.copy(reduced / "data" / "plates" / f"{p}.csv", out / f"{p}.csv")
+        side = yaml.safe_load((reduced / "data" / "plates" / f"{p}.yaml").read_text())
+        del side["objctaz"], side["objctalt"]
+        (out / f"{p}.yaml").write_text(yaml.safe_dump(side))
+    assert main(["reduce", str(out / "tt-001.csv"), str(out / "tt-nt.csv"), "--out", str(out / "out")]) == 0
+    return out / "out"
+
+
+def _meets_truth_checks(out, truth_dir, plate):
+    """pipeline/truth.py's checks of a reduced fixed-camera list; (solution, truth)."""
+    row = compare_plate(out / plate, truth_dir)
     assert row["wrong_identifications"] == 0 and row["parity_ok"]
     assert max(abs(row["c_err_sigma"]), abs(row["x0_err_sigma"]), abs(row["y0_err_sigma"])) <= 3.5
     assert row["curve_err_um"] <= 0.5
     assert abs(row["rms_ratio"] - 1) <= 0.15
-    sol = json.loads((reduced / "out" / plate / "solution.json").read_text())
-    truth = json.loads((reduced / "data" / "truth" / f"{plate}.json").read_text())
+    sol = json.loads((out / plate / "solution.json").read_text())
+    truth = json.loads((truth_dir / f"{plate}.json").read_text())
     for k, name in (("azimuth_deg", "axis_az_deg"), ("altitude_deg", "axis_alt_deg"), ("swing_deg", "swing_deg")):
         d = (sol["axis"][k] - truth[name] + 180) % 360 - 180
         assert abs(d) <= 3.5 * sol["axis"]["std_" + k] + 1e-6
+    return sol, truth
+
+
+@pytest.mark.parametrize("plate", ["tt-001", "tt-nt"])
+def test_fixed_camera_list_meets_the_truth_checks(reduced, plate):
+    sol, truth = _meets_truth_checks(reduced / "out", reduced / "data" / "truth", plate)
     # nearly every true image is used: most of the trails were found, each with its images
     tr = sol["trails"]
     assert tr["n_trails"] >= 0.9 * truth["n_trails"]
@@ -52,6 +73,21 @@ def test_fixed_camera_list_meets_the_truth_checks(reduced, plate):
     assert tr["images_per_trail_median"] >= 6                      # 8 openings, 5 % of the images missing
     rms = np.array([t["rms_um"] for t in tr["per_trail"] if t["n_used"] >= 4])
     assert np.median(rms) == pytest.approx(truth["noise_um"], rel=0.2)
+
+
+@pytest.mark.parametrize("plate,points", [("tt-001", "trail positions"), ("tt-nt", "best-filled opening")])
+def test_fixed_camera_list_without_axis_identified_blind(reduced, reduced_blind, plate, points):
+    """No OBJCTAZ/OBJCTALT: blind at the reference epoch (both parities, with and without trail), then every
+    image at its own epoch; the same truth checks, the same matches as with the axis."""
+    sol, truth = _meets_truth_checks(reduced_blind, reduced / "data" / "truth", plate)
+    ident = sol["identification"]
+    assert ident["method"].startswith("axis from a blind solution; approximate-axis; per-image epochs")
+    b = ident["axis_from_blind"]
+    assert b["method"] == "blind" and points in b["points"] and b["log_odds"] > 50
+    assert b["parity"] == truth["parity"]
+    blind, axis = (Table.read(d / plate / "stars.ecsv") for d in (reduced_blind, reduced / "out"))
+    assert np.array_equal(blind["catalog_id"], axis["catalog_id"]) and np.array_equal(blind["used"], axis["used"])
+    assert sol["status"]["value"] == "ok"
 
 
 def test_star_table_carries_epoch_trail_and_opening(reduced):

@@ -116,3 +116,21 @@ def test_scan_reduces_to_the_truth(scan):
     stars = Table.read(scan / "out" / "tts-001" / "stars.ecsv")
     sol = json.loads((scan / "out" / "tts-001" / "solution.json").read_text())
     assert 0.7 < np.sqrt(sol["variance_factor"]) < 1.4
+
+
+def test_scan_without_axis_identified_blind(scan, tmp_path):
+    """The scan with OBJCTAZ/OBJCTALT removed: the dashes' trails identified blind at the reference epoch, then
+    the same reduction as with the axis."""
+    from astropy.io import fits
+
+    with fits.open(scan / "data" / "plates" / "tts-001.fits") as h:
+        del h[0].header["OBJCTAZ"], h[0].header["OBJCTALT"]
+        h.writeto(tmp_path / "tts-001.fits")
+    assert main(["reduce", str(tmp_path / "tts-001.fits"), "--degree", "5", "--out", str(tmp_path / "out")]) == 0
+    row = compare_plate(tmp_path / "out" / "tts-001", scan / "data" / "truth")
+    assert row["ok"] and row["wrong_identifications"] == 0
+    sol, with_axis = (json.loads((d / "tts-001" / "solution.json").read_text()) for d in (tmp_path / "out",
+                                                                                          scan / "out"))
+    assert sol["identification"]["axis_from_blind"]["points"] == "trail positions at the reference epoch"
+    assert sol["n_used"] == with_axis["n_used"]
+    assert sol["camera_constant_mm"]["value"] == pytest.approx(with_axis["camera_constant_mm"]["value"], abs=1e-9)

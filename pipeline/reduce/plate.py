@@ -87,10 +87,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     cat, index = open_catalog(catalog_path)
     half = np.asarray(cam.plate_size_mm) / 2
     axis = _approximate_axis(meta, site, weather)
+    axis_from_blind = None
+    if axis is None and "t_s" in stars.colnames:  # per-image epochs: the axis of a blind solution at one epoch
+        axis, axis_from_blind = _blind_axis(meta, cam, cat, index, stars, usable, site, weather)
     if axis is None:
-        if "t_s" in stars.colnames:
-            raise PlateError(meta.source, "per-image epochs (t_s) need an approximate axis: OBJCTAZ/OBJCTALT or "
-                                          "RA/DEC")
         sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather)
     else:
         az0, alt0, ra0, dec0 = axis
@@ -148,6 +148,9 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         table[col].unit = "um"
     solution = _solution(meta, cam, stars, ident, fit, trials, fixed, obs, time.perf_counter() - t0)
     solution["distortion"]["selection"] = selection
+    if axis_from_blind is not None:
+        solution["identification"]["method"] = "axis from a blind solution; " + ident.method
+        solution["identification"]["axis_from_blind"] = axis_from_blind
     if fixed is not None and fixed.get("A_cov") is not None:
         _systematic_part(solution, obs, fit, fixed["A_cov"])
     if "t_s" in stars.colnames:
@@ -173,18 +176,35 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
 
 
+def _epoch_images(stars, usable):
+    """(xy mm, t_s s, trail or None, flux or None) of the usable images of a list with per-image epochs."""
+    t = stars[usable]
+    return (np.c_[np.asarray(t["x_mm"], float), np.asarray(t["y_mm"], float)], np.asarray(t["t_s"], float),
+            np.asarray(t["trail"]) if "trail" in t.colnames else None,
+            np.asarray(t["flux"]) if "flux" in t.colnames else None)
+
+
+def _blind_axis(meta, cam, cat, index, stars, usable, site, weather):
+    """Per-image epochs, no axis: (az, alt, ra, dec) deg from a blind solution at one epoch, and its block."""
+    from pipeline.trails import epochs
+
+    try:
+        az, alt, info = epochs.blind_axis(*_epoch_images(stars, usable), catalog=cat, cone_index=index,
+                                          epoch=meta.epoch, site=site, weather=weather, camera=cam)
+    except identify.IdentificationError as exc:
+        raise PlateError(meta.source, f"blind identification failed: {exc}") from None
+    ra, dec = places.observed_to_icrs(az, alt, meta.epoch, site, weather)
+    return (az, alt, float(np.squeeze(ra)), float(np.squeeze(dec))), info
+
+
 def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):
     """Per-image epochs (a fixed camera): identification on the trails, each image at its own t_s."""
     from pipeline.trails import epochs
 
-    t = stars[usable]
-    trail = np.asarray(t["trail"]) if "trail" in t.colnames else None
     try:
-        m = epochs.identify_images(np.c_[np.asarray(t["x_mm"], float), np.asarray(t["y_mm"], float)],
-                                   np.asarray(t["t_s"], float), trail,
-                                   np.asarray(t["flux"]) if "flux" in t.colnames else None, field=field,
-                                   epoch=meta.epoch, site=site, weather=weather, camera=cam, half_mm=half,
-                                   axis=axis[:2], min_alt_deg=MIN_ALTITUDE_DEG)
+        m = epochs.identify_images(*_epoch_images(stars, usable), field=field, epoch=meta.epoch, site=site,
+                                   weather=weather, camera=cam, half_mm=half, axis=axis[:2],
+                                   min_alt_deg=MIN_ALTITUDE_DEG)
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"identification failed: {exc}") from None
     return m.catalog, m.places, m.ident

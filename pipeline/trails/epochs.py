@@ -13,6 +13,9 @@ epoch ``t_ref`` (s after DATE-OBS):
 * without it, the images of the best-filled opening (one epoch) are
   identified like a point-image plate.
 
+With no approximate axis those points are identified blind first
+(:func:`blind_axis`): the axis of that solution is the approximate axis.
+
 Then the orientation found is fixed (the camera did not move), the catalogue
 stars are placed at every opening's epoch, and every image is matched at its
 own epoch (mutual nearest neighbours within the identification's final
@@ -93,6 +96,63 @@ def opening_index(t_s, shutter_s=None) -> np.ndarray:
     return np.argmin(np.abs(t[:, None] - mid[None, :]), axis=1).astype(np.int64)
 
 
+def reference_points(xy_mm, t_s, trail, flux):
+    """The points identified at one epoch (see the module docstring).
+
+    Returns ``(t_ref_s, points (M, 2) mm, flux (M,) or None, method)``: with
+    ``trail``, each trail's position at the median epoch
+    (:func:`trail_points`); without, the images of the best-filled opening
+    at its epoch.
+    """
+    t_s = np.asarray(t_s, float)
+    xy = np.asarray(xy_mm, float)
+    if trail is not None:
+        t_ref = reference_epoch_s(t_s)
+        _, pts, pflux, _ = trail_points(xy[:, 0], xy[:, 1], t_s, trail, t_ref, flux)
+        return t_ref, pts, pflux, "trail positions at the reference epoch"
+    vals, counts = np.unique(t_s, return_counts=True)
+    t_ref = float(vals[np.argmax(counts)])
+    sel = np.flatnonzero(t_s == t_ref)
+    return t_ref, xy[sel], (None if flux is None else np.asarray(flux)[sel]), "images of the best-filled opening"
+
+
+def blind_axis(xy_mm, t_s, trail, flux, *, catalog, cone_index, epoch, site, weather, camera):
+    """The approximate axis of a fixed camera with no pointing: a blind identification at one epoch.
+
+    The points of :func:`reference_points` are identified by
+    :func:`pipeline.blind.identify_blind` at ``epoch + t_ref``; the camera did
+    not move, so the azimuth and altitude of its axis (the orientation's first
+    two angles, plate-model.md) hold at every image's epoch and serve
+    :func:`identify_images` as the approximate axis.
+
+    Parameters
+    ----------
+    xy_mm : (N, 2) usable images, mm;  t_s : (N,) their epochs, s after ``epoch``;
+    trail : (N,) int or None;  flux : (N,) or None
+    catalog, cone_index : the whole catalogue and its cone index;  epoch : astropy Time (DATE-OBS)
+    site, weather : pipeline.places;  camera : Camera
+
+    Returns
+    -------
+    (az_deg, alt_deg, info)
+        ``info``: the blind identification's block (its ``to_dict``) with
+        ``t_ref_s`` and ``points`` (what was identified).
+
+    Raises
+    ------
+    identify.IdentificationError
+        The blind identification found no field.
+    """
+    from pipeline import blind
+
+    t_ref, pts, pflux, method = reference_points(xy_mm, t_s, trail, flux)
+    b = blind.identify_blind(pts, pflux, catalog=catalog, cone_index=cone_index,
+                             epoch_utc=epoch + TimeDelta(t_ref, format="sec"), site=site, weather=weather,
+                             camera=camera, emulsion=camera.emulsion_model)
+    info = {"t_ref_s": t_ref, "points": method, **b.to_dict()}
+    return float(np.degrees(b.params[0]) % 360.0), float(np.degrees(b.params[1])), info
+
+
 @dataclasses.dataclass
 class ImageMatch:
     """Every matched image with its catalogue star, at its own epoch."""
@@ -123,16 +183,7 @@ def identify_images(xy_mm, t_s, trail, flux, *, field, epoch, site, weather, cam
     """
     t_s = np.asarray(t_s, float)
     xy = np.asarray(xy_mm, float)
-    if trail is not None:
-        t_ref = reference_epoch_s(t_s)
-        ids, pts, pflux, _ = trail_points(xy[:, 0], xy[:, 1], t_s, trail, t_ref, flux)
-        method = "trail positions at the reference epoch"
-    else:
-        vals, counts = np.unique(t_s, return_counts=True)
-        t_ref = float(vals[np.argmax(counts)])
-        sel = np.flatnonzero(t_s == t_ref)
-        pts, pflux = xy[sel], (None if flux is None else np.asarray(flux)[sel])
-        method = "images of the best-filled opening"
+    t_ref, pts, pflux, method = reference_points(xy, t_s, trail, flux)
     t0 = epoch + TimeDelta(t_ref, format="sec")
     ref_places = places.observed_places(field, t0, site, weather)
     keep = np.flatnonzero(ref_places.alt_deg >= min_alt_deg)
