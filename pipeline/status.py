@@ -9,7 +9,11 @@ A solution is *suspect* (shared contract of solution.json) when
   then extrapolated: the observed places, and so the orientation, are off);
 * the distortion selection stopped at the camera's ``max_degree``
   (``distortion.selection.max_degree_reached``): the series may need a higher one;
-* any stage left ``warnings`` (plain words, each one a reason).
+* any stage left ``warnings`` (plain words, each one a reason), except
+  those of ``NOT_REASONS``: a warning the solution itself answers (the
+  automatic polarity of low confidence, ``pipeline/detect/polarity.py``: a
+  plate of the wrong polarity is not identified at all) is shown, not held
+  against the plate.
 
 Pure function of the solution dict: ``series`` recomputes it for solutions
 written before the field existed.
@@ -18,6 +22,8 @@ from __future__ import annotations
 
 P_GLOBAL_SUSPECT = 1e-3
 MAX_DEGREE_REASON = "distortion degree selection stopped at the camera's max_degree"
+LOW_POLARITY_CONFIDENCE = "automatic polarity of low confidence"
+NOT_REASONS = (LOW_POLARITY_CONFIDENCE,)   # how the warnings that are no reason begin
 
 
 def series_reasons(status: dict) -> list[str]:
@@ -47,5 +53,5 @@ def solution_status(solution: dict) -> dict:
     if sel.get("max_degree_reached"):
         reasons.append(f"{MAX_DEGREE_REASON} ({solution['distortion'].get('degree')}): a higher degree may be "
                        f"needed")
-    reasons += [str(w) for w in solution.get("warnings") or []]
+    reasons += [str(w) for w in solution.get("warnings") or [] if not str(w).startswith(NOT_REASONS)]
     return {"value": "suspect" if reasons else "ok", "reasons": reasons}

@@ -9,7 +9,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pipeline.detect import decide_polarity, detect_stars
-from pipeline.detect.polarity import decide, star_like_peaks
+from pipeline.detect.polarity import chance_of_split, decide, doubt, star_like_peaks
+from pipeline.status import LOW_POLARITY_CONFIDENCE
 
 from test_detect_vignetting import PIX_UM, vignetted_plate
 
@@ -39,6 +40,7 @@ def test_negative_with_pinholes_and_scratches_is_negative(scratched):
     assert n_dark > 5 * n_bright
     assert tab.meta["polarity_confidence"] == pytest.approx(n_dark / (n_bright + n_dark))
     assert tab.meta["polarity_confidence"] > 0.85
+    assert doubt(tab.meta["polarity"], n_bright, n_dark) is None        # a sound choice: no warning
     # ... and its stars are found as if the polarity had been given.
     forced = detect_stars(counts, pixsize_um=PIX_UM, polarity="negative")
     assert len(tab) == len(forced)
@@ -62,6 +64,30 @@ def test_noise_alone_gives_no_confidence():
     assert nb + nd < 10
     assert decide(0, 0) == ("positive", 0.5)
     assert decide(3, 9) == ("negative", 0.75)
+
+
+def test_low_confidence_thresholds_closed_form():
+    assert chance_of_split(0, 10) == 2 / 2**10 and chance_of_split(9, 3) == 2 * (1 + 12 + 66 + 220) / 2**12
+    assert chance_of_split(0, 0) == 1.0 and chance_of_split(50, 50) == 1.0
+    # all on one side: 11 votes are evidence at 0.001, 10 are not
+    assert "p = 0.002 > 0.001" in doubt("negative", 0, 10) and doubt("negative", 0, 11) is None
+    # many votes, but the losing side above a third of the winner's
+    assert doubt("negative", 100, 300) is None
+    w = doubt("negative", 101, 300)
+    assert w.startswith(LOW_POLARITY_CONFIDENCE) and "101 bright against 300 dark" in w and "0.75" in w
+    assert "tail pixels decided" in doubt("positive", 0, 0)
+
+
+def test_balanced_evidence_gets_the_warning():
+    """A negative with as many clear pinholes (round, bright) as stars: the votes split about evenly, the
+    choice is a guess, and the warning says so with the votes."""
+    counts, *_ = vignetted_plate(focal_mm=0.0, grain_exponent=0.0, n_stars=60, mag_range=(11.0, 13.5),
+                                 pinholes=60, scratches=0, n_px=1500, seed=2)
+    tab = detect_stars(counts, pixsize_um=PIX_UM)
+    nb, nd = tab.meta["polarity_star_images"]
+    assert nb + nd > 80 and 0.4 < nd / (nb + nd) < 0.6
+    w = doubt(tab.meta["polarity"], nb, nd)
+    assert w.startswith(f"{LOW_POLARITY_CONFIDENCE}: {tab.meta['polarity']} from {nb} bright against {nd} dark")
 
 
 def test_elongated_and_single_pixel_peaks_do_not_vote():

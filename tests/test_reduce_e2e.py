@@ -175,6 +175,29 @@ def test_plate_without_axis_is_identified_blind(reduced, tmp_path):
     assert abs(c["value"] - truth["c_mm"]) < 3.5 * c["std"]
 
 
+def test_polarity_of_low_confidence_is_a_warning_not_a_reason(reduced, tmp_path):
+    """A list detected with an even split of star-like images (its meta, as `detect` writes it) carries the
+    warning into solution.json, naming the votes; the identified plate stays ok. The scan of the series, a
+    plain negative, has none."""
+    from pipeline.status import LOW_POLARITY_CONFIDENCE
+
+    src = reduced / "data" / "plates" / "ts-002"
+    t = Table.read(src.with_suffix(".csv"), format="ascii.csv")
+    t.meta.update({"polarity": "negative", "polarity_source": "star-like images",
+                   "polarity_star_images": [52, 60], "polarity_confidence": 60 / 112})
+    t.write(tmp_path / "even.ecsv", format="ascii.ecsv")
+    shutil.copy(src.with_suffix(".yaml"), tmp_path / "even.yaml")
+    assert main(["reduce", str(tmp_path / "even.ecsv"), "--out", str(tmp_path / "o")]) == 0
+    sol = json.loads((tmp_path / "o" / "even" / "solution.json").read_text())
+    w = [x for x in sol["warnings"] if x.startswith(LOW_POLARITY_CONFIDENCE)]
+    assert len(w) == 1 and "52 bright against 60 dark" in w[0]
+    assert sol["status"]["value"] == "ok"
+    scan, _ = _load(reduced, "ts-004")
+    assert not any(x.startswith(LOW_POLARITY_CONFIDENCE) for x in scan["warnings"] + scan["status"]["reasons"])
+    stars = Table.read(reduced / "out" / "ts-004" / "stars.ecsv")
+    assert stars.meta["polarity"] == "negative" and stars.meta["polarity_source"] == "star-like images"
+
+
 def test_small_series_passes_its_own_truth_check(reduced, capsys):
     """configs/series/test-small.yaml against pipeline/truth.py: every plate and the pooled curve."""
     rc = main(["truth", str(reduced / "out"), "--truth", str(reduced / "data" / "truth"),

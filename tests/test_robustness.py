@@ -204,6 +204,10 @@ def test_status_reasons():
     assert series_reasons(st) == [st["reasons"][0], st["reasons"][2]]  # the series picks its own degree
     edge = {"global_test": {"chi2": 1.0, "dof": 1, "p": P_GLOBAL_SUSPECT}}
     assert solution_status(edge)["value"] == "ok"  # p < level is suspect, p = level is not
+    # a warning the identification answers (the polarity) is shown, not a reason
+    from pipeline.status import LOW_POLARITY_CONFIDENCE
+    shown = {**ok, "warnings": [f"{LOW_POLARITY_CONFIDENCE}: negative from 52 bright against 60 dark"]}
+    assert solution_status(shown) == {"value": "ok", "reasons": []}
 
 
 # --------------------------------------------------------------------------------------------

@@ -16,17 +16,39 @@ neither votes. The side with more star-like peaks holds the stars.
 the chosen side (0.5: no evidence either way; 1: every one); pure noise
 gives about as many on both sides, so a plate without stars has a
 confidence near 0.5 and the choice is then no better than a guess.
+
+A choice is of *low confidence* (:func:`doubt`: a warning in the
+solution) when either
+
+* the votes could be noise: if every star-like peak fell on either side at
+  random, a split at least as uneven would have a two-sided binomial
+  probability above ``MAX_CHANCE`` (0.001, the level of the global test of
+  ``pipeline/status.py``); all votes on one side need at least 11 of them;
+* or the losing side is too strong: ``confidence < MIN_CONFIDENCE`` (0.75),
+  i.e. the other sign holds more than a third as many star-like images as
+  the chosen one. Stars outnumber round artefacts many times on a sound
+  plate (0.92 on the scratched negative of docs/detect.md); at 3 : 1 the
+  count is as much one of dust or pinholes as of stars.
+
+The warning does not make the solution suspect (``pipeline/status.py``):
+the identification that follows tests the choice itself; images of the
+wrong sign (sky noise, dust) match no catalogue field, so a plate that was
+identified and adjusted had its stars detected.
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy.stats import binom
 
 from pipeline.detect.segment import FWHM_PER_SIGMA
+from pipeline.status import LOW_POLARITY_CONFIDENCE
 
 WINDOW_PX = 1024      # side of the sampled windows
 MIN_AXIS_RATIO = 0.5  # b/a of the second moments: rounder than this is star-like
 MIN_SIGMA_PX = 0.6    # moment sigma of a star image at least (a single pixel has ~0.3 after the filter)
+MAX_CHANCE = 1e-3     # a split more likely than this from votes at random is no evidence (module docstring)
+MIN_CONFIDENCE = 0.75  # the chosen side's share of the votes at least (3 : 1)
 
 
 def sample_windows(shape, side=WINDOW_PX):
@@ -163,3 +185,29 @@ def decide(n_bright, n_dark):
     pol = "positive" if n_bright >= n_dark else "negative"
     conf = max(n_bright, n_dark) / n if n > 0 else 0.5
     return pol, float(conf)
+
+
+def chance_of_split(n_bright, n_dark) -> float:
+    """Two-sided probability of a split at least as uneven as ``n_bright : n_dark`` if every vote fell on
+    either side with probability 1/2 (1.0 without votes)."""
+    n, k = int(n_bright) + int(n_dark), min(int(n_bright), int(n_dark))
+    if n == 0:
+        return 1.0
+    return float(min(1.0, 2.0 * binom.cdf(k, n, 0.5)))
+
+
+def doubt(polarity, n_bright, n_dark) -> str | None:
+    """The warning for the automatic ``polarity`` chosen on these votes, or None when the choice is confident
+    (thresholds in the module docstring); the warning names the votes."""
+    conf = decide(n_bright, n_dark)[1]
+    chance = chance_of_split(n_bright, n_dark)
+    if n_bright + n_dark == 0:
+        why = "no star-like image on either side (the tail pixels decided)"
+    elif chance > MAX_CHANCE:
+        why = f"random votes would split as unevenly with p = {chance:.2g} > {MAX_CHANCE:g}"
+    elif conf < MIN_CONFIDENCE:
+        why = f"the other side holds more than a third as many (confidence below {MIN_CONFIDENCE:g})"
+    else:
+        return None
+    return (f"{LOW_POLARITY_CONFIDENCE}: {polarity} from {n_bright} bright against {n_dark} dark star-like images, "
+            f"confidence {conf:.2f}; {why}; if the scan's polarity is known, set the camera's polarity")

@@ -172,6 +172,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution["provenance"] = _provenance(path, cam, fixed, catalog_path, meta.epoch)
     solution["input_sha256"] = solution["provenance"]["inputs"][Path(path).name]
     solution.setdefault("warnings", [])
+    if stars.meta.get("polarity_source") == "star-like images":  # an automatic polarity (a scan, or its list)
+        from pipeline.detect.polarity import doubt
+        why = doubt(stars.meta["polarity"], *stars.meta["polarity_star_images"])
+        solution["warnings"] += [why] if why else []
     solution["status"] = solution_status(solution)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
 
