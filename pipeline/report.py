@@ -252,6 +252,17 @@ def _block(value):
     return {"kind": "scalar", "rows": [value]}
 
 
+def _orientation_sets(block):
+    """The orientation-sets block (pipeline/trails/sets.py) for its table, or None."""
+    if not block:
+        return None
+    iv = block.get("intervals_s") or []
+    rows = [dict(r, t0=iv[r["set"]][0] if r["set"] < len(iv) else None,
+                 t1=iv[r["set"]][1] if r["set"] < len(iv) else None) for r in block["sets"]]
+    return {"n_sets": block["n_sets"], "rms_um": block["rms_um"], "variance_factor": block["variance_factor"],
+            "rows": rows, "tests": block.get("difference_test") or []}
+
+
 def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
     """Everything the plate template shows, from solution.json, the star table and (optionally) the scan."""
     s = solution
@@ -294,6 +305,7 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
         "rejected": _rejected_rows(stars, REJECTED_ROWS),
         "rejected_truncated": "rejected" in stars.colnames and int(np.sum(stars["rejected"])) > REJECTED_ROWS,
         "trails": _trail_rows(stars),
+        "osets": _orientation_sets(s.get("orientation_sets")),
         "blocks": blocks,
         "figures": figures,
         "colour_from": None if colour is None else "B-V",

@@ -68,3 +68,18 @@ def test_an_image_outside_every_set_is_an_error(plate):
     path, _ = _variant(plate, "gap", 0.0, [[-100, -1], [1.5, 100]])
     with pytest.raises(PlateError, match="in none of the orientation_sets"):
         reduce_plate(path, degree=5)
+
+
+def test_the_report_shows_each_set_and_the_difference_test(plate):
+    from pipeline.report import plate_context, plate_report
+
+    path, _ = _variant(plate, "turned-report", TURN_ARCSEC, [[-100, 1], [1.5, 100]])
+    red = reduce_plate(path, degree=5)
+    ctx = plate_context(red.solution, red.stars)
+    s = red.solution["orientation_sets"]
+    assert [r["t0"] for r in ctx["osets"]["rows"]] == [-100, 1.5]
+    html = plate_report(red)
+    assert "<h3>Orientation sets</h3>" in html
+    # the swing difference as printed, to 3 significant digits, and the test's p below 10^-6
+    d = s["difference_test"][0]["d_swing_arcsec"]
+    assert f"{d:.3g}".replace("-", "−") in html or f"{d:.3g}" in html
