@@ -55,18 +55,27 @@ def reduction_inputs(plate, *, camera=None, distortion=None) -> list[Path]:
 
 
 def is_stale(plate, out_dir, *, camera=None, distortion=None) -> bool:
-    """True when ``OUT/<stem>/solution.json`` is missing or older than any of :func:`reduction_inputs`.
+    """True when ``OUT/<stem>/solution.json`` is missing, older than any of :func:`reduction_inputs`, or
+    of other content than the plate's files now.
 
-    make's rule: a target is remade when a prerequisite is newer (modification
+    make's rule first: a target is remade when a prerequisite is newer (modification
     time) than it. A missing input counts as stale so that the reduction runs and
-    reports the problem.
+    reports the problem. Then the content: where the size or modification time of
+    the plate or its sidecar differs from what ``run.json`` recorded (a file
+    restored from a backup keeps an older time), their checksums are compared with
+    the solution's (:func:`pipeline.paths.up_to_date`); a folder written before
+    ``run.json`` recorded them is judged by make's rule alone.
     """
+    import json
+
     from pipeline.io import plate_stem
+    from pipeline.paths import up_to_date
+    from pipeline.provenance import input_stats
     from pipeline.reduce import PlateDir
 
-    target = PlateDir(out_dir, plate_stem(plate)).solution
+    d = PlateDir(out_dir, plate_stem(plate))
     try:
-        t_out = target.stat().st_mtime
+        t_out = d.solution.stat().st_mtime
     except FileNotFoundError:
         return True
     for f in reduction_inputs(plate, camera=camera, distortion=distortion):
@@ -75,6 +84,12 @@ def is_stale(plate, out_dir, *, camera=None, distortion=None) -> bool:
                 return True
         except FileNotFoundError:
             return True
+    try:
+        recorded = json.loads(d.run.read_text()).get("inputs_stat")
+    except (OSError, ValueError, AttributeError):
+        recorded = None
+    if recorded and recorded != input_stats(plate):
+        return not up_to_date(out_dir, plate)
     return False
 
 

@@ -289,9 +289,10 @@ def up_to_date(out_dir, plate_path) -> bool:
     """Whether ``OUT/<stem>/`` holds a solution of exactly this input (checksums of plate and sidecar).
 
     For a reader holding a plate file that must not take an outdated solution for
-    a current one. ``batch`` skips by make's rule instead (modification times,
-    :func:`pipeline.batch.is_stale`); ``series`` asks :func:`pipeline.provenance.outdated`
-    of the solution's own recorded input.
+    a current one. ``batch`` (:func:`pipeline.batch.is_stale`) asks it when make's
+    rule says current but the file's size or time differs from what run.json
+    recorded; ``series`` asks :func:`pipeline.provenance.outdated` of the
+    solution's own recorded input.
     """
     from pipeline.io import plate_stem
     from pipeline.provenance import input_checksums

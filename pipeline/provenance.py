@@ -50,6 +50,16 @@ def input_checksums(path) -> dict:
     return {p.name: sha256_file(p) for p in input_files(path)}
 
 
+def input_stats(path) -> dict:
+    """{file name: [size bytes, modification time ns]} of a plate's input files: a quick check, as rsync's,
+    of whether they may have changed since (run.json records it; a difference asks the checksums)."""
+    out = {}
+    for p in input_files(path):
+        st = p.stat()
+        out[p.name] = [int(st.st_size), int(st.st_mtime_ns)]
+    return out
+
+
 def versions() -> dict:
     import astropy
     import erfa

@@ -3,6 +3,7 @@ a bad plate listed while the others go on, the database filled by the workers.""
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,6 +95,34 @@ def test_rerun_skips_up_to_date_and_redoes_stale(runs, capsys):
     assert main(["batch", *plates, "--workers", "2", "--out", str(out)]) == 0
     assert "0 reduced, 0 failed, 2 up to date" in capsys.readouterr().err
     assert sol.stat().st_mtime == t
+
+
+def test_a_changed_plate_with_an_older_time_is_stale(runs, tmp_path):
+    # a plate restored from a backup: other content, its modification time older than the solution's
+    root, plates, bad, rc = runs
+    out = root / "serial"
+    src = Path(plates[1])
+    sol = out / PLATES[1] / "solution.json"
+    t = sol.stat().st_mtime
+    keep = tmp_path / "keep.csv"
+    shutil.copy2(src, keep)
+    try:
+        os.utime(src, (t - 100, t - 100))            # touched only: same content
+        assert not is_stale(str(src), out)
+        lines = src.read_text().splitlines()
+        src.write_text("\n".join(lines[:-1]) + "\n")   # one star fewer
+        os.utime(src, (t - 100, t - 100))
+        assert is_stale(str(src), out)
+        # a folder whose run.json recorded no file statistics (an earlier version): make's rule alone
+        run = out / PLATES[1] / "run.json"
+        info = json.loads(run.read_text())
+        run.write_text(json.dumps({k: v for k, v in info.items() if k != "inputs_stat"}))
+        assert not is_stale(str(src), out)
+        run.write_text(json.dumps(info))
+    finally:
+        shutil.copy2(keep, src)
+        os.utime(src, (t - 100, t - 100))
+    assert not is_stale(str(src), out)
 
 
 def test_reduce_and_series_fill_the_database(runs):

@@ -7,6 +7,7 @@ from pathlib import Path
 from pipeline.files import dump_json
 from pipeline.io import plate_stem
 from pipeline.paths import ReductionDir
+from pipeline.provenance import input_stats
 from pipeline.reduce.plate import Reduction
 from pipeline.status import solution_status
 
@@ -53,7 +54,8 @@ def write_reduction(red: Reduction, out_dir) -> Path:
     red.solution["status"] = solution_status(red.solution)  # again: a later stage may have added warnings
     solution, timings = split_timings(red.solution)
     run = {"host": socket.gethostname(), "python": platform.python_version(),
-           "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "timings_s": timings}
+           "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "timings_s": timings,
+           "inputs_stat": input_stats(red.solution["source"])}
     with d.writing(run, inputs=[red.solution["source"]]) as tmp:
         (tmp / d.solution.name).write_text(dump_json(solution))
         red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)
