@@ -22,7 +22,7 @@ import time
 import pipeline  # noqa: F401  (before numpy: one BLAS thread, IERS offline)
 import numpy as np
 
-from pipeline import adjust, model
+from pipeline import adjust, degree_selection, model
 
 R_CM = 7.0
 C_MM = 304.5
@@ -103,11 +103,11 @@ def degree_selection(rng, n_stars=1000, trials=200, noise_um=1.5):
         for _ in range(trials):
             e = directions(n_stars, truth[0], truth[1], rng)
             obs = observe(truth, e, noise_um, rng)
-            fit, recs, _ = adjust.select_degree(obs, start(truth, 0), 1, R_CM, max_degree=9)
+            fit, recs, _ = degree_selection.select_degree(obs, start(truth, 0), 1, R_CM, max_degree=9)
             chosen.append(fit.layout.degree)
-            signif.append(adjust.significant_degree(recs))
-            stops.append(adjust.selection_of(recs, 9)["stopped_by"])
-            rho = adjust.star_radii_cm(obs, fit)
+            signif.append(degree_selection.significant_degree(recs))
+            stops.append(degree_selection.selection_of(recs, 9)["stopped_by"])
+            rho = degree_selection.star_radii_cm(obs, fit)
             r = np.linspace(rho.min(), rho.max(), 200)
             d = np.abs(model.radial_distortion_um(r, R_CM, fit.A) - model.radial_distortion_um(r, R_CM, A))
             band = distortion_band_um(r, R_CM, fit.A_cov)

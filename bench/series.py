@@ -43,7 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import pipeline  # noqa: E402,F401  (IERS settings)
-from pipeline import adjust, joint, model, series  # noqa: E402
+from pipeline import adjust, degree_selection, joint, model, series  # noqa: E402
 from pipeline.propagate import distortion_band_um  # noqa: E402
 from pipeline.simulate import geometry, load_series  # noqa: E402
 from pipeline.simulate.run import _catalog_spec, draw_plate_truth, plate_stars, resolve_camera  # noqa: E402
@@ -81,7 +81,7 @@ def solution_record(name, camera, epoch_utc, temperature_c, obs, fit, trials) ->
     """The fields of solution.json that the series stage reads, from an adjustment in memory."""
     names = list(fit.names)
     d = model.distortion_names(fit.layout.degree)
-    rho = adjust.star_radii_cm(obs, fit)
+    rho = degree_selection.star_radii_cm(obs, fit)
     return {
         "plate": name, "camera": camera.name, "epoch_utc": epoch_utc, "n_used": fit.n_used,
         "rms_um": fit.rms_um, "sigma0_um": fit.sigma0_um,
@@ -145,10 +145,10 @@ def simulate_direct(cfg, noise_um, *, mag_limit=None, degree=None, seed=0, field
         obs = noisy_observations(truth, stars, noise_um, rng)
         start = start_vector(truth, cam)
         if degree is None:
-            fit, trials, _ = adjust.select_degree(obs, start, truth["parity"], cam.R_cm, max_degree=cam.max_degree)
+            fit, trials, _ = degree_selection.select_degree(obs, start, truth["parity"], cam.R_cm, max_degree=cam.max_degree)
         else:
             fit = adjust.fit_plate(obs, np.r_[start, np.zeros((degree - 1) // 2)], truth["parity"], cam.R_cm)
-            trials = [adjust.trial_record(obs, fit)]
+            trials = [degree_selection.trial_record(obs, fit)]
         sols.append(solution_record(truth["plate"], cam, truth["epoch_utc"], truth["weather"]["temperature_c"],
                                     obs, fit, trials))
         u = fit.used

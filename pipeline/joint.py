@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import linalg, stats
 
-from pipeline import adjust, model
+from pipeline import adjust, degree_selection, model
 from pipeline.errors import PipelineError
 
 N_OWN = 6
@@ -377,7 +377,7 @@ def joint_trial(plates, fit: JointFit, lower: JointFit) -> dict:
     inf = {"top_influence_um": I_um, "sigma_influence_um": s * jmax, "first_order_influence_um": abs(a) * jmax,
            "own_term_um": model.top_term_influence_um(rho, fit.R_cm, fit.A), "t": float(t),
            "p": float(2 * stats.norm.sf(abs(t)))}
-    neg, crit = adjust.negligible(inf)
+    neg, crit = degree_selection.negligible(inf)
     return {"degree": fit.degree, **inf, "negligible": neg, "criterion": crit, "sigma0_um": fit.sigma0_um,
             "A": fit.A.tolist(), "A_std": np.sqrt(np.diag(fit.A_cov)).tolist(), "iterations": fit.n_iter,
             "converged": fit.converged}
@@ -405,5 +405,5 @@ def select_joint_degree(plates: list[PlateData], R_cm: float, max_degree: int) -
             chosen = degree - 2
             break
         lower = fit
-    selection = adjust.selection_of(trials, max_degree)
+    selection = degree_selection.selection_of(trials, max_degree)
     return (max_degree if chosen is None else chosen), trials, selection

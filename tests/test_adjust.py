@@ -3,7 +3,7 @@ data snooping, and Palman's degree selection on a case whose answer is known."""
 import numpy as np
 import pytest
 
-from pipeline import adjust, model
+from pipeline import adjust, degree_selection, model
 
 R_CM = 7.0
 C_MM = 304.5
@@ -88,14 +88,14 @@ def test_degree_selection_stops_by_tolerance_on_precise_data():
     truth = _truth([1.0e-2, -2.0e-5])
     e = _directions(2000, truth[0], truth[1], rng)
     obs = _observe(truth, e, 1, 0.02, rng)
-    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
+    fit, trials, _ = degree_selection.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
     degrees = [t["degree"] for t in trials]
     assert degrees[:3] == [3, 5, 7]
     assert trials[1]["top_influence_um"] > 0.5 and not trials[1]["negligible"]   # A3 matters
     assert trials[2]["top_influence_um"] < 0.1 and trials[2]["criterion"] == "tolerance"
     assert fit.layout.degree == 5
     assert np.allclose(fit.A, truth[6:], rtol=0.05)
-    sel = adjust.selection_of(trials, 9)
+    sel = degree_selection.selection_of(trials, 9)
     assert sel == {"stopped_by": "tolerance", "negligible_degree": 7, "max_degree_reached": False, "max_degree": 9}
 
 
@@ -106,12 +106,12 @@ def test_degree_selection_stops_by_significance_under_noise():
     truth = _truth([1.0e-2, -6.0e-5])
     e = _directions(600, truth[0], truth[1], rng)
     obs = _observe(truth, e, 1, 3.0, rng)
-    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
+    fit, trials, _ = degree_selection.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
     t7 = trials[2]
     assert t7["degree"] == 7 and t7["top_influence_um"] > 0.1 and abs(t7["t"]) < 1.96
     assert t7["criterion"] == "significance" and t7["own_term_um"] > 1.0
     assert fit.layout.degree == 5
-    assert adjust.selection_of(trials, 9)["stopped_by"] == "significance"
+    assert degree_selection.selection_of(trials, 9)["stopped_by"] == "significance"
 
 
 def test_influence_is_the_change_of_the_computed_coordinates():
@@ -123,11 +123,11 @@ def test_influence_is_the_change_of_the_computed_coordinates():
     obs = _observe(truth, e, 1, 1.0, rng)
     fit7 = adjust.fit_plate(obs, _start(truth, 7), 1, R_CM, robust=False)
     fit5 = adjust.fit_plate(obs, fit7.params[:8], 1, R_CM, robust=False)
-    inf = adjust.influence(obs, fit7, fit5)
+    inf = degree_selection.influence(obs, fit7, fit5)
     assert inf["top_influence_um"] > 1.0
     assert inf["top_influence_um"] == pytest.approx(inf["first_order_influence_um"], rel=1e-3)
     assert inf["sigma_influence_um"] * abs(inf["t"]) == pytest.approx(inf["first_order_influence_um"], rel=1e-9)
-    jx, jy = adjust.top_column_perp(obs, fit7)
+    jx, jy = degree_selection.top_column_perp(obs, fit7)
     Jx, Jy = model.jacobian(fit7.params, e, 1, R_CM)
     w = 1 / (1e-3) ** 2
     cross = (jx @ Jx[:, :8] + jy @ Jy[:, :8]) * w
@@ -143,17 +143,17 @@ def test_max_degree_reached_is_said():
     truth = _truth([3.0e-2, -3.0e-4, 8.0e-7])
     e = _directions(1500, truth[0], truth[1], rng)
     obs = _observe(truth, e, 1, 0.5, rng)
-    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=5)
+    fit, trials, _ = degree_selection.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=5)
     assert fit.layout.degree == 5 and not any(t["negligible"] for t in trials)
-    assert adjust.selection_of(trials, 5) == {"stopped_by": "max_degree", "negligible_degree": None,
+    assert degree_selection.selection_of(trials, 5) == {"stopped_by": "max_degree", "negligible_degree": None,
                                               "max_degree_reached": True, "max_degree": 5}
 
 
 def test_negligible_criteria():
-    assert adjust.negligible({"top_influence_um": 0.05, "t": 8.0}) == (True, "tolerance")
-    assert adjust.negligible({"top_influence_um": 0.05, "t": 0.5}) == (True, "tolerance")
-    assert adjust.negligible({"top_influence_um": 0.8, "t": -1.9}) == (True, "significance")
-    assert adjust.negligible({"top_influence_um": 0.8, "t": -2.0}) == (False, None)
+    assert degree_selection.negligible({"top_influence_um": 0.05, "t": 8.0}) == (True, "tolerance")
+    assert degree_selection.negligible({"top_influence_um": 0.05, "t": 0.5}) == (True, "tolerance")
+    assert degree_selection.negligible({"top_influence_um": 0.8, "t": -1.9}) == (True, "significance")
+    assert degree_selection.negligible({"top_influence_um": 0.8, "t": -2.0}) == (False, None)
 
 
 def test_degree_one_when_there_is_no_distortion():
@@ -161,10 +161,10 @@ def test_degree_one_when_there_is_no_distortion():
     truth = _truth([])
     e = _directions(1500, truth[0], truth[1], rng)
     obs = _observe(truth, e, 1, 0.2, rng)
-    fit, trials, _ = adjust.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
+    fit, trials, _ = degree_selection.select_degree(obs, _start(truth, 1), 1, R_CM, max_degree=9)
     assert fit.layout.degree == 1 and fit.layout.n_distortion == 0
     assert trials[0]["degree"] == 1 and trials[1]["degree"] == 3 and trials[1]["negligible"]
-    assert adjust.selection_of(trials, 9)["negligible_degree"] == 3
+    assert degree_selection.selection_of(trials, 9)["negligible_degree"] == 3
 
 
 def test_fixed_distortion_is_applied_not_estimated():

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, classical, model, places, provenance
+from pipeline import adjust, classical, degree_selection, model, places, provenance
 from pipeline.config import Camera
 from pipeline.errors import PipelineError
 
@@ -44,23 +44,23 @@ def _adjust(obs, ident, cam: Camera, *, degree, fixed, cert):
             raise PipelineError(f"--degree {degree} differs from the certificate's degree {cert['degree']} "
                                 f"used as a prior")
         layout = model.Layout(cert["degree"], terms)
-        p0 = adjust.with_degree(start, base, cert["degree"])
+        p0 = degree_selection.with_degree(start, base, cert["degree"])
         p0[layout.a_slice] = cert["A"]
         prior = (np.arange(layout.a_slice.start, layout.a_slice.stop), cert["A"],
                  np.linalg.inv(np.asarray(cert["A_cov"])))
         fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms, prior=prior)
-        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("prior")
+        return fit, [degree_selection.trial_record(obs, fit)], _fixed_selection("prior")
     if degree is not None:
         layout = model.Layout(degree, terms)
-        p0 = adjust.with_degree(start, base, degree)
+        p0 = degree_selection.with_degree(start, base, degree)
         if cert is not None:
-            p0[layout.a_slice] = adjust.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
+            p0[layout.a_slice] = degree_selection.with_degree(np.r_[start[:6], cert["A"]], model.Layout(cert["degree"]),
                                                     degree)[6:]
         fit = adjust.fit_plate(obs, p0, ident.parity, cam.R_cm, terms=terms)
-        return fit, [adjust.trial_record(obs, fit)], _fixed_selection("fixed_degree")
-    fit, trials, _ = adjust.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
+        return fit, [degree_selection.trial_record(obs, fit)], _fixed_selection("fixed_degree")
+    fit, trials, _ = degree_selection.select_degree(obs, start, ident.parity, cam.R_cm, max_degree=cam.max_degree,
                                           terms=terms, A0=cert["A"] if cert else None)
-    return fit, trials, adjust.selection_of(trials, cam.max_degree)
+    return fit, trials, degree_selection.selection_of(trials, cam.max_degree)
 
 
 def _systematic_part(solution, obs, fit, A_cov):
@@ -133,7 +133,7 @@ def _param_block(fit):
 
 def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict:
     chi2, dof, p_global = fit.global_test()
-    rho = adjust.star_radii_cm(obs, fit)
+    rho = degree_selection.star_radii_cm(obs, fit)
     t_top, p_top = fit.top_significance()
     corr = fit.correlation()
     if fixed is not None:
@@ -167,7 +167,7 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
             "a": [float(a) for a in model.expanded_coefficients(cam.R_cm, A)],
             "fixed": fixed is not None, "fixed_source": fixed["source"] if fixed else None,
             "top_t": t_top, "top_p": p_top,
-            "degree_significant": adjust.significant_degree(trials),
+            "degree_significant": degree_selection.significant_degree(trials),
             "rho_max_cm": float(rho.max()),
             "rho_min_cm": float(rho.min()),
             "trials": trials,
