@@ -3,6 +3,8 @@ scan's point-image detection (pipeline.detect), time and peak memory of each in 
 
     python bench/trails.py                  # the BC-4-like demo camera, 25 openings: ~2,000 trails
     python bench/trails.py --mag-limit 9.0  # fewer trails (faster)
+    python bench/trails.py --catalog-mag 9  # the catalogue a magnitude shallower than the plate: the
+                                            # fainter trails unidentified, their openings the geometry's
 
 The scan is simulated once (pipeline.simulate, kind ``trail_scan``) into
 ``bench/out/trails/`` and reused. Each measurement runs in a fresh process on
@@ -57,17 +59,17 @@ def series(mag_limit: float) -> dict:
     }
 
 
-def _run_trails(path, q):
+def _run_trails(path, q, camera):
     t0 = time.perf_counter()
     from pipeline.io import read_plate
     from pipeline.reduce import reduce_plate, resolve_camera
     from pipeline.trails import scan_dashes
 
     plate = read_plate(path)
-    cam = resolve_camera(plate.meta, str(OUT / "bc4-bench.yaml"))
+    cam = resolve_camera(plate.meta, camera)
     t = scan_dashes(plate, cam)
     t_detect = time.perf_counter() - t0
-    red = reduce_plate(path, camera=str(OUT / "bc4-bench.yaml"))
+    red = reduce_plate(path, camera=camera)
     st = red.solution["trails"]
     fin = red.stars
     q.put({"seconds_dashes_assigned": t_detect, "seconds_total": time.perf_counter() - t0,
@@ -76,11 +78,12 @@ def _run_trails(path, q):
            "x": np.asarray(t["x_mm"]).tolist(), "y": np.asarray(t["y_mm"]).tolist(),
            "opening": np.asarray(t["opening"]).tolist(), "final_opening": np.asarray(fin["opening"]).tolist(),
            "final_status": {str(k): int(v) for k, v in zip(*np.unique(fin["assignment"], return_counts=True))},
-           "opening_check": st.get("opening_check"), "n_trails": st["n_trails"], "n_used": red.solution["n_used"],
+           "opening_check": st.get("opening_check"),
+           "opening_by": np.asarray(fin["opening_by"]).tolist() if "opening_by" in fin.colnames else None, "n_trails": st["n_trails"], "n_used": red.solution["n_used"],
            "rms_um": red.solution["rms_um"], "degree": red.solution["distortion"]["degree"]})
 
 
-def _run_points(path, q):
+def _run_points(path, q, camera=None):
     t0 = time.perf_counter()
     from pipeline.detect import detect_stars
     from pipeline.io import read_plate
@@ -91,17 +94,17 @@ def _run_points(path, q):
            "n": len(t)})
 
 
-def _guarded(fn, path, q):
+def _guarded(fn, path, q, camera):
     try:
-        fn(path, q)
+        fn(path, q, camera)
     except Exception as exc:  # reported by the parent, which would otherwise wait for ever
         q.put({"error": f"{type(exc).__name__}: {exc}"})
 
 
-def _in_process(fn, path):
+def _in_process(fn, path, camera=None):
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    p = ctx.Process(target=_guarded, args=(fn, str(path), q))
+    p = ctx.Process(target=_guarded, args=(fn, str(path), q, camera))
     p.start()
     out = q.get()
     p.join()
@@ -114,6 +117,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mag-limit", type=float, default=10.0, help="faintest stars of the bench camera")
     ap.add_argument("--no-points", action="store_true", help="skip the point-image detection")
+    ap.add_argument("--catalog-mag", type=float, default=None,
+                    help="reduce with the catalogue to this magnitude (default: the plate's --mag-limit)")
     args = ap.parse_args(argv)
     from astropy.table import Table
     from scipy.spatial import cKDTree
@@ -135,7 +140,15 @@ def main(argv=None) -> int:
     print(f"scan {tj['image_shape'][1]} x {tj['image_shape'][0]} px, {tj['n_trails']} trails, {len(truth)} dashes "
           f"on the plate (25 openings, one skipped)")
 
-    r = _in_process(_run_trails, path)
+    camera = str(OUT / "bc4-bench.yaml")
+    if args.catalog_mag is not None:
+        import yaml
+        cam = yaml.safe_load(Path(camera).read_text())
+        cam["mag_limit"] = float(args.catalog_mag)
+        camera = str(OUT / f"bc4-bench-cat{args.catalog_mag:g}.yaml")
+        Path(camera).write_text(yaml.safe_dump(cam))
+        print(f"reduced with the catalogue to magnitude {args.catalog_mag:g} (the plate's stars to {args.mag_limit:g})")
+    r = _in_process(_run_trails, path, camera)
     # an assigned dash is right when a true dash of that opening lies within 0.1 mm (a blend of two stars'
     # dashes of one opening sits between them) and wrong otherwise
     true_open = np.asarray(truth["opening"])
@@ -146,6 +159,10 @@ def main(argv=None) -> int:
         right = np.array([o >= 0 and bool(np.any(true_open[q] == o)) for o, q in zip(op, near)])
         print(f"{label}: {r['n_dashes']} dashes detected, {asg.sum()} assigned ({right.sum()} with the right "
               f"opening, {(asg & ~right).sum()} wrong), {(~asg).sum()} left out")
+        if key == "final_opening" and r.get("opening_by"):
+            geo = asg & (np.asarray(r["opening_by"]) == "trail")
+            print(f"        of them by the geometry alone (no catalogue star to check): {geo.sum()}, "
+                  f"{(geo & ~right).sum()} wrong")
     print(f"        geometry {r['status']}; final {r['final_status']}; the adjusted plate {r['opening_check']}")
     print(f"        {r['n_trails']} trails identified, {r['n_used']} images used, rms {r['rms_um']:.2f} um, "
           f"degree {r['degree']}")

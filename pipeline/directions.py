@@ -241,13 +241,15 @@ def measurement_sigma_um(plate: OrientedPlate, sigma_x_um=None, sigma_y_um=None,
     return sx, sy
 
 
-def measure(plate: OrientedPlate, x_mm, y_mm, sigma_x_um=None, sigma_y_um=None, t_s=None) -> Directions:
+def measure(plate: OrientedPlate, x_mm, y_mm, sigma_x_um=None, sigma_y_um=None, t_s=None,
+            corr_xy=None) -> Directions:
     """Directions of images at plate coordinates (mm) with both parts of their covariance.
 
     ``sigma_x_um, sigma_y_um``: the images' a-priori sigmas (see
-    :func:`measurement_sigma_um`); ``t_s``: per-image epochs, seconds after
-    the plate epoch (the camera's orientation is fixed to the ground, so only
-    the ICRS place depends on them).
+    :func:`measurement_sigma_um`); ``corr_xy``: their correlation (an elongated
+    image: a satellite's dash), none by default; ``t_s``: per-image epochs,
+    seconds after the plate epoch (the camera's orientation is fixed to the
+    ground, so only the ICRS place depends on them).
     """
     x = np.atleast_1d(np.asarray(x_mm, float))
     y = np.atleast_1d(np.asarray(y_mm, float))
@@ -261,6 +263,8 @@ def measure(plate: OrientedPlate, x_mm, y_mm, sigma_x_um=None, sigma_y_um=None, 
     sx, sy = measurement_sigma_um(plate, sigma_x_um, sigma_y_um, n)
     S = np.zeros((n, 2, 2))
     S[:, 0, 0], S[:, 1, 1] = (sx / 1000.0) ** 2, (sy / 1000.0) ** 2
+    if corr_xy is not None:
+        S[:, 0, 1] = S[:, 1, 0] = np.broadcast_to(np.asarray(corr_xy, float), n) * sx * sy / 1e6
     cm_azalt = Minv @ S @ np.swapaxes(Minv, 1, 2)
     cm_radec = K @ cm_azalt @ np.swapaxes(K, 1, 2)
     hx, hy = plate.half_format_mm

@@ -39,13 +39,15 @@ def read_targets(path, oriented: directions.OrientedPlate) -> Table:
         t["x_mm"], t["y_mm"] = oriented.pixel_to_mm(np.asarray(t["col"], float), np.asarray(t["row"], float))
     else:
         raise PlateError(path, "the target list needs columns x_mm, y_mm (or col, row on a scan)")
-    for col in ("x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "t_s"):
+    for col in ("x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "corr_xy", "t_s"):
         if col in t.colnames:
             v = np.asarray(t[col], float)
             if not np.all(np.isfinite(v)):
                 raise PlateError(path, f"column {col} has missing or non-finite values")
             if col.startswith("sigma") and np.any(v <= 0):
                 raise PlateError(path, f"column {col} must be > 0 um")
+            if col == "corr_xy" and np.any(np.abs(v) >= 1):
+                raise PlateError(path, "column corr_xy must lie strictly between -1 and 1")
     if "sigma_x_um" in t.colnames and "sigma_y_um" not in t.colnames:
         t["sigma_y_um"] = t["sigma_x_um"]
     if "id" not in t.colnames:
@@ -75,7 +77,8 @@ def directions_table(oriented: directions.OrientedPlate, targets: Table):
     sx = np.asarray(targets["sigma_x_um"], float) if "sigma_x_um" in targets.colnames else None
     sy = np.asarray(targets["sigma_y_um"], float) if "sigma_y_um" in targets.colnames else None
     t_s = np.asarray(targets["t_s"], float) if "t_s" in targets.colnames else None
-    d = directions.measure(oriented, targets["x_mm"], targets["y_mm"], sx, sy, t_s)
+    r = np.asarray(targets["corr_xy"], float) if "corr_xy" in targets.colnames else None
+    d = directions.measure(oriented, targets["x_mm"], targets["y_mm"], sx, sy, t_s, corr_xy=r)
     out = Table()
     out["id"] = targets["id"]
     out["x_mm"], out["y_mm"] = np.asarray(targets["x_mm"], float), np.asarray(targets["y_mm"], float)

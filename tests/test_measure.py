@@ -167,6 +167,7 @@ def test_fixed_distortion_covariance_is_the_free_fits(held_out):
     ("col,row\n1,2\n", "star list (no pixel frame)"),
     ("x_mm,y_mm,sigma_x_um\n1,2,0\n", "sigma_x_um must be > 0"),
     ("x_mm,y_mm\n", "no rows"),
+    ("x_mm,y_mm,corr_xy\n1,2,1.0\n", "corr_xy must lie strictly between -1 and 1"),
 ])
 def test_bad_targets_one_line_no_output(held_out, tmp_path, capsys, content, message):
     root = held_out[0]
@@ -213,3 +214,35 @@ def test_older_solution_without_covariance_block(held_out):
     b_new = directions.measure(p_new, x, y).orientation_blocks()
     b_old = directions.measure(p_old, x, y).orientation_blocks()
     assert np.allclose(b_new, b_old, rtol=1e-6)
+
+
+def test_an_elongated_target_error_by_monte_carlo(held_out):
+    """A satellite's dash: sigma 6 um along its motion, 1.5 um across, turned 30 deg from x (corr 0.86).
+    The reported measuring part of its direction's covariance is the scatter of the directions of 4,000
+    positions drawn from that ellipse; read as a round image it is not."""
+    from pipeline.measure import directions_table
+
+    root = held_out[0]
+    plate = directions.from_solution(json.loads((root / "out" / "ts-002" / "solution.json").read_text()))
+    a = np.radians(30.0)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    C = R @ np.diag([6.0**2, 1.5**2]) @ R.T / plate.variance_factor   # um^2, a priori (measure rescales)
+    sx, sy = np.sqrt(np.diag(C))
+    r = C[0, 1] / (sx * sy)
+    one = Table({"x_mm": [4.0], "y_mm": [-7.0], "sigma_x_um": [sx], "sigma_y_um": [sy], "corr_xy": [r], "id": [1]})
+    d, _ = directions_table(plate, one)
+    rng = np.random.default_rng(12)
+    dxy = rng.multivariate_normal([0, 0], C * plate.variance_factor, 4000) / 1000.0
+    many = directions.measure(plate, 4.0 + dxy[:, 0], -7.0 + dxy[:, 1])
+    dra = (many.ra_deg - d["ra_deg"][0]) * np.cos(np.radians(d["dec_deg"][0])) * 3600
+    ddec = (many.dec_deg - d["dec_deg"][0]) * 3600
+    got = np.cov(np.c_[dra, ddec].T)
+    s1, s2, rho = d["sigma_ra_cosdec_meas"][0], d["sigma_dec_meas"][0], d["corr_ra_dec_meas"][0]
+    want = np.array([[s1**2, rho * s1 * s2], [rho * s1 * s2, s2**2]])
+    # 4,000 draws: variances to about 2.2 % (1 sigma), the correlation to about 0.01
+    assert np.allclose(np.diag(got), np.diag(want), rtol=0.08)
+    assert abs(got[0, 1] / np.sqrt(got[0, 0] * got[1, 1]) - rho) < 0.04
+    assert abs(rho) > 0.5
+    # the same image read as round (no corr_xy) reports a correlation near none
+    d0, _ = directions_table(plate, one[["x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "id"]])
+    assert abs(d0["corr_ra_dec_meas"][0] - rho) > 0.3
