@@ -55,6 +55,14 @@ def test_a_turned_camera_is_found_and_the_interior_orientation_kept(plate):
     assert s["rms_um"] == pytest.approx(1.5, rel=0.15)
     # one orientation for both halves does not fit so well
     assert red.solution["rms_um"] > 1.1 * s["rms_um"]
+    # each image's residual with its own set's orientation: the sets' RMS, set by set
+    t = red.stars
+    for k in (0, 1):
+        u = np.asarray(t["used"], bool) & (np.asarray(t["orientation_set"]) == k)
+        rms = np.sqrt(np.mean(np.r_[np.asarray(t["vx_set_um"])[u], np.asarray(t["vy_set_um"])[u]] ** 2))
+        assert rms == pytest.approx(s["sets"][k]["rms_um"], rel=1e-9)
+        assert rms == pytest.approx(1.5, rel=0.15)
+    assert np.all(np.asarray(t["orientation_set"])[~np.asarray(t["matched"], bool)] == -1)
 
 
 def test_an_undisturbed_camera_passes_the_difference_test(plate):

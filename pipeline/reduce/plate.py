@@ -170,7 +170,13 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     if "t_s" in stars.colnames:
         _epoch_columns(table, meta, solution)
     if meta.orientation_sets:
-        solution["orientation_sets"] = _orientation_sets(meta, stars, det, obs, fit)
+        solution["orientation_sets"], k_set, vx_set, vy_set = _orientation_sets(meta, stars, det, obs, fit)
+        # each image's set and its residual with its set's own orientation, beside the single orientation's
+        for col, values, fill, unit in (("orientation_set", k_set, -1, None), ("vx_set_um", vx_set, np.nan, "um"),
+                                        ("vy_set_um", vy_set, np.nan, "um")):
+            table[col] = np.full(len(table), fill, dtype=np.asarray(values).dtype)
+            table[col][det] = values
+            table[col].unit = unit
     solution["certificate"] = cert
     solution["error_model"] = emodel
     if fixed and fixed.get("scanner_pattern"):
@@ -301,10 +307,10 @@ def _orientation_sets(meta, stars, det, obs, fit):
         raise PlateError(meta.source, f"an image at t_s = {t_bad} s lies in none of the orientation_sets")
     if len(np.unique(k[fit.used])) != len(meta.orientation_sets):
         raise PlateError(meta.source, "an orientation set holds no used image")
-    res = sets.fit_orientation_sets(obs, k, fit.params, fit.parity, fit.R_cm, used=fit.used, A_fixed=fit.A_fixed,
-                                    terms=fit.terms)
+    res, (vx, vy) = sets.fit_orientation_sets(obs, k, fit.params, fit.parity, fit.R_cm, used=fit.used,
+                                              A_fixed=fit.A_fixed, terms=fit.terms, residuals=True)
     res["intervals_s"] = meta.orientation_sets
-    return res
+    return res, k, vx, vy
 
 
 def _epoch_columns(table, meta, solution):

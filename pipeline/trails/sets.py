@@ -39,7 +39,7 @@ def set_index(t_s, intervals) -> np.ndarray:
 
 
 def fit_orientation_sets(obs, sets, params0, parity, R_cm, *, used=None, A_fixed=None, terms=(), n_iter=20,
-                         tol=1e-10) -> dict:
+                         tol=1e-10, residuals=False):
     """Adjust separate orientations per set with common interior orientation and distortion.
 
     Parameters
@@ -50,9 +50,11 @@ def fit_orientation_sets(obs, sets, params0, parity, R_cm, *, used=None, A_fixed
 
     Returns
     -------
-    dict: ``n_sets``, ``sets`` (per set: n_images, azimuth/altitude/swing deg and their std), the common
+    dict: ``n_sets``, ``sets`` (per set: n_images, azimuth/altitude/swing deg and their std, rms_um), the common
     unknowns by name with std, ``variance_factor``, ``rms_um``, ``dof``, and ``difference_test`` per set
-    after the first (its orientation minus the first one's, arcsec, chi2 and p).
+    after the first (its orientation minus the first one's, arcsec, chi2 and p). With ``residuals``,
+    (that dict, (vx_um, vy_um)): every observation's residual, observed - computed, um, with its own set's
+    orientation (the unused ones too).
     """
     sets = np.asarray(sets)
     K = int(sets.max()) + 1
@@ -128,5 +130,14 @@ def fit_orientation_sets(obs, sets, params0, parity, R_cm, *, used=None, A_fixed
         j = N_ORIENT * K + i
         common[name] = {"value": float(x[j]), "std": float(std[j]), "unit": model.parameter_unit(name)}
     vv = raw * 1000.0
-    return {"n_sets": K, "sets": out_sets, "common": common, "variance_factor": vf, "dof": int(dof),
-            "rms_um": float(np.sqrt(np.mean(vv**2))), "difference_test": tests}
+    vx, vy = np.full(len(obs), np.nan), np.full(len(obs), np.nan)
+    for k in range(K):
+        sel = sets == k
+        if sel.any():
+            xc, yc = model.project(params_of(k), obs.e[sel], parity, R_cm, A_fixed, terms)
+            vx[sel], vy[sel] = (obs.x_mm[sel] - xc) * 1000.0, (obs.y_mm[sel] - yc) * 1000.0
+        u = sel & used
+        out_sets[k]["rms_um"] = float(np.sqrt(np.mean(np.r_[vx[u], vy[u]] ** 2))) if u.any() else None
+    out = {"n_sets": K, "sets": out_sets, "common": common, "variance_factor": vf, "dof": int(dof),
+           "rms_um": float(np.sqrt(np.mean(vv**2))), "difference_test": tests}
+    return (out, (vx, vy)) if residuals else out
