@@ -203,3 +203,25 @@ def test_scan_without_axis_identified_blind(scan, tmp_path):
     assert sol["identification"]["axis_from_blind"]["points"] == "trail positions at the reference epoch"
     assert sol["n_used"] == with_axis["n_used"]
     assert sol["camera_constant_mm"]["value"] == pytest.approx(with_axis["camera_constant_mm"]["value"], abs=1e-9)
+
+
+def test_a_shallower_catalogue_leaves_the_fainter_trails_to_the_geometry(scan, tmp_path):
+    """The catalogue 1.5 mag shallower than the plate: the fainter stars' trails have no catalogue star, the
+    adjusted plate cannot check them, and the geometry's openings stand; none of them wrong either."""
+    import yaml
+
+    cam = yaml.safe_load(open("configs/cameras/test-small.yaml").read())
+    cam["mag_limit"] = cam["mag_limit"] - 1.5
+    (tmp_path / "shallow.yaml").write_text(yaml.safe_dump(cam))
+    assert main(["reduce", str(scan / "data" / "plates" / "tts-001.fits"), "--degree", "5",
+                 "--camera", str(tmp_path / "shallow.yaml"), "--out", str(tmp_path / "out")]) == 0
+    stars = Table.read(tmp_path / "out" / "tts-001" / "stars.ecsv")
+    truth = Table.read(scan / "data" / "truth" / "tts-001_stars.ecsv")
+    assigned = np.asarray(stars["assignment"]) == "assigned"
+    near = cKDTree(np.c_[truth["x_true_mm"], truth["y_true_mm"]]).query_ball_point(
+        np.c_[stars["x_mm"], stars["y_mm"]], 0.1)
+    right = np.array([any(truth["opening"][q] == o for q in qs) for o, qs in zip(stars["opening"], near)])
+    by_geometry = assigned & (np.asarray(stars["opening_by"]) == "trail")
+    print(f"assigned {assigned.sum()}, by the geometry alone {by_geometry.sum()}, wrong {(assigned & ~right).sum()}")
+    assert by_geometry.sum() > 0.2 * assigned.sum()
+    assert np.all(right[assigned])
