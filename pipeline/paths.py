@@ -247,6 +247,10 @@ class TruthDir:
     def stars(self, stem: str) -> Path:
         return self.root / f"{stem}_stars.ecsv"
 
+    def satellite_pass(self, stem: str) -> Path:
+        """A fixed camera's satellite pass: its true images."""
+        return self.root / f"{stem}_pass.ecsv"
+
     series = property(lambda self: self.root / "series.json")
 
     def check(self) -> "TruthDir":
@@ -273,16 +277,23 @@ class TruthDir:
 
 
 class SimulationDir:
-    """A simulated data folder: ``plates/`` (the inputs) and ``truth/``."""
+    """A simulated data folder: ``plates/`` (the inputs), ``truth/`` and, for a fixed camera's satellite
+    pass, ``targets/``."""
 
     def __init__(self, root):
         self.root = Path(root)
 
     plates = property(lambda self: self.root / "plates")
     truth = property(lambda self: TruthDir(self.root / "truth"))
+    targets = property(lambda self: self.root / "targets")
+    SUBFOLDERS = ("plates", "truth", "targets")
 
     def plate_file(self, name: str, ext: str) -> Path:
         return self.plates / f"{name}.{ext.lstrip('.')}"
+
+    def target_file(self, name: str) -> Path:
+        """The satellite pass's images of plate ``name``, a target list for ``measure``."""
+        return self.targets / f"{name}.csv"
 
 
 def up_to_date(out_dir, plate_path) -> bool:

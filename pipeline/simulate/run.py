@@ -11,6 +11,7 @@ import numpy as np
 from pipeline.config import Camera, load_camera
 from pipeline.errors import ConfigError
 from pipeline.files import scratch_folder, write_file
+from pipeline.paths import SimulationDir
 from pipeline.simulate import geometry, sky
 from pipeline.simulate.config import load_series
 from pipeline.simulate.writers import (  # noqa: F401  (re-exported: the writers live in pipeline.simulate.writers)
@@ -170,14 +171,14 @@ def plate_stars(truth: dict, catalog_spec: str, camera: Camera) -> dict:
             "tau_deg": tau[idx], "x_mm": x[idx], "y_mm": y[idx]}
 
 
-def _move_into(tmp: Path, out: Path, stale: list[Path]) -> None:
+def _move_into(tmp: SimulationDir, out: SimulationDir, stale: list[Path]) -> None:
     """Move every file of ``tmp`` into ``out`` (same file system: atomic per file)."""
-    for sub in ("plates", "truth", "targets"):  # targets: a fixed camera's satellite pass
-        if sub == "targets" and not (tmp / sub).is_dir():
+    for sub in SimulationDir.SUBFOLDERS:
+        if not (tmp.root / sub).is_dir():   # targets: only a fixed camera's satellite pass
             continue
-        (out / sub).mkdir(parents=True, exist_ok=True)
-        for f in sorted((tmp / sub).iterdir()):
-            os.replace(f, out / sub / f.name)
+        (out.root / sub).mkdir(parents=True, exist_ok=True)
+        for f in sorted((tmp.root / sub).iterdir()):
+            os.replace(f, out.root / sub / f.name)
     for f in stale:
         f.unlink(missing_ok=True)
 
@@ -215,17 +216,19 @@ def simulate_plate(series, index_or_name, out_dir, *, camera: Camera | None = No
     truth = draw_plate_truth(cfg, camera, index)
     # a fixed camera's images are computed per opening by its writer
     stars = None if truth["kind"] in ("trails", "trail_scan") else plate_stars(truth, _catalog_spec(cfg), camera)
-    with scratch_folder(out, f"simulate-{truth['plate']}") as tmp:
-        (tmp / "plates").mkdir(parents=True)
-        (tmp / "truth").mkdir()
+    sim = SimulationDir(out)
+    with scratch_folder(out, f"simulate-{truth['plate']}") as scratch:
+        tmp = SimulationDir(scratch)
+        tmp.plates.mkdir(parents=True)
+        tmp.truth.root.mkdir()
         writer = {"image": _write_image, "trails": _write_trails,
                   "trail_scan": _write_trail_scan}.get(truth["kind"], _write_starlist)
         fname = writer(tmp, truth, stars, cfg, camera, index)
-        (tmp / "truth" / f"{truth['plate']}.json").write_text(json.dumps(truth, indent=1, default=_jsonable))
         name = truth["plate"]
-        other = [".csv", ".yaml"] if truth["kind"] in ("image", "trail_scan") else [".fits"]
-        _move_into(tmp, out, [out / "plates" / f"{name}{ext}" for ext in other])
-    return out / "plates" / fname
+        tmp.truth.plate(name).write_text(json.dumps(truth, indent=1, default=_jsonable))
+        other = ["csv", "yaml"] if truth["kind"] in ("image", "trail_scan") else ["fits"]
+        _move_into(tmp, sim, [sim.plate_file(name, ext) for ext in other])
+    return sim.plates / fname
 
 
 def _jsonable(obj):
@@ -275,5 +278,5 @@ def simulate_series(series_config_path_or_dict, out_dir, *, only=None) -> list[P
                    for p in cfg["plates"]],
         "config": {k: v for k, v in cfg.items() if k not in ("source", "base_dir")},
     }
-    write_file(out / "truth" / "series.json", json.dumps(summary, indent=1, default=_jsonable))
+    write_file(SimulationDir(out).truth.series, json.dumps(summary, indent=1, default=_jsonable))
     return paths

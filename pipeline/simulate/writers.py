@@ -10,6 +10,7 @@ import numpy as np
 import yaml
 
 from pipeline.config import Camera
+from pipeline.paths import SimulationDir
 from pipeline.simulate import image, sky, starlist
 
 
@@ -81,7 +82,7 @@ def _truth_columns(rows: dict, source: dict, row_source, extra: dict | None = No
     }
 
 
-def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
+def _write_starlist(sim: SimulationDir, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
     rng = np.random.default_rng([int(cfg["seed"]), index, 1])
     sl = cfg["starlist"]
     rows = starlist.make_starlist(stars["x_mm"], stars["y_mm"], stars["mag"], camera.plate_size_mm,
@@ -91,11 +92,11 @@ def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Came
     rows["x_mm"], rows["y_mm"] = rows["x_mm"] + sdx / 1000.0, rows["y_mm"] + sdy / 1000.0
     data = np.column_stack([rows["x_mm"], rows["y_mm"], rows["flux"], rows["sigma_um"], rows["sigma_um"],
                             rows["id"]])
-    np.savetxt(tmp / "plates" / f"{name}.csv", data, delimiter=",",
+    np.savetxt(sim.plate_file(name, "csv"), data, delimiter=",",
                fmt=["%.5f", "%.5f", "%.2f", "%.3f", "%.3f", "%d"],
                header="x_mm,y_mm,flux,sigma_x_um,sigma_y_um,id", comments="")
     sidecar = {k.lower(): v for k, v in keywords(truth).items()}
-    (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
+    (sim.plate_file(name, "yaml")).write_text(yaml.safe_dump(sidecar, sort_keys=False))
 
     star = rows["star"]
     cols = _truth_columns(rows, stars, star)
@@ -107,11 +108,11 @@ def _write_starlist(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Came
         "n_outliers": int(rows["outlier"].sum()),
         "missing_catalog_ids": [int(i) for i in stars["catalog_id"][rows["missing"]]],
     })
-    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "starlist"})
+    _write_stars_ecsv(sim.truth.stars(name), cols, {"plate": name, "kind": "starlist"})
     return f"{name}.csv"
 
 
-def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
+def _write_image(sim: SimulationDir, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
     from astropy.io import fits
 
     rng = np.random.default_rng([int(cfg["seed"]), index, 2])
@@ -126,7 +127,7 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
         hdu.header[key] = (value, KEYWORD_COMMENTS[key])
     hdu.header["POLARITY"] = (im["polarity"], "stars dark (negative) or bright (positive)")
     hdu.header["COMMENT"] = "Simulated plate (pipeline.simulate); truth in ../truth/"
-    hdu.writeto(tmp / "plates" / f"{name}.fits", overwrite=True)
+    hdu.writeto(sim.plate_file(name, "fits"), overwrite=True)
 
     n = len(stars["x_mm"])
     cols = {
@@ -144,11 +145,11 @@ def _write_image(tmp: Path, truth: dict, stars: dict, cfg: dict, camera: Camera,
                                       **{k: info[k] for k in ("pinholes", "scratches") if k in info}},
         "density_limit": im["density_limit"],
     })
-    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "image"})
+    _write_stars_ecsv(sim.truth.stars(name), cols, {"plate": name, "kind": "image"})
     return f"{name}.fits"
 
 
-def _write_pass(tmp: Path, truth: dict, cfg: dict, camera: Camera, index: int, openings) -> None:
+def _write_pass(sim: SimulationDir, truth: dict, cfg: dict, camera: Camera, index: int, openings) -> None:
     """A satellite pass across a fixed-camera plate (config ``trails.pass_images``), with its truth."""
     from astropy.time import Time, TimeDelta
 
@@ -162,8 +163,8 @@ def _write_pass(tmp: Path, truth: dict, cfg: dict, camera: Camera, index: int, o
     sat = trails.satellite_pass(truth, camera, t, rng, sigma_um=tc["pass_sigma_um"])
     name = truth["plate"]
     n = len(sat["t_s"])
-    (tmp / "targets").mkdir(exist_ok=True)
-    np.savetxt(tmp / "targets" / f"{name}.csv",
+    sim.targets.mkdir(exist_ok=True)
+    np.savetxt(sim.target_file(name),
                np.column_stack([sat["x_mm"], sat["y_mm"], sat["t_s"], sat["sigma_um"], sat["sigma_um"],
                                 np.arange(1, n + 1)]),
                delimiter=",", fmt=["%.5f", "%.5f", "%.4f", "%.3f", "%.3f", "%d"],
@@ -174,11 +175,11 @@ def _write_pass(tmp: Path, truth: dict, cfg: dict, camera: Camera, index: int, o
     cols = {"id": np.arange(1, n + 1), **{k: sat[k] for k in ("t_s", "x_true_mm", "y_true_mm", "x_mm", "y_mm",
                                                               "az_deg", "alt_deg")},
             "ra_deg": np.array([r[0] for r in radec]), "dec_deg": np.array([r[1] for r in radec])}
-    _write_stars_ecsv(tmp / "truth" / f"{name}_pass.ecsv", cols, {"plate": name, "kind": "satellite pass"})
+    _write_stars_ecsv(sim.truth.satellite_pass(name), cols, {"plate": name, "kind": "satellite pass"})
     truth["satellite_pass"] = {"n_images": n, "sigma_um": tc["pass_sigma_um"], "targets": f"targets/{name}.csv"}
 
 
-def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
+def _write_trails(sim: SimulationDir, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
     """A fixed-camera star list (columns t_s, trail) with its truth (pipeline/simulate/trails.py)."""
     from pipeline.simulate import trails
 
@@ -198,12 +199,12 @@ def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, ind
         cols.append(rows["trail"])
         header += ",trail"
         fmt.append("%d")
-    np.savetxt(tmp / "plates" / f"{name}.csv", np.column_stack(cols), delimiter=",", fmt=fmt, header=header,
+    np.savetxt(sim.plate_file(name, "csv"), np.column_stack(cols), delimiter=",", fmt=fmt, header=header,
                comments="")
     sidecar = {k.lower(): v for k, v in keywords(truth).items()}
     sidecar.update({"tracking": "fixed", "shutter": [[round(float(a), 4), round(float(b), 4)] for a, b in openings],
                     "exptime": round(float(openings[-1, 1] - openings[0, 0]), 4)})
-    (tmp / "plates" / f"{name}.yaml").write_text(yaml.safe_dump(sidecar, sort_keys=False))
+    (sim.plate_file(name, "yaml")).write_text(yaml.safe_dump(sidecar, sort_keys=False))
 
     cols = _truth_columns(rows, images, rows["image"],
                           {"t_s": t_s, "opening": rows["opening"], "regular_opening": regular[rows["opening"]],
@@ -217,12 +218,12 @@ def _write_trails(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, ind
         "n_entries": int(len(rows["image"])), "n_missing": int(len(rows["missing"])),
         "n_spurious": int(rows["spurious"].sum()), "n_outliers": int(rows["outlier"].sum()),
     })
-    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trails"})
-    _write_pass(tmp, truth, cfg, camera, index, openings)
+    _write_stars_ecsv(sim.truth.stars(name), cols, {"plate": name, "kind": "trails"})
+    _write_pass(sim, truth, cfg, camera, index, openings)
     return f"{name}.csv"
 
 
-def _write_trail_scan(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
+def _write_trail_scan(sim: SimulationDir, truth: dict, _stars, cfg: dict, camera: Camera, index: int):
     """A fixed-camera scan: chopped trails of dashes, the shutter in a SHUTTER binary-table HDU."""
     from astropy.io import fits
 
@@ -255,7 +256,7 @@ def _write_trail_scan(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera,
     hdu.header["COMMENT"] = "Simulated fixed-camera plate (pipeline.simulate.trails); truth in ../truth/"
     shut = fits.BinTableHDU.from_columns([fits.Column("OPEN", "D", unit="s", array=openings[:, 0]),
                                           fits.Column("CLOSE", "D", unit="s", array=openings[:, 1])], name="SHUTTER")
-    fits.HDUList([hdu, shut]).writeto(tmp / "plates" / f"{name}.fits", overwrite=True)
+    fits.HDUList([hdu, shut]).writeto(sim.plate_file(name, "fits"), overwrite=True)
     stars = np.unique(i)
     number = dict(zip(stars.tolist(), (np.arange(len(stars)) + 1).tolist()))
     cols = {
@@ -273,8 +274,8 @@ def _write_trail_scan(tmp: Path, truth: dict, _stars, cfg: dict, camera: Camera,
         "n_trails": int(len(stars)), "n_on_plate": int(len(i)), "fog": info["fog"],
         "artefacts": {"dust": info["dust"], "hairs": []}, "density_limit": im["density_limit"],
     })
-    _write_stars_ecsv(tmp / "truth" / f"{name}_stars.ecsv", cols, {"plate": name, "kind": "trail_scan"})
-    _write_pass(tmp, truth, cfg, camera, index, openings)
+    _write_stars_ecsv(sim.truth.stars(name), cols, {"plate": name, "kind": "trail_scan"})
+    _write_pass(sim, truth, cfg, camera, index, openings)
     return f"{name}.fits"
 
 
