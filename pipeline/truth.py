@@ -12,7 +12,8 @@ Checks (thresholds as named constants):
   0.5 um), within ``CURVE_SIGMA`` of its band (docs/spec-notes.md, item 3);
 * residual RMS within ``RMS_BOUND`` (relative) of the simulated noise: the configured noise
   for star lists, the RMS of the detected minus true positions of the used stars for scans;
-* the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve.
+* the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve;
+* a fixed camera's scan: every assigned dash with its true opening (and, matched, its true star).
 """
 from __future__ import annotations
 
@@ -61,6 +62,30 @@ def simulated_noise_um(truth: dict, stars: Table, truth_stars: Table) -> float:
     return float(np.sqrt(np.mean(np.r_[dx, dy] ** 2)))
 
 
+def dash_check(stars: Table, truth_stars: Table, radius_mm: float = 0.1) -> dict:
+    """A fixed camera's scan: every assigned dash against the true dashes.
+
+    An assigned dash is right when a true dash of its opening lies within ``radius_mm`` (a blend of two
+    stars' dashes of one opening sits between them); a matched one has the right star when a true dash of
+    its opening and catalogue star lies there. Counts: assigned, wrong opening, wrong star, left out.
+    """
+    from scipy.spatial import cKDTree
+
+    near = cKDTree(np.c_[truth_stars["x_true_mm"], truth_stars["y_true_mm"]]).query_ball_point(
+        np.c_[np.asarray(stars["x_mm"], float), np.asarray(stars["y_mm"], float)], radius_mm)
+    t_open, t_cat = np.asarray(truth_stars["opening"]), np.asarray(truth_stars["catalog_id"])
+    opening, cat = np.asarray(stars["opening"]), np.asarray(stars["catalog_id"])
+    assigned = np.asarray(stars["assignment"]) == "assigned"
+    wrong_opening = wrong_star = 0
+    for k in np.flatnonzero(assigned):
+        q = np.asarray(near[k], dtype=int)
+        same = q[t_open[q] == opening[k]]
+        wrong_opening += len(same) == 0
+        wrong_star += cat[k] >= 0 and not np.any(t_cat[same] == cat[k])
+    return {"assigned": int(assigned.sum()), "wrong_opening": int(wrong_opening), "wrong_star": int(wrong_star),
+            "left_out": int((~assigned).sum())}
+
+
 def compare_plate(plate_dir, truth_dir) -> dict:
     """Checks of one reduced plate against its truth files."""
     red = plate_dir if isinstance(plate_dir, ReductionDir) else ReductionDir.at(plate_dir)
@@ -92,6 +117,11 @@ def compare_plate(plate_dir, truth_dir) -> dict:
     row["curve_err_um"], row["curve_err_sigma"], curve_ok = _curve_errors(
         d["rho_min_cm"], d["rho_max_cm"], d["R_cm"], d["A"], truth["A"], A_cov)
     row["curve_ok"] = curve_ok
+    row["dashes"] = dash_check(stars, tstars) if truth["kind"] == "trail_scan" and "assignment" in stars.colnames \
+        else None
+    if row["dashes"]:
+        wrong += row["dashes"]["wrong_opening"] + row["dashes"]["wrong_star"]
+        row["wrong_identifications"] = wrong
     row["ok"] = bool(row["parity_ok"] and wrong == 0 and
                      max(abs(row["c_err_sigma"]), abs(row["x0_err_sigma"]), abs(row["y0_err_sigma"])) <= SIGMA_BOUND
                      and curve_ok and abs(row["rms_ratio"] - 1) <= RMS_BOUND)
@@ -128,6 +158,11 @@ def cmd_truth(args) -> int:
               f"{r['x0_err_sigma']:>7.2f}{r['y0_err_sigma']:>7.2f}{r['curve_err_um']:>9.3f}"
               f"{'-' if r['curve_err_sigma'] is None else format(r['curve_err_sigma'], '.1f'):>6}{r['rms_um']:>8.3f}"
               f"{r['noise_um']:>7.3f}{r['rms_ratio']:>7.3f}  {'yes' if r['ok'] else 'NO'}")
+    for r in rows:
+        if r.get("dashes"):
+            d = r["dashes"]
+            print(f"{r['plate']}: {d['assigned']:,} dashes assigned, {d['wrong_opening']} with a wrong opening, "
+                  f"{d['wrong_star']} with a wrong star; {d['left_out']:,} left out")
     ok = all(r["ok"] for r in rows) and bool(rows)
     if args.series:
         s = compare_series(args.series, args.truth)

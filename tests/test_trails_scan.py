@@ -225,3 +225,21 @@ def test_a_shallower_catalogue_leaves_the_fainter_trails_to_the_geometry(scan, t
     print(f"assigned {assigned.sum()}, by the geometry alone {by_geometry.sum()}, wrong {(assigned & ~right).sum()}")
     assert by_geometry.sum() > 0.2 * assigned.sum()
     assert np.all(right[assigned])
+
+
+def test_the_truth_table_counts_every_dash_of_a_scan(scan):
+    """pipeline/truth.py's dash check (make demo's truth table): right on the reduction, and each kind of
+    error counted once."""
+    from pipeline.truth import compare_plate, dash_check
+
+    row = compare_plate(scan / "out" / "tts-001", scan / "data" / "truth")
+    assert row["dashes"]["wrong_opening"] == row["dashes"]["wrong_star"] == 0
+    stars = Table.read(scan / "out" / "tts-001" / "stars.ecsv")
+    truth = Table.read(scan / "data" / "truth" / "tts-001_stars.ecsv")
+    assert row["dashes"]["assigned"] == int(np.sum(np.asarray(stars["assignment"]) == "assigned"))
+    k = np.flatnonzero((np.asarray(stars["assignment"]) == "assigned") & (np.asarray(stars["catalog_id"]) >= 0))
+    stars["opening"][k[0]] += 1                        # one dash a step late
+    other = np.asarray(stars["catalog_id"])[k[k != k[0]]]
+    stars["catalog_id"][k[1]] = other[other != stars["catalog_id"][k[1]]][0]   # one on another star
+    d = dash_check(stars, truth)
+    assert (d["wrong_opening"], d["wrong_star"]) == (1, 2)   # the late dash's star is not at its opening either
