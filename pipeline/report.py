@@ -33,6 +33,7 @@ TEMPLATES = Path(__file__).parent / "templates"
 FEW_BEYOND_R = 20
 #: Rows of the table of rejected stars (those with the largest standardised residuals).
 REJECTED_ROWS = 30
+TRAIL_ROWS = 30      # a scan has thousands of trails: the report lists those of largest RMS
 
 
 @functools.lru_cache(maxsize=1)
@@ -286,7 +287,12 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
                                  (s.get("wcs") or {}).get("tolerance")),
     }
     cmp = s.get("classical_comparison") or {}
-    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "trails", "provenance") if s.get(k)}
+    blocks = {k: _block(s[k]) for k in ("error_model", "targets", "provenance") if s.get(k)}
+    if s.get("trails"):  # its per-trail list is the table below, the worst first
+        tr = s["trails"]
+        blocks["trails"] = _block({k: v for k, v in tr.items() if k != "per_trail"} if isinstance(tr, dict) else tr)
+    trails = _trail_rows(stars)
+    worst = sorted(trails, key=lambda r: -1.0 if r["rms"] is None else r["rms"], reverse=True)[:TRAIL_ROWS]
     if s.get("wcs"):   # the map is drawn; the grid is the fit's, not a reader's
         blocks["wcs"] = _block({k: v for k, v in s["wcs"].items() if k not in ("deviation_map", "grid")})
     return {
@@ -304,7 +310,8 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
         "wcs": s.get("wcs"),
         "rejected": _rejected_rows(stars, REJECTED_ROWS),
         "rejected_truncated": "rejected" in stars.colnames and int(np.sum(stars["rejected"])) > REJECTED_ROWS,
-        "trails": _trail_rows(stars),
+        "trails": worst,
+        "trails_total": len(trails),
         "osets": _orientation_sets(s.get("orientation_sets")),
         "blocks": blocks,
         "figures": figures,
