@@ -243,3 +243,22 @@ def test_the_truth_table_counts_every_dash_of_a_scan(scan):
     stars["catalog_id"][k[1]] = other[other != stars["catalog_id"][k[1]]][0]   # one on another star
     d = dash_check(stars, truth)
     assert (d["wrong_opening"], d["wrong_star"]) == (1, 2)   # the late dash's star is not at its opening either
+
+
+def test_when_the_adjusted_plate_places_too_few_dashes_the_geometry_stands(scan, monkeypatch):
+    """A plate that fits too badly for the model to tell openings apart: the first adjustment's images stay,
+    and the solution says so (a warning: suspect)."""
+    from pipeline.reduce import reduce_plate
+    from pipeline.trails import confirm
+
+    def nothing(xy_mm, tol_mm, pred, **kw):
+        n = len(xy_mm)
+        return np.full(n, -1), np.full(n, -1), np.full(n, np.inf)
+
+    monkeypatch.setattr(confirm, "match_dashes", nothing)
+    red = reduce_plate(scan / "data" / "plates" / "tts-001.fits", degree=5)
+    assert any("placed too few dashes" in w for w in red.solution["warnings"])
+    assert red.solution["status"]["value"] == "suspect"
+    assert "opening_by" not in red.stars.colnames
+    geo = json.loads((scan / "out" / "tts-001" / "solution.json").read_text())["trails"]["opening_check"]
+    assert red.solution["n_used"] < geo["confirmed"] + geo["recovered"]

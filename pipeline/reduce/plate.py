@@ -145,13 +145,18 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         return result, obs, emodel
 
     (fit, trials, selection), obs, emodel = adjust_all(obs, det)
+    notes = []  # warnings of this glue, for solution.json
     if "assignment" in stars.colnames and field_cat is not None:
         # a fixed camera's scan: the adjusted plate tells each dash's star and opening (pipeline/trails/confirm.py),
         # and the plate is adjusted again on every dash so placed
-        stars, det, sub, obs_places, ident = _confirm_openings(meta, stars, field_cat, fit, ident, site, weather,
-                                                               half)
-        obs = _observations(stars, det, obs_places.enu, meta.source)
-        (fit, trials, selection), obs, emodel = adjust_all(obs, det)
+        placed = _confirm_openings(meta, stars, field_cat, fit, ident, site, weather, half, n_first=len(det))
+        if placed is None:
+            notes.append(f"the adjusted plate (RMS {fit.rms_um:.2f} um) placed too few dashes: every opening is "
+                         f"the trails' geometry's alone")
+        else:
+            stars, det, sub, obs_places, ident = placed
+            obs = _observations(stars, det, obs_places.enu, meta.source)
+            (fit, trials, selection), obs, emodel = adjust_all(obs, det)
     table = _result_table(stars, det, ident, sub, obs_places, fit, obs)
     for col, s in (("sigma_model_x_um", obs.sigma_x_um), ("sigma_model_y_um", obs.sigma_y_um)):
         table[col] = np.full(len(table), np.nan)   # the errors the adjustment used (sigma_x_um: formal)
@@ -192,6 +197,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     solution["provenance"] = _provenance(path, cam, fixed, catalog_path, meta.epoch)
     solution["input_sha256"] = solution["provenance"]["inputs"][Path(path).name]
     solution.setdefault("warnings", [])
+    solution["warnings"] += notes
     if stars.meta.get("polarity_source") == "star-like images":  # an automatic polarity (a scan, or its list)
         from pipeline.detect.polarity import doubt
         why = doubt(stars.meta["polarity"], *stars.meta["polarity_star_images"])
@@ -217,10 +223,11 @@ def _correlation(stars, det, source):
     return r
 
 
-def _confirm_openings(meta, stars, field, fit, ident, site, weather, half, k_sigma=5.0):
+def _confirm_openings(meta, stars, field, fit, ident, site, weather, half, k_sigma=5.0, n_first=0):
     """Every dash of a fixed camera's scan placed by the adjusted plate: the star table with its openings
     confirmed, corrected or recovered, the images to adjust (rows), their catalogue stars and places at their
-    own epochs, and the identification over them."""
+    own epochs, and the identification over them. None when it places fewer than half the ``n_first`` images
+    of the first adjustment (a plate that fits badly: its tolerance swallows the spacing), or fewer than 6."""
     import dataclasses
 
     from astropy.time import TimeDelta
@@ -252,8 +259,8 @@ def _confirm_openings(meta, stars, field, fit, ident, site, weather, half, k_sig
     t["opening_by"] = np.where(star >= 0, "model", np.where(new_open >= 0, "trail", "")).astype(str)
     t.meta["opening_check"] = counts
     det = np.flatnonzero(star >= 0)
-    if len(det) < 6:
-        raise PlateError(meta.source, f"only {len(det)} dashes placed by the adjusted plate")
+    if len(det) < max(6, n_first / 2):
+        return None
     epochs = meta.epoch + TimeDelta(t_mid[opening[det]], format="sec")
     img_places = places.observed_places_at(field, star[det], epochs, site, weather)
     ident = dataclasses.replace(ident, det_index=det, cat_index=np.arange(len(det)),
