@@ -228,16 +228,53 @@ def _trail_rows(stars) -> list[dict]:
     vx = np.asarray(stars["vx_um"], float) if "vx_um" in stars.colnames else np.full(len(stars), np.nan)
     vy = np.asarray(stars["vy_um"], float) if "vy_um" in stars.colnames else np.full(len(stars), np.nan)
     t = np.asarray(stars["t_s"], float) if "t_s" in stars.colnames else None
+    cat = np.asarray(stars["catalog_id"], np.int64) if "catalog_id" in stars.colnames else None
     rows = []
     for k in np.unique(trail[np.asarray([str(v) not in ("", "-1", "None", "--") for v in trail])]):
         m = trail == k
         u = m & used
         tm = t[m][np.isfinite(t[m])] if t is not None else np.empty(0)  # dashes left without an opening: no epoch
+        ids = cat[m][cat[m] >= 0] if cat is not None else np.empty(0, int)
         rows.append({"trail": k.item() if hasattr(k, "item") else k, "n": int(m.sum()), "n_used": int(u.sum()),
+                     "star": _most_common(ids),
                      "rms": float(np.sqrt(np.mean(np.r_[vx[u], vy[u]] ** 2))) if u.any() else None,
                      "t0": float(tm.min()) if tm.size else None,
                      "t1": float(tm.max()) if tm.size else None})
     return rows
+
+
+def _most_common(ids):
+    """The most frequent of integer ids, or None for none."""
+    if not len(ids):
+        return None
+    v, n = np.unique(ids, return_counts=True)
+    return int(v[np.argmax(n)])
+
+
+def _integral(v):
+    """A median count as an int where it is one (10.0 -> 10, 9.5 stays)."""
+    return int(v) if isinstance(v, (int, float)) and float(v).is_integer() else v
+
+
+def _trail_summary(s) -> dict | None:
+    """The trails block of a fixed camera's solution.json (pipeline/trails/epochs.py) and its shutter, in words
+    for the report; None for any other plate."""
+    tr = s.get("trails")
+    if not isinstance(tr, dict):
+        return None
+    ep = s.get("epochs") or {}
+    shutter = np.asarray(ep.get("shutter_s") or np.empty((0, 2)), float).reshape(-1, 2)
+    mid = shutter.mean(axis=1)
+    dashes = dict(tr.get("dashes") or {})
+    assigned = dashes.pop("assigned", None)
+    return {"tracking": ep.get("tracking"), "n_openings": len(shutter) or ep.get("n_openings"),
+            "open_s": float(np.median(np.diff(shutter, axis=1))) if len(shutter) else None,
+            "period_s": float(np.min(np.diff(mid))) if len(mid) > 1 else None,   # the shortest: a time mark skips
+            "t_first_s": ep.get("t_s_min"), "t_last_s": ep.get("t_s_max"),
+            "n_trails": tr.get("n_trails"), "matched": tr.get("n_images_matched"), "used": tr.get("n_images_used"),
+            "per_trail": _integral(tr.get("images_per_trail_median")),
+            "assigned": assigned, "left_out": sum(dashes.values()) if tr.get("dashes") else None,
+            "left_out_by": sorted(dashes.items()), "check": tr.get("opening_check")}
 
 
 def _block(value):
@@ -288,9 +325,6 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
     }
     cmp = s.get("classical_comparison") or {}
     blocks = {k: _block(s[k]) for k in ("error_model", "targets", "provenance") if s.get(k)}
-    if s.get("trails"):  # its per-trail list is the table below, the worst first
-        tr = s["trails"]
-        blocks["trails"] = _block({k: v for k, v in tr.items() if k != "per_trail"} if isinstance(tr, dict) else tr)
     trails = _trail_rows(stars)
     worst = sorted(trails, key=lambda r: -1.0 if r["rms"] is None else r["rms"], reverse=True)[:TRAIL_ROWS]
     if s.get("wcs"):   # the map is drawn; the grid is the fit's, not a reader's
@@ -312,6 +346,7 @@ def plate_context(solution: dict, stars, *, image=None, colour=None) -> dict:
         "rejected_truncated": "rejected" in stars.colnames and int(np.sum(stars["rejected"])) > REJECTED_ROWS,
         "trails": worst,
         "trails_total": len(trails),
+        "trail_summary": _trail_summary(s),
         "osets": _orientation_sets(s.get("orientation_sets")),
         "blocks": blocks,
         "figures": figures,

@@ -231,6 +231,11 @@ def seconds(v) -> str:
     return DASH if not _finite(v) else f"{float(v):.1f} s"
 
 
+def t_s(v) -> str:
+    """An epoch in seconds after DATE-OBS (a shutter's times, a trail's span): 0.1 s, no unit."""
+    return DASH if not _finite(v) else f"{float(v):.1f}"
+
+
 def percent(v) -> str:
     """A fraction as a percentage, 1 decimal."""
     return DASH if not _finite(v) else f"{100 * float(v):.1f} %"
@@ -267,5 +272,5 @@ FILTERS = {
     "sig": sig, "std": std, "coef": coefficient, "coef_pm": coefficient_pm, "um": um, "um_unit": um_unit,
     "mm_um": mm_um, "mm": mm, "deg_arcsec": deg_arcsec, "arcsec": arcsec, "deg": deg, "pvalue": pvalue,
     "tstat": tstat, "chi2": chi2, "count": count, "corr": corr, "ratio": ratio, "number": number,
-    "yesno": yesno, "seconds": seconds, "percent": percent, "by_unit": by_unit,
+    "yesno": yesno, "seconds": seconds, "t_s": t_s, "percent": percent, "by_unit": by_unit,
 }

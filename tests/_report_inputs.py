@@ -94,7 +94,11 @@ def _solution(plate="p1", *, full=True, A=A_TRUE, temp=7.0, epoch="1976-01-01T22
                        "sigma_c_um": None, "max_abs_corr_c": None, "max_corr_c_with": None}],
             "fair": {"a1_held_um_per_cm": -0.9375, "a1_source": "the plate's decorrelated solution",
                      "max_coordinate_difference_um": 2e-7}}
-        s["trails"] = [{"trail": 1, "n_images": 12, "opening_s": 0.5}, {"trail": 2, "n_images": 11, "opening_s": 0.5}]
+        s["trails"] = {"n_trails": 2, "n_images_matched": 23, "n_images_used": 21, "images_per_trail_median": 10.0,
+                       "per_trail": [], "dashes": {"ambiguous": 1, "assigned": 23, "inconsistent": 2, "no trail": 4},
+                       "opening_check": {"confirmed": 20, "corrected": 1, "recovered": 2}}
+        s["epochs"] = {"tracking": "fixed", "reference": "DATE-OBS", "t_s_min": -20.0, "t_s_max": 20.0,
+                       "n_openings": 4, "shutter_s": [[-21, -19], [-11, -9], [9, 11], [19, 21]]}   # t = 0 skipped
         s["error_model"] = {"kind": "magnitude law", "ref_um": 1.2, "slope_um_per_mag": 0.1}
         s["targets"] = [{"id": 1, "ra_deg": 10.5, "dec_deg": -3.25}, {"id": 2, "ra_deg": 11.0, "dec_deg": -3.5}]
         s["parameters"]["std_systematic"] = [2e-4] * 8

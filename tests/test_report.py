@@ -67,8 +67,12 @@ def test_plate_report_shows_every_contract_field():
     assert "significance" in text and "after the stop" in text   # the trial's criterion and the stop
     assert "0.250 um" in text and "beyond its tolerance" in text  # the WCS deviation of a star list (mm -> um)
     assert "magnitude law" in text and "10.5" in text            # error model, targets
-    assert "trail n_images opening_s" in text                    # issue 12's trails block
-    assert "Trails: their stars" in text                         # and the per-trail summary of the stars
+    # issue 12's trails block in words: the shutter (the time mark's gap is no period), dashes left out by reason
+    assert "4 openings of 2.00 s, every 10.0 s or a multiple; images from t = -20.0 to 20.0 s" in text
+    assert "2, one catalogue star each; 10 images used per trail (median)" in text
+    assert "dashes left out 7 (ambiguous: 1, inconsistent: 2, no trail: 4)" in text
+    assert "20 confirmed, 1 corrected, 2 dashes recovered" in text
+    assert "Trails: their residuals" in text and "2 trails on the scan" in text   # and the per-trail summary
     assert "fair: a1 held, c with a3, a5, ... 8 8 9.00 × 10⁵ 2.1 um 0.940 a3" in text   # the three forms
     assert "holds a1 at -0.9375 um/cm" in text
     assert "Certificate (prior): degree 5" in text and "moves c by 0.400 um" in text

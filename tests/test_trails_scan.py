@@ -146,6 +146,8 @@ def test_the_adjusted_plate_places_each_dash_on_one_star_and_opening(rng=np.rand
     assert counts == {"confirmed": 0, "corrected": 3, "recovered": 4}
     assert status.tolist() == ["assigned"] * 7 + ["ambiguous", "assigned"]
     assert trails_by_star(np.array([7, 7, 7, -1, -1, -1, 3, -1, 9]), star).tolist() == [7, 7, 7, 7, 3, 3, 3, -1, 9]
+    # the geometry chained both stars' dashes into trail 7: star 0 (4 dashes) keeps it, star 1 gets a new one
+    assert trails_by_star(np.array([7, 7, 7, 7, 7, 7, 7, 7, 9]), star).tolist() == [7, 7, 7, 7, 10, 10, 10, 7, 9]
 
 
 @pytest.fixture(scope="module")
@@ -262,3 +264,35 @@ def test_when_the_adjusted_plate_places_too_few_dashes_the_geometry_stands(scan,
     assert "opening_by" not in red.stars.colnames
     geo = json.loads((scan / "out" / "tts-001" / "solution.json").read_text())["trails"]["opening_check"]
     assert red.solution["n_used"] < geo["confirmed"] + geo["recovered"]
+
+
+def test_the_report_names_each_trails_star_and_the_shutter(scan):
+    """The report's trail table: each identified trail's catalogue star (one per trail), unidentified ones
+    without; its summary the shutter of the scan's SHUTTER HDU (10 openings of 12 s every 40 s, one skipped)."""
+    from pipeline.report import _trail_rows, plate_context
+
+    out = scan / "out" / "tts-001"
+    stars = Table.read(out / "stars.ecsv")
+    ctx = plate_context(json.loads((out / "solution.json").read_text()), stars)
+    rows = {r["trail"]: r for r in _trail_rows(stars)}
+    trail, cat = np.asarray(stars["trail"]), np.asarray(stars["catalog_id"])
+    n_named = 0
+    for k, r in rows.items():
+        ids = np.unique(cat[(trail == k) & (cat >= 0)])
+        assert len(ids) <= 1                                     # one star per trail
+        assert r["star"] == (int(ids[0]) if len(ids) else None)
+        n_named += len(ids)
+    assert n_named == ctx["trail_summary"]["n_trails"] and len(rows) > n_named   # some trails are unidentified
+    ts = ctx["trail_summary"]
+    assert (ts["n_openings"], ts["open_s"], ts["period_s"]) == (10, 12.0, 40.0)
+    assert ts["assigned"] + ts["left_out"] == len(stars)             # every dash of the scan has its status
+    assert ts["assigned"] == int(np.sum(~np.asarray(stars["left_out"], bool)))
+
+
+def test_every_dash_says_what_gave_its_opening(scan):
+    """stars.ecsv's opening_by reads back unmasked: model, trail or none (an empty string would be masked)."""
+    stars = Table.read(scan / "out" / "tts-001" / "stars.ecsv")
+    by = stars["opening_by"]
+    assert not np.any(getattr(by, "mask", False))
+    assert set(np.asarray(by).tolist()) == {"model", "trail", "none"}
+    assert np.all((np.asarray(by) == "none") == (np.asarray(stars["opening"]) < 0))

@@ -256,7 +256,8 @@ def _confirm_openings(meta, stars, field, fit, ident, site, weather, half, k_sig
     t["assignment"] = status
     t["left_out"] = status != "assigned"
     t["trail"] = confirm.trails_by_star(np.asarray(stars["trail"]), star)
-    t["opening_by"] = np.where(star >= 0, "model", np.where(new_open >= 0, "trail", "")).astype(str)
+    # "none", not "": an empty string reads back from ECSV as a masked value
+    t["opening_by"] = np.where(star >= 0, "model", np.where(new_open >= 0, "trail", "none")).astype(str)
     t.meta["opening_check"] = counts
     det = np.flatnonzero(star >= 0)
     if len(det) < max(6, n_first / 2):

@@ -115,18 +115,22 @@ def reconcile(geo_opening, geo_status, star, opening):
 
 
 def trails_by_star(trail, star):
-    """Trail numbers with the model's stars: every dash placed on star ``s`` joins the trail most of that
-    star's dashes were grouped into (a new number where none was); the others keep theirs."""
+    """Trail numbers with the model's stars, one star per trail: every dash placed on star ``s`` joins the trail
+    most of that star's dashes were grouped into, unless a star with more dashes there has it already (two
+    stars' trails chained into one by the geometry); else a new number. The others keep theirs."""
     trail = np.asarray(trail).copy()
     star = np.asarray(star)
+    placed = np.unique(star[star >= 0], return_counts=True)
     nxt = int(trail.max()) + 1 if len(trail) else 0
-    for s in np.unique(star[star >= 0]):
+    owner = {}
+    for s in placed[0][np.argsort(-placed[1], kind="stable")]:   # the star with most dashes first
         mine = star == s
-        known = trail[mine & (trail >= 0)]
-        if len(known):
-            vals, cnt = np.unique(known, return_counts=True)
-            trail[mine] = vals[np.argmax(cnt)]
+        vals, cnt = np.unique(trail[mine & (trail >= 0)], return_counts=True)
+        free = [(c, v) for v, c in zip(vals.tolist(), cnt.tolist()) if v not in owner]
+        if free:
+            k = max(free)[1]
         else:
-            trail[mine] = nxt
-            nxt += 1
+            k, nxt = nxt, nxt + 1
+        owner[k] = s
+        trail[mine] = k
     return trail
