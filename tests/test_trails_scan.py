@@ -54,6 +54,32 @@ def test_full_partial_and_reversed_trails(rng=np.random.default_rng(5)):
     assert np.allclose(a.velocity_mm_s[~np.isnan(a.velocity_mm_s[:, 0])], v, atol=2e-4)
 
 
+@pytest.mark.parametrize("shape, box", [((700, 900), 64), ((1000, 1300), 100), ((100, 50), 64), ((64, 300), 64)])
+def test_the_dash_background_is_the_bilinear_interpolation_of_its_block_medians(shape, box):
+    """The separable interpolation equals scipy's map_coordinates (order 1, mode nearest) on the full grid."""
+    from scipy import ndimage
+
+    from pipeline.trails.dashes import _background
+    rng = np.random.default_rng(shape[0])
+    a = (rng.normal(100, 5, shape) + np.add.outer(np.linspace(0, 30, shape[0]), np.linspace(0, 10, shape[1])))
+    a = a.astype(np.float32)
+    (nr, nc), br, bc = shape, max(shape[0] // box, 1), max(shape[1] // box, 1)
+    crop = a[: br * box, : bc * box] if br * box <= nr and bc * box <= nc else a
+    med = np.median(crop.reshape(br, crop.shape[0] // br, bc, crop.shape[1] // bc).swapaxes(1, 2)
+                    .reshape(br, bc, -1), axis=2)
+    grid = np.meshgrid((np.arange(nr) + 0.5) / (crop.shape[0] / br) - 0.5,
+                       (np.arange(nc) + 0.5) / (crop.shape[1] / bc) - 0.5, indexing="ij")
+    ref = ndimage.map_coordinates(med, grid, order=1, mode="nearest")
+    assert np.abs(_background(a, box) - ref).max() < 1e-6 * np.abs(ref).max()   # float32 rounding
+
+
+def test_the_nearest_opening_is_numpys_argmin_ties_included(rng=np.random.default_rng(4)):
+    from pipeline.trails.assign import _nearest
+    t_mid = np.r_[-200.0, -160.0, -120.0, -40.0, 0.0, 40.0]          # a time mark: -80 left out
+    for t in np.r_[rng.uniform(-300, 100, 2000), -180.0, -80.0, 20.0, -400.0, 400.0]:   # ties: -180, -80, 20
+        assert _nearest(t_mid.tolist(), float(t)) == int(np.argmin(np.abs(t_mid - t)))
+
+
 def test_a_piece_of_trail_that_could_be_anywhere_is_left_out(rng=np.random.default_rng(6)):
     v = np.array([0.02, 0.0])
     trails = [(*_trail((0.0, y), v, list(range(10)), rng), list(range(10))) for y in (-5.0, 5.0)]

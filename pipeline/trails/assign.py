@@ -40,6 +40,7 @@ dashes of identified stars.
 """
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass
 
 import numpy as np
@@ -192,6 +193,16 @@ def group_dashes(x_mm, y_mm, angle_deg, length_mm, *, period_s, open_s, max_angl
     return out
 
 
+def _nearest(t_sorted, t):
+    """Index of the nearest of ascending floats ``t_sorted`` to ``t`` (the first of two equally near)."""
+    j = bisect.bisect_left(t_sorted, t)
+    if j == 0:
+        return 0
+    if j == len(t_sorted):
+        return j - 1
+    return j - 1 if t - t_sorted[j - 1] <= t_sorted[j] - t else j
+
+
 def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, speed_tolerance=0.04,
                 sigma_mm=0.002):
     """Admissible alignments of dashes at sorted positions ``s`` (mm) along a trail: (openings (n,), coef),
@@ -199,6 +210,7 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
     K = len(t_mid)
     dt_min = np.min(np.diff(t_mid)) if K > 1 else 1.0
     out, seen = [], set()
+    tm, sl, tol_s = [float(v) for v in t_mid], [float(v) for v in s], time_tolerance * dt_min
     for sign in (1, -1):
         order = np.arange(len(s)) if sign > 0 else np.arange(len(s))[::-1]
         s0, s1 = s[order[0]], s[order[1]]
@@ -212,21 +224,27 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                 a = s0 - b * t_mid[k0]
                 # grow the alignment dash by dash along the motion, refitting a, b as it goes (one pair's
                 # speed alone is too rough for the far end of a long trail)
-                k = np.full(len(s), -1)
-                k[order[0]], k[order[1]] = k0, k1
+                # grow the fit with each dash, in closed form (a least-squares line from its sums about the
+                # first epoch) and in plain floats: this loop is most of a scan's time
+                ks = [k0, k1]
+                n_, st, ss, stt, sts = 2, tm[k1] - tm[k0], s0 + s1, (tm[k1] - tm[k0]) ** 2, (tm[k1] - tm[k0]) * s1
                 good = True
                 for m in range(2, len(s)):
-                    i = order[m]
-                    t_pred = (s[i] - a) / b
-                    kn = int(np.argmin(np.abs(t_mid - t_pred)))
-                    if abs(t_pred - t_mid[kn]) > time_tolerance * dt_min or kn in k:
+                    si = sl[order[m]]
+                    t_pred = (si - a) / b
+                    kn = _nearest(tm, t_pred)
+                    if abs(t_pred - tm[kn]) > tol_s or kn in ks:
                         good = False
                         break
-                    k[i] = kn
-                    done = order[: m + 1]
-                    b, a = np.polyfit(t_mid[k[done]], s[done], 1)
+                    ks.append(kn)
+                    ti = tm[kn] - tm[k0]
+                    n_, st, ss, stt, sts = n_ + 1, st + ti, ss + si, stt + ti * ti, sts + ti * si
+                    b = (n_ * sts - st * ss) / (n_ * stt - st * st)
+                    a = (ss - b * st) / n_ - b * tm[k0]
                 if not good:
                     continue
+                k = np.empty(len(s), int)
+                k[order] = ks
                 # refit a, b to all dashes; every dash must then sit on its opening (the speed along a
                 # trail is constant to a part in a thousand: two collinear trails joined would not)
                 tk = t_mid[k]

@@ -41,11 +41,25 @@ def _background(a: np.ndarray, box: int) -> np.ndarray:
     crop = a[: br * box, : bc * box] if br * box <= nr and bc * box <= nc else a
     med = np.median(crop.reshape(br, crop.shape[0] // br, bc, crop.shape[1] // bc).swapaxes(1, 2)
                     .reshape(br, bc, -1), axis=2)
-    # block centres -> pixel grid
-    rr = (np.arange(nr) + 0.5) / (crop.shape[0] / br) - 0.5
-    cc = (np.arange(nc) + 0.5) / (crop.shape[1] / bc) - 0.5
-    return ndimage.map_coordinates(med, np.meshgrid(rr, cc, indexing="ij"), order=1, mode="nearest").astype(
-        np.float32)
+    # block centres -> pixel grid: bilinear is separable, so along the rows of the block grid, then along the
+    # columns (a full grid of coordinates for map_coordinates took 16 bytes a pixel)
+    (r0, wr), (c0, wc) = (_linear_weights((np.arange(n) + 0.5) / (size / nb) - 0.5, nb)
+                          for n, size, nb in ((nr, crop.shape[0], br), (nc, crop.shape[1], bc)))
+    rows = med[r0] * (1.0 - wr)[:, None] + med[np.minimum(r0 + 1, br - 1)] * wr[:, None]    # (nr, bc)
+    out = np.empty((nr, nc), np.float32)
+    c1 = np.minimum(c0 + 1, bc - 1)
+    for i in range(0, nr, 512):   # strips: the float64 temporaries of a strip only
+        blk = rows[i:i + 512]
+        out[i:i + 512] = blk[:, c0] * (1.0 - wc) + blk[:, c1] * wc
+    return out
+
+
+def _linear_weights(u, n):
+    """Linear interpolation at coordinates ``u`` in a grid of ``n`` nodes, clamped to the end nodes (scipy's
+    mode 'nearest'): the lower node (int) and the upper node's weight."""
+    u = np.clip(u, 0.0, n - 1)
+    i = np.minimum(np.floor(u).astype(np.int64), max(n - 2, 0))
+    return i, u - i
 
 
 def _polarity(a: np.ndarray) -> str:
