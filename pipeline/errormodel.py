@@ -19,7 +19,8 @@ redundancy numbers ``r_i = w_i (Q_vv)_ii``,
 
 ``T_1 = 1``, ``T_2 = sigma_formal^2``. At the fixed point the expected
 value of each quadratic form equals its observed value (``E[v_i^2] =
-sigma_i^2 r_i``). The standard errors of the components come from the
+sigma_i^2 r_i``); it is reached by Fisher scoring (:func:`_iterate`), which
+converges where this step crawls. The standard errors of the components come from the
 inverse of the REML information ``S_kl = 1/2 sum_i w_i^2 T_k,i T_l,i r_i^2``
 (the diagonal part of ``tr(W T_k W Q_vv W T_l W Q_vv)``).
 
@@ -132,12 +133,32 @@ def estimate_components(v_um, sigma_formal_um, design_um, corr_xy=None, *, max_i
 
 
 def _iterate(ratio, theta, max_iter, tol):
-    """``theta_k <- theta_k num_k / den_k`` (``ratio(theta) -> (num, den)``) until it changes by less than
-    ``tol`` relative: (theta, iterations, converged)."""
+    """Fisher scoring for the components: ``theta <- theta + S^-1 (num - den) / 2`` (``ratio(theta) -> (num,
+    den, S)``: the quadratic forms, their expectations and the information), until ``theta`` changes by less
+    than ``tol`` relative: (theta, iterations, converged).
+
+    Its fixed point is Förstner's (``num = den``); a scoring step converges in a few iterations where the
+    multiplicative one, ``theta_k num_k / den_k``, crawls (a floor small beside k's part took thousands). A
+    component that the step would take to zero or below goes nine tenths of the way there and the others
+    take their step with it held: a component whose estimate is zero (the boundary) approaches it tenfold
+    per iteration while the others converge."""
+    scale = np.max(np.abs(theta))
     for it in range(1, max_iter + 1):
-        num, den = ratio(theta)
-        new = theta * num / den
-        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * np.max(np.abs(theta))))
+        num, den, S = ratio(theta)
+        g = 0.5 * (num - den)
+        try:
+            step, bad = np.linalg.solve(S, g), np.zeros(len(theta), bool)
+            while np.any((theta + step <= 0) & ~bad):   # those to the boundary: nine tenths, the others
+                bad |= theta + step <= 0                # their scoring step with these held there
+                step[bad] = -0.9 * theta[bad]
+                f = ~bad
+                if f.any():
+                    step[f] = np.linalg.solve(S[np.ix_(f, f)], g[f] - S[np.ix_(f, bad)] @ step[bad])
+        except np.linalg.LinAlgError:
+            step = theta * num / den - theta
+        new = theta + step
+        scale = max(scale, float(np.max(np.abs(new))))
+        done = np.all(np.abs(new - theta) <= tol * np.maximum(np.abs(theta), 1e-12 * scale))
         theta = new
         if done:
             return theta, it, True
@@ -155,7 +176,8 @@ def _fixed_point(l, A, T, theta, max_iter, tol):
         v = l - A @ (Ninv @ (Aw.T @ l))
         h = np.einsum("ij,jk,ik->i", A, Ninv, A) * w           # hat-matrix diagonal
         r = 1.0 - h                                             # redundancy numbers
-        return (w**2 * v**2) @ T, (w * r) @ T
+        wrT = (w * r)[:, None] * T
+        return (w**2 * v**2) @ T, (w * r) @ T, 0.5 * wrT.T @ wrT
 
     theta, it, converged = _iterate(ratio, theta, max_iter, tol)
     var = T @ theta
@@ -201,8 +223,10 @@ def _fixed_point_blocks(l, A, C, theta, two, max_iter, tol):
     def ratio(theta):
         W, v, WQ = state(theta)
         Wv = np.einsum("iab,ib->ia", W, v)
+        M = [W @ T @ WQ for T in Ts]
         return (np.array([np.einsum("ia,iab,ib->", Wv, T, Wv) for T in Ts]),
-                np.array([np.einsum("iab,iba->", W @ T, WQ) for T in Ts]))
+                np.array([np.einsum("iaa->", Mk) for Mk in M]),
+                0.5 * np.array([[np.einsum("iab,iba->", Mk, Ml) for Ml in M] for Mk in M]))
 
     theta, it, converged = _iterate(ratio, theta, max_iter, tol)
     W, v, WQ = state(theta)

@@ -38,6 +38,39 @@ def test_components_recovered_and_their_errors_honest():
     _monte_carlo(A, s, lambda: rng.normal(0, sig), rng, 150, floor, k, rel=0.25)
 
 
+def _weighted_fit(A, y, var):
+    """Residuals and redundancy numbers of the least-squares fit with variances ``var``."""
+    w = 1.0 / var
+    N = A.T @ (A * w[:, None])
+    v = y - A @ np.linalg.solve(N, A.T @ (w * y))
+    return v, 1.0 - np.einsum("ij,jk,ik->i", A, np.linalg.inv(N), A) * w
+
+
+def test_the_components_converge_fast_to_the_fixed_point_and_to_its_boundary():
+    """A floor small beside k's part (the multiplicative step took thousands of iterations): interior, each
+    quadratic form equals its expectation; at the boundary (floor 0) k^2 is the one-component estimate."""
+    rng = np.random.default_rng(3)
+    n, u = 6000, 12
+    A = rng.normal(0, 1, (n, u))
+    s = rng.uniform(0.5, 2.0, n)
+    # a "negative floor" (the scatter below k's part for the precise stars) puts the estimate at the boundary
+    for floor2, boundary in ((0.3**2, False), (-0.3**2, True)):
+        y = A @ rng.normal(0, 1, u) + rng.normal(0, np.sqrt(floor2 + s**2))
+        x, *_ = np.linalg.lstsq(A / s[:, None], y / s, rcond=None)
+        em = errormodel.estimate_components(y - A @ x, s, A)
+        assert em.converged and em.iterations <= 25
+        T = np.c_[np.ones(n), s**2]
+        if boundary:
+            assert em.s_floor_um < 1e-5
+            v, r = _weighted_fit(A, y, s**2)
+            assert em.k**2 == pytest.approx(np.sum(v**2 / s**2) / (n - u), rel=1e-8)
+        else:
+            assert em.s_floor_um > 0.05
+            var = em.s_floor_um**2 + em.k**2 * s**2
+            v, r = _weighted_fit(A, y, var)
+            np.testing.assert_allclose((v**2 / var**2) @ T, (r / var) @ T, rtol=1e-7)
+
+
 def test_equal_formal_errors_give_k_alone():
     rng = np.random.default_rng(1)
     A = rng.normal(0, 1, (200, 6))
@@ -94,6 +127,7 @@ def test_undersampled_moffat_frames_floor_found_and_model_holds_on_another_frame
     em = red.solution["error_model"]
     assert em["source"] == "plate" and em["formal"]["variance_factor"] > 1.5 and em["formal"]["global_test"]["p"] < 1e-3
     assert abs(em["s_floor_um"] - 0.06 * 6.9) < 3 * em["s_floor_std_um"]
+    assert em["converged"] and not any("error model" in w for w in red.solution["warnings"])
     assert 0.9 < em["modelled"]["rms_standardised"] < 1.1
     assert "sigma_model_x_um" in red.stars.colnames
     path2, _ = _frame(tmp_path, 1)
@@ -150,3 +184,18 @@ def test_components_of_correlated_errors_recovered_and_honest():
     v = y - A @ np.linalg.solve(A.T @ W @ A, A.T @ W @ y)
     assert v @ W @ v == pytest.approx(2 * m - u, rel=1e-6)
     assert em.redundancy == pytest.approx(2 * m - u, rel=1e-9)
+
+
+@pytest.mark.skipif(not __import__("pipeline.catalog", fromlist=["x"]).default_catalog_path().is_file(),
+                    reason="catalogue not built")
+def test_an_error_model_that_did_not_converge_makes_the_plate_suspect(tmp_path, monkeypatch):
+    from functools import partial
+
+    from pipeline.reduce import reduce_plate
+
+    path, cam = _frame(tmp_path, 2)
+    monkeypatch.setattr(errormodel, "estimate_components", partial(errormodel.estimate_components, max_iter=1))
+    red = reduce_plate(path, camera=cam)
+    assert red.solution["error_model"]["converged"] is False
+    assert any("error model: the variance components did not converge" in w for w in red.solution["warnings"])
+    assert red.solution["status"]["value"] == "suspect"

@@ -184,6 +184,9 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
             table[col].unit = unit
     solution["certificate"] = cert
     solution["error_model"] = emodel
+    if emodel.get("converged") is False:   # its components, and so every weight, are not the estimate's
+        notes.append(f"error model: the variance components did not converge in {emodel['iterations']} "
+                     f"iterations")
     if fixed and fixed.get("scanner_pattern"):
         solution["scanner_pattern"] = {"applied": True, "source": fixed["source"]}
     if cert is not None and fit.A_fixed is None and fit.layout.n_distortion:
