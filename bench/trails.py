@@ -11,9 +11,10 @@ The scan is simulated once (pipeline.simulate, kind ``trail_scan``) into
 the FITS file, so its peak resident memory (``ru_maxrss``) is its own:
 
 * ``trails``: ``pipeline.trails.scan_dashes`` (detection of the dashes, the
-  trails, the opening of each dash) and then the whole reduction
-  (``reduce_plate``: identification on the trails, adjustment with every image
-  at its own epoch, every dash placed by the adjusted plate, adjustment again);
+  trails, the opening of each dash), timed alone, and then the whole reduction
+  (``reduce_plate``, timed alone: it reads and scans the plate itself, then
+  identification on the trails, adjustment with every image at its own epoch,
+  every dash placed by the adjusted plate, adjustment again);
 * ``point detection``: ``pipeline.detect.detect_stars`` on the same scan
   (what a point-image plate costs to detect; it does not know dashes).
 
@@ -69,10 +70,11 @@ def _run_trails(path, q, camera):
     cam = resolve_camera(plate.meta, camera)
     t = scan_dashes(plate, cam)
     t_detect = time.perf_counter() - t0
-    red = reduce_plate(path, camera=camera)
+    t1 = time.perf_counter()
+    red = reduce_plate(path, camera=camera)   # the whole reduction: it reads and scans the plate again
     st = red.solution["trails"]
     fin = red.stars
-    q.put({"seconds_dashes_assigned": t_detect, "seconds_total": time.perf_counter() - t0,
+    q.put({"seconds_dashes_assigned": t_detect, "seconds_reduce": time.perf_counter() - t1,
            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            "n_dashes": len(t), "status": {str(k): int(v) for k, v in zip(*np.unique(t["assignment"], return_counts=True))},
            "x": np.asarray(t["x_mm"]).tolist(), "y": np.asarray(t["y_mm"]).tolist(),
@@ -166,14 +168,15 @@ def main(argv=None) -> int:
     print(f"        geometry {r['status']}; final {r['final_status']}; the adjusted plate {r['opening_check']}")
     print(f"        {r['n_trails']} trails identified, {r['n_used']} images used, rms {r['rms_um']:.2f} um, "
           f"degree {r['degree']}")
-    print(f"        dashes+trails+openings {r['seconds_dashes_assigned']:.1f} s, with the reduction "
-          f"{r['seconds_total']:.1f} s, peak RSS {r['rss_mb']:.0f} MB")
+    print(f"        dashes+trails+openings {r['seconds_dashes_assigned']:.1f} s; the whole reduction of the "
+          f"scan (reduce_plate, its own detection included) {r['seconds_reduce']:.1f} s; peak RSS "
+          f"{r['rss_mb']:.0f} MB")
     if not args.no_points:
         p = _in_process(_run_points, path)
         print(f"point detection: {p['n']} images in {p['seconds']:.1f} s, peak RSS {p['rss_mb']:.0f} MB")
         print(f"ratio trails (detect+assign) / point detection: time {r['seconds_dashes_assigned'] / p['seconds']:.2f}, "
-              f"memory {r['rss_mb'] / p['rss_mb']:.2f}; with the reduction: time "
-              f"{r['seconds_total'] / p['seconds']:.2f}")
+              f"memory {r['rss_mb'] / p['rss_mb']:.2f}; the whole reduction: time "
+              f"{r['seconds_reduce'] / p['seconds']:.2f}")
     return 0
 
 
