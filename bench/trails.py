@@ -76,12 +76,14 @@ def _run_trails(path, q, camera):
     fin = red.stars
     q.put({"seconds_dashes_assigned": t_detect, "seconds_reduce": time.perf_counter() - t1,
            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-           "n_dashes": len(t), "status": {str(k): int(v) for k, v in zip(*np.unique(t["assignment"], return_counts=True))},
+           "n_dashes": len(t),
+           "status": {str(k): int(v) for k, v in zip(*np.unique(t["assignment"], return_counts=True))},
            "x": np.asarray(t["x_mm"]).tolist(), "y": np.asarray(t["y_mm"]).tolist(),
            "opening": np.asarray(t["opening"]).tolist(), "final_opening": np.asarray(fin["opening"]).tolist(),
            "final_status": {str(k): int(v) for k, v in zip(*np.unique(fin["assignment"], return_counts=True))},
            "opening_check": st.get("opening_check"),
-           "opening_by": np.asarray(fin["opening_by"]).tolist() if "opening_by" in fin.colnames else None, "n_trails": st["n_trails"], "n_used": red.solution["n_used"],
+           "opening_by": np.asarray(fin["opening_by"]).tolist() if "opening_by" in fin.colnames else None,
+           "n_trails": st["n_trails"], "n_used": red.solution["n_used"],
            "rms_um": red.solution["rms_um"], "degree": red.solution["distortion"]["degree"]})
 
 
@@ -174,7 +176,8 @@ def main(argv=None) -> int:
     if not args.no_points:
         p = _in_process(_run_points, path)
         print(f"point detection: {p['n']} images in {p['seconds']:.1f} s, peak RSS {p['rss_mb']:.0f} MB")
-        print(f"ratio trails (detect+assign) / point detection: time {r['seconds_dashes_assigned'] / p['seconds']:.2f}, "
+        print(f"ratio trails (detect+assign) / point detection: time "
+              f"{r['seconds_dashes_assigned'] / p['seconds']:.2f}, "
               f"memory {r['rss_mb'] / p['rss_mb']:.2f}; the whole reduction: time "
               f"{r['seconds_reduce'] / p['seconds']:.2f}")
     return 0

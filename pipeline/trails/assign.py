@@ -223,9 +223,8 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                     continue
                 a = s0 - b * t_mid[k0]
                 # grow the alignment dash by dash along the motion, refitting a, b as it goes (one pair's
-                # speed alone is too rough for the far end of a long trail)
-                # grow the fit with each dash, in closed form (a least-squares line from its sums about the
-                # first epoch) and in plain floats: this loop is most of a scan's time
+                # speed alone is too rough for the far end of a long trail): the least-squares line from its
+                # sums about the first epoch, in plain floats (this loop is most of a scan's time)
                 ks = [k0, k1]
                 n_, st, ss, stt, sts = 2, tm[k1] - tm[k0], s0 + s1, (tm[k1] - tm[k0]) ** 2, (tm[k1] - tm[k0]) * s1
                 good = True
