@@ -180,13 +180,14 @@ def _fixed_point(l, A, T, theta, max_iter, tol):
         return (w**2 * v**2) @ T, (w * r) @ T, 0.5 * wrT.T @ wrT
 
     theta, it, converged = _iterate(ratio, theta, max_iter, tol)
-    var = T @ theta
-    w = 1.0 / var
-    A_w = A * w[:, None]
-    h = np.einsum("ij,jk,ik->i", A, np.linalg.inv(A.T @ A_w), A) * w
-    r = 1.0 - h
-    S = 0.5 * np.einsum("ik,il->kl", (w * r)[:, None] * T, (w * r)[:, None] * T)
-    return theta, S, float(r.sum()), it, converged
+    return _at_solution(ratio, theta, it, converged)
+
+
+def _at_solution(ratio, theta, it, converged):
+    """(theta, information S, redundancy, it, converged) at the components found: the redundancy
+    ``tr(W Q_vv)`` is ``sum_k theta_k den_k``, as ``sum_k theta_k T_k`` is the covariance."""
+    _, den, S = ratio(theta)
+    return theta, S, float(theta @ den), it, converged
 
 
 def _formal_blocks(sigma_formal_um, corr_xy):
@@ -229,10 +230,7 @@ def _fixed_point_blocks(l, A, C, theta, two, max_iter, tol):
                 0.5 * np.array([[np.einsum("iab,iba->", Mk, Ml) for Ml in M] for Mk in M]))
 
     theta, it, converged = _iterate(ratio, theta, max_iter, tol)
-    W, v, WQ = state(theta)
-    M = [W @ T @ WQ for T in Ts]
-    S = 0.5 * np.array([[np.einsum("iab,iba->", Mk, Ml) for Ml in M] for Mk in M])
-    return theta, S, float(np.einsum("iaa->", WQ)), it, converged
+    return _at_solution(ratio, theta, it, converged)
 
 
 def _components(theta, S, two, notes, n, redundancy, it, converged) -> ErrorModel:
