@@ -30,7 +30,9 @@ CAMERA_KEYS = {
     "emulsion": (dict, None, "colour transformation m = Hp + colour_coeff (B-V) + zero_mag; stars without B-V "
                              "get bv_default; default a blue emulsion (0.8, -0.11, 0.6)"),
     "polarity": (str, "auto", "star images dark on bright ('negative'), bright on dark ('positive') or 'auto'"),
-    "position_sigma_um": (float, 2.0, "a-priori std of a measured coordinate when the star list gives none, um"),
+    "position_sigma_um": (float, None, "a-priori std of a measured coordinate when the star list gives none, um; "
+                                       "without it such a list carries no a-priori error: its unit-weight error "
+                                       "is estimated, not tested (plate-io.md)"),
     "axis_uncertainty_deg": (float, 3.0, "how far the approximate axis may be off, degrees"),
     "terms": (dict, None, "extra plate terms, off unless switched on"),
     "certificate": (dict, None, "laboratory certificate: r_mm, dr_um lists, use start|prior|fixed, sigma_um, degree"),
@@ -56,7 +58,7 @@ class Camera:
     wavelength_um: float = 0.45
     mag_limit: float | None = None   # a hint; None: found by the blind identification
     polarity: str = "auto"
-    position_sigma_um: float = 2.0
+    position_sigma_um: float | None = None   # None: the camera states no measuring precision
     axis_uncertainty_deg: float = 3.0
     terms: dict = field(default_factory=lambda: dict(TERM_KEYS))
     certificate: dict | None = None
@@ -91,6 +93,8 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
     deg = values.get("max_degree", 9)
     if deg < 1 or deg % 2 == 0:
         raise ConfigError(source, f"max_degree must be an odd number >= 1, got {deg}")
+    if values.get("position_sigma_um") is not None and not values["position_sigma_um"] > 0:
+        raise ConfigError(source, f"position_sigma_um must be a positive number of um, got {values['position_sigma_um']}")
     if values.get("polarity", "auto") not in ("auto", "negative", "positive"):
         raise ConfigError(source, "polarity must be one of auto, negative, positive")
     terms = dict(TERM_KEYS)

@@ -64,6 +64,7 @@ class OrientedPlate:
     weather: places.Weather
     variance_factor: float = 1.0
     sigma0_um: float = 2.0
+    sigma_source: str = "given"     # where the stars' a-priori errors came from (solution's errors.source)
     half_format_mm: tuple = (np.inf, np.inf)
     rho_max_cm: float = np.inf
     frame: dict | None = None       # scans: {"naxis": [N1, N2], "pixsize_um": [p1, p2]}
@@ -229,24 +230,27 @@ class Directions:
         return C
 
 
-def measurement_sigma_um(plate: OrientedPlate, sigma_x_um=None, sigma_y_um=None, n=1):
+def measurement_sigma_um(plate: OrientedPlate, sigma_x_um=None, sigma_y_um=None, n=1, scaled=True):
     """The images' a-posteriori coordinate sigmas, um.
 
-    Given a-priori sigmas are scaled as the adjustment scaled the stars'
-    (sqrt of the variance factor); without them the plate's sigma0 serves.
+    Given sigmas are scaled as the adjustment scaled the stars' (sqrt of the
+    variance factor) where ``scaled``: where they came from the same source
+    as the stars' errors, whose scale the variance factor estimated. Errors
+    of another source are the user's and stand as given. Without them the
+    plate's sigma0 serves.
     """
-    k = np.sqrt(plate.variance_factor)
+    k = np.sqrt(plate.variance_factor) if scaled else 1.0
     sx = np.full(n, plate.sigma0_um) if sigma_x_um is None else k * np.broadcast_to(np.asarray(sigma_x_um, float), n)
     sy = np.full(n, plate.sigma0_um) if sigma_y_um is None else k * np.broadcast_to(np.asarray(sigma_y_um, float), n)
     return sx, sy
 
 
 def measure(plate: OrientedPlate, x_mm, y_mm, sigma_x_um=None, sigma_y_um=None, t_s=None,
-            corr_xy=None) -> Directions:
+            corr_xy=None, scaled=True) -> Directions:
     """Directions of images at plate coordinates (mm) with both parts of their covariance.
 
     ``sigma_x_um, sigma_y_um``: the images' a-priori sigmas (see
-    :func:`measurement_sigma_um`); ``corr_xy``: their correlation (an elongated
+    :func:`measurement_sigma_um`, ``scaled`` as there); ``corr_xy``: their correlation (an elongated
     image: a satellite's dash), none by default; ``t_s``: per-image epochs,
     seconds after the plate epoch (the camera's orientation is fixed to the
     ground, so only the ICRS place depends on them).
@@ -260,7 +264,7 @@ def measure(plate: OrientedPlate, x_mm, y_mm, sigma_x_um=None, sigma_y_um=None, 
     az, alt = places.enu_to_azalt(e)
     Minv, Gp = inverse_jacobians(e, p, plate.parity, plate.R_cm, plate.terms)
     ra, dec, K = observed_to_icrs_jacobian(az, alt, sky_contexts(plate, t_s))
-    sx, sy = measurement_sigma_um(plate, sigma_x_um, sigma_y_um, n)
+    sx, sy = measurement_sigma_um(plate, sigma_x_um, sigma_y_um, n, scaled)
     S = np.zeros((n, 2, 2))
     S[:, 0, 0], S[:, 1, 1] = (sx / 1000.0) ** 2, (sy / 1000.0) ** 2
     if corr_xy is not None:
@@ -377,6 +381,7 @@ def from_solution(sol: dict) -> OrientedPlate:
         parity=int(sol["axis"]["parity"]), R_cm=float(sol["distortion"]["R_cm"]),
         epoch=Time(sol["epoch_utc"], scale="utc"), site=site, weather=weather,
         variance_factor=float(sol.get("variance_factor", 1.0)), sigma0_um=float(sol.get("sigma0_um", 2.0)),
+        sigma_source=(sol.get("errors") or {}).get("source", "detector" if sol.get("frame") else "given"),
         half_format_mm=(size[0] / 2, size[1] / 2) if size else (np.inf, np.inf),
         rho_max_cm=float(sol["distortion"].get("rho_max_cm", np.inf)), frame=sol.get("frame"))
 
@@ -386,11 +391,14 @@ def solution_blocks(fit, obs, fixed, plate) -> dict:
     return {"covariance": joint_covariance(fit, obs, fixed), "frame": plate_frame(plate)}
 
 
-def add_star_directions(table, oriented: OrientedPlate, cat=None, epoch=None) -> None:
+def add_star_directions(table, oriented: OrientedPlate, cat=None, epoch=None, error_model=None) -> None:
     """Every detection's measured ICRS place and errors (stars.ecsv), in place.
 
     Adds ``ra_deg, dec_deg, sigma_ra_cosdec, sigma_dec`` (arcsec, both parts
-    together), ``corr_ra_dec``; for matched rows (``catalog_id`` >= 0) the
+    together), ``corr_ra_dec``. Each detection's own error is the one the
+    adjustment would give it: a scan's formal centroid errors through the
+    plate's ``error_model`` (``pipeline.errormodel.ErrorModel``, correlation
+    ``corr_xy`` included), then in the plate's a-posteriori scale. For matched rows (``catalog_id`` >= 0) the
     catalogue place carried to the plate epoch, ``cat_ra_deg, cat_dec_deg``
     (proper motion applied, ``places.space_motion``), so that measured minus
     catalogue is visible.
@@ -400,8 +408,14 @@ def add_star_directions(table, oriented: OrientedPlate, cat=None, epoch=None) ->
     no_epoch = ~np.isfinite(t_s) if t_s is not None else np.zeros(len(table), bool)
     if no_epoch.any():
         t_s = np.where(no_epoch, 0.0, t_s)
-    d = measure(oriented, np.asarray(table["x_mm"], float), np.asarray(table["y_mm"], float),
-                np.asarray(table["sigma_x_um"], float), np.asarray(table["sigma_y_um"], float), t_s)
+    sx, sy = np.asarray(table["sigma_x_um"], float), np.asarray(table["sigma_y_um"], float)
+    corr = np.asarray(table["corr_xy"], float) if "corr_xy" in table.colnames else None
+    if error_model is not None:
+        if corr is not None:
+            corr = error_model.correlation(sx, sy, corr)
+        sx, sy = error_model.sigma_um(sx), error_model.sigma_um(sy)
+    d = measure(oriented, np.asarray(table["x_mm"], float), np.asarray(table["y_mm"], float), sx, sy, t_s,
+                corr_xy=None if corr is None else np.nan_to_num(corr))
     s_ra, s_dec, corr = sigmas_arcsec(d.cov_meas_radec + d.orientation_blocks("radec"))
     if no_epoch.any():
         for v in (d.ra_deg, d.dec_deg, s_ra, s_dec, corr):

@@ -269,14 +269,31 @@ def plate_data_from_stars(solution: dict, stars) -> PlateData:
     col = {c: np.asarray(stars[c], float)[used] for c in need[:-1]}
     if not np.all(np.isfinite(col["az_deg"]) & np.isfinite(col["alt_deg"])):
         raise PipelineError(f"stars of plate {solution['plate']}: a used star has no observed direction")
-    # the formal errors and their correlation (elongated images), as sigma_x_um, sigma_y_um are
-    corr = np.asarray(stars["corr_xy"], float)[used] if "corr_xy" in stars.colnames else None
+    sx, sy, corr = plate_weights(solution, stars, used)
+    col["sigma_x_um"], col["sigma_y_um"] = sx, sy
     try:
         obs = adjust.Observations(col["x_mm"], col["y_mm"], col["sigma_x_um"], col["sigma_y_um"],
                                   np.asarray(enu_vectors(col["az_deg"], col["alt_deg"]), float), corr)
     except ValueError as exc:
         raise PipelineError(f"stars of plate {solution['plate']}: {exc}") from None
     return PlateData(solution["plate"], obs, int(solution["axis"]["parity"]), start_parameters(solution))
+
+
+def plate_weights(solution: dict, stars, used) -> tuple:
+    """The used stars' coordinate errors (um) and correlation for a joint adjustment: those the plate's own
+    adjustment used (``sigma_model_*``: a scan's error model), in the plate's a-posteriori scale where the
+    plate had no a-priori errors (a list without sigmas: its errors are a weight unit, sigma0 their scale), so
+    that plates of different precision weigh as they measured."""
+    def column(name, fallback):
+        c = name if name in stars.colnames else fallback
+        return None if c not in stars.colnames else np.asarray(stars[c], float)[used]
+
+    sx, sy = column("sigma_model_x_um", "sigma_x_um"), column("sigma_model_y_um", "sigma_y_um")
+    corr = column("corr_model_xy", "corr_xy")
+    if (solution.get("errors") or {}).get("source") == "none":
+        k = np.sqrt(float(solution["variance_factor"]))
+        sx, sy = k * sx, k * sy
+    return sx, sy, corr
 
 
 def plate_folders(red_dir) -> dict:

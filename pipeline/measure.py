@@ -78,7 +78,8 @@ def directions_table(oriented: directions.OrientedPlate, targets: Table):
     sy = np.asarray(targets["sigma_y_um"], float) if "sigma_y_um" in targets.colnames else None
     t_s = np.asarray(targets["t_s"], float) if "t_s" in targets.colnames else None
     r = np.asarray(targets["corr_xy"], float) if "corr_xy" in targets.colnames else None
-    d = directions.measure(oriented, targets["x_mm"], targets["y_mm"], sx, sy, t_s, corr_xy=r)
+    scaled = sx is not None and oriented.sigma_source == "given"
+    d = directions.measure(oriented, targets["x_mm"], targets["y_mm"], sx, sy, t_s, corr_xy=r, scaled=scaled)
     out = Table()
     out["id"] = targets["id"]
     out["x_mm"], out["y_mm"] = np.asarray(targets["x_mm"], float), np.asarray(targets["y_mm"], float)
@@ -110,8 +111,24 @@ def directions_table(oriented: directions.OrientedPlate, targets: Table):
         "included), ra/dec ICRS; sigma_* in arcsec, total and split into _meas (the target's own "
         "measurement) and _orient (the plate's orientation and calibration, common to all targets); "
         "outside_format: beyond the plate format; extrapolated: beyond the radius that carried stars")
+    out.meta["target_errors"] = target_error_rule(oriented, sx is not None, scaled)
     cov = d.total_cov("radec") * directions.RAD2AS**2
     return out, cov
+
+
+def target_error_rule(oriented: directions.OrientedPlate, given: bool, scaled: bool) -> dict:
+    """How the targets' own errors were taken (DIRECTIONS.ecsv's meta): a variance factor scales only the
+    errors of the source it was estimated from."""
+    if not given:
+        why = f"none given: the plate's sigma0 {oriented.sigma0_um:.3f} um"
+    elif scaled:
+        why = (f"given, scaled by the plate's sqrt(variance factor) {np.sqrt(oriented.variance_factor):.3f}: the "
+               f"star list's errors were given too, and the adjustment estimated their scale")
+    else:
+        why = (f"given, as given: the plate's variance factor {oriented.variance_factor:.3f} belongs to its stars' "
+               f"errors, which came from another source ({oriented.sigma_source})")
+    return {"given": bool(given), "scaled_by_variance_factor": bool(scaled),
+            "variance_factor": float(oriented.variance_factor), "stars_errors": oriented.sigma_source, "rule": why}
 
 
 def add_parser(subparsers):

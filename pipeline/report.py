@@ -109,7 +109,11 @@ def plate_warnings(solution, stars) -> list[str]:
             out.append(f"Only {n_beyond} of the {n_used:,} used stars lie beyond R = {d['R_cm']:g} cm: the curve "
                        f"out to {r_out:.2f} cm rests on them.")
     g = solution.get("global_test") or {}
-    if g.get("p") is not None and g["p"] < 0.01 and not status:
+    if g.get("tested") is False:
+        out.append("The star list gives no a-priori errors and the camera config states none: the unit-weight "
+                   f"error sigma0 = {solution.get('sigma0_um', float('nan')):.2f} µm is estimated from the "
+                   "residuals, and the global test has nothing to test.")
+    elif g.get("p_high", g.get("p")) is not None and g.get("p_high", g.get("p")) < 0.01 and not status:
         out.append(f"The global test rejects the model at 1 % (chi2 {g['chi2']:.1f} for {g['dof']} degrees of "
                    f"freedom): the residuals are larger than the measuring errors allow.")
     adj = solution.get("adjustment") or {}

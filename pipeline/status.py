@@ -2,9 +2,16 @@
 
 A solution is *suspect* (shared contract of solution.json) when
 
-* its global test fails: the chi-square of the standardised residuals has
-  ``p < P_GLOBAL_SUSPECT`` (0.001: one plate in a thousand of a sound series is
-  called suspect by chance; at the 5 % of a single test one in twenty would be);
+* its global test fails on the high side: the chi-square of the standardised
+  residuals is too large for its degrees of freedom, ``p_high < P_GLOBAL_SUSPECT``
+  (0.001: one plate in a thousand of a sound series is called suspect by chance;
+  at the 5 % of a single test one in twenty would be), the fit is worse than its
+  errors. A chi-square far *below* its degrees of freedom says that the errors
+  given were too large: a warning (``global_test_warning``), no reason, since
+  the estimated unit-weight error scales the covariance either way. A plate
+  without a-priori errors (a star list without sigma columns of a camera that
+  states no ``position_sigma_um``) has its unit-weight error estimated, not
+  tested (``global_test.tested`` false; plate-io.md, "Plate keywords");
 * its epoch lies outside the Earth-orientation tables (UT1-UTC and the pole are
   then extrapolated: the observed places, and so the orientation, are off);
 * the distortion selection stopped at the camera's ``max_degree``
@@ -23,7 +30,8 @@ from __future__ import annotations
 P_GLOBAL_SUSPECT = 1e-3
 MAX_DEGREE_REASON = "distortion degree selection stopped at the camera's max_degree"
 LOW_POLARITY_CONFIDENCE = "automatic polarity of low confidence"
-NOT_REASONS = (LOW_POLARITY_CONFIDENCE,)   # how the warnings that are no reason begin
+ERRORS_TOO_LARGE = "global test: chi2 far below its degrees of freedom"
+NOT_REASONS = (LOW_POLARITY_CONFIDENCE, ERRORS_TOO_LARGE)   # how the warnings that are no reason begin
 
 
 def series_reasons(status: dict) -> list[str]:
@@ -41,10 +49,11 @@ def solution_status(solution: dict) -> dict:
     """The ``status`` block of a solution (see the module docstring)."""
     reasons = []
     g = solution.get("global_test") or {}
-    p = g.get("p")
-    if p is not None and p < P_GLOBAL_SUSPECT:
+    p = g.get("p_high", g.get("p"))   # a solution written before the one-sided test: the two-sided p
+    if g.get("tested", True) and p is not None and p < P_GLOBAL_SUSPECT:
         reasons.append(f"global test fails: chi2 {g.get('chi2', float('nan')):.1f} on {g.get('dof')} degrees of "
-                       f"freedom, p = {p:.2g} < {P_GLOBAL_SUSPECT:g}")
+                       f"freedom, p = {p:.2g} < {P_GLOBAL_SUSPECT:g}"
+                       + (": the fit is worse than its errors" if "p_high" in g else ""))
     eop = (solution.get("provenance") or {}).get("earth_orientation") or {}
     if eop.get("covered") is False:
         reasons.append(f"epoch {solution.get('epoch_utc')} outside the Earth-orientation tables "
@@ -55,3 +64,28 @@ def solution_status(solution: dict) -> dict:
                        f"needed")
     reasons += [str(w) for w in solution.get("warnings") or [] if not str(w).startswith(NOT_REASONS)]
     return {"value": "suspect" if reasons else "ok", "reasons": reasons}
+
+
+def global_test(chi2: float, dof: int, tested: bool) -> dict:
+    """The ``global_test`` block: chi-square of the variance factor against 1, two-sided ``p`` and each tail.
+
+    ``p_high``: the chance of a chi-square this large (the fit worse than its
+    errors), ``p_low`` of one this small (the errors too large); ``tested``
+    false where there were no a-priori errors to test.
+    """
+    from scipy import stats
+
+    p_low, p_high = float(stats.chi2.cdf(chi2, dof)), float(stats.chi2.sf(chi2, dof))
+    return {"chi2": float(chi2), "dof": int(dof), "p": float(min(1.0, 2 * min(p_low, p_high))), "p_low": p_low,
+            "p_high": p_high, "tested": bool(tested)}
+
+
+def global_test_warning(solution: dict) -> str | None:
+    """The warning of a chi-square far below its degrees of freedom (errors given too large), or None."""
+    g = solution.get("global_test") or {}
+    if not g.get("tested", True) or g.get("p_low", 1.0) >= P_GLOBAL_SUSPECT:
+        return None
+    given = (solution.get("errors") or {}).get("description", "the a-priori errors")
+    return (f"{ERRORS_TOO_LARGE} (chi2 {g['chi2']:.1f} on {g['dof']}, p = {g['p_low']:.2g}): the errors given "
+            f"({given}) are too large; sigma0 = {solution.get('sigma0_um', float('nan')):.2f} um is estimated from "
+            f"the residuals and scales every error of the solution")

@@ -83,10 +83,34 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
             raise PlateError(plate.meta.source, "no star images detected on the scan")
     if "id" not in t.colnames:
         t["id"] = np.arange(1, len(t) + 1)
+    t.meta["sigma_source"] = sigma_source(t, camera, plate.kind, plate.meta.source)
     for col in ("sigma_x_um", "sigma_y_um"):
         if col not in t.colnames:
-            t[col] = np.full(len(t), camera.position_sigma_um)
+            stated = camera.position_sigma_um
+            t[col] = np.full(len(t), NOMINAL_SIGMA_UM if stated is None else stated)
     return t
+
+
+# The weight unit of a star list that carries no a-priori error (no sigma columns, no position_sigma_um): any
+# value gives the same solution, the variance factor takes it up; 2 um keeps sigma0 readable against it.
+NOMINAL_SIGMA_UM = 2.0
+SIGMA_SOURCES = {
+    "given": "the star list's sigma_x_um, sigma_y_um",
+    "camera": "the camera config's position_sigma_um",
+    "none": "none: the unit-weight error is estimated from the residuals, not tested",
+    "detector": "the detector's formal centroid errors (then the error model, when estimated)",
+}
+
+
+def sigma_source(t: Table, camera: Camera, kind: str, source) -> str:
+    """Where the stars' a-priori coordinate errors come from (a key of ``SIGMA_SOURCES``)."""
+    if kind != "starlist":
+        return "detector"
+    if "sigma_x_um" in t.colnames and "sigma_y_um" in t.colnames:
+        return "given"
+    if "sigma_x_um" in t.colnames or "sigma_y_um" in t.colnames:
+        raise PlateError(source, "a star list gives both sigma_x_um and sigma_y_um, or neither (one of them found)")
+    return "camera" if camera.position_sigma_um is not None else "none"
 
 
 def _usable(t: Table) -> np.ndarray:

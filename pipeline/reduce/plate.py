@@ -19,7 +19,7 @@ from pipeline.errors import PipelineError, PlateError
 from pipeline.io import Plate, read_plate
 from pipeline.reduce.inputs import _certificate, _usable, load_distortion, resolve_camera, star_table, weather_for
 from pipeline.reduce.solution import _adjust, _provenance, _result_table, _solution, _systematic_part
-from pipeline.status import solution_status
+from pipeline.status import global_test_warning, solution_status
 
 MIN_ALTITUDE_DEG = 5.0  # below it the refraction model is not trusted
 
@@ -195,18 +195,30 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         solution["classical_comparison"] = classical.compare_forms(obs, fit, a1_held=a1,
                                                                    a1_source=f"certificate of {cam.source}")
     solution.update(directions.solution_blocks(fit, obs, fixed, plate))
-    directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch)
+    directions.add_star_directions(table, directions.from_solution(solution), sub, meta.epoch,
+                                   error_model=_error_model(emodel))
     files = wcs.reduction_files(solution, table, kind=wcs_kind, scan_header_too=wcs_header)
     solution["provenance"] = _provenance(path, cam, fixed, catalog_path, meta.epoch)
     solution["input_sha256"] = solution["provenance"]["inputs"][Path(path).name]
     solution.setdefault("warnings", [])
     solution["warnings"] += notes
+    low = global_test_warning(solution)
+    solution["warnings"] += [low] if low else []
     if stars.meta.get("polarity_source") == "star-like images":  # an automatic polarity (a scan, or its list)
         from pipeline.detect.polarity import doubt
         why = doubt(stars.meta["polarity"], *stars.meta["polarity_star_images"])
         solution["warnings"] += [why] if why else []
     solution["status"] = solution_status(solution)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
+
+
+def _error_model(block: dict):
+    """The centroid error model the adjustment applied (solution.json ``error_model``), or None."""
+    from pipeline.errormodel import ErrorModel
+
+    if not block or block.get("source") in (None, "none") or "k" not in block:
+        return None
+    return ErrorModel(s_floor_um=float(block["s_floor_um"]), k=float(block["k"]), source=block["source"])
 
 
 def _observations(stars, det, enu, source) -> adjust.Observations:

@@ -6,9 +6,10 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, classical, degree_selection, model, places, provenance
+from pipeline import adjust, classical, degree_selection, model, places, provenance, status
 from pipeline.config import Camera
 from pipeline.errors import PipelineError
+from pipeline.reduce.inputs import SIGMA_SOURCES
 
 
 def _provenance(path, cam: Camera, fixed, catalog_path, epoch) -> dict:
@@ -132,7 +133,8 @@ def _param_block(fit):
 
 
 def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict:
-    chi2, dof, p_global = fit.global_test()
+    chi2, dof, _ = fit.global_test()
+    source = stars.meta.get("sigma_source", "given")
     rho = degree_selection.star_radii_cm(obs, fit)
     t_top, p_top = fit.top_significance()
     corr = fit.correlation()
@@ -154,7 +156,8 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
         "rms_um": fit.rms_um,
         "sigma0_um": fit.sigma0_um,
         "variance_factor": fit.variance_factor,
-        "global_test": {"chi2": chi2, "dof": dof, "p": p_global},
+        "global_test": status.global_test(chi2, dof, tested=source != "none"),
+        "errors": {"source": source, "description": SIGMA_SOURCES[source]},
         "camera_constant_mm": {"value": fit.value("c"), "std": fit.stddev("c")},
         "principal_point_mm": {"x": fit.value("x0"), "y": fit.value("y0"),
                                "std_x": fit.stddev("x0"), "std_y": fit.stddev("y0")},

@@ -1,0 +1,102 @@
+"""Corpus star lists without error columns (``lists-nosigma``, ``targets``): identified, not suspect, pooled,
+and the targets' directions within their errors (../shared/corpus/README.md)."""
+import json
+
+import numpy as np
+import pytest
+from astropy.table import Table
+
+import _corpus
+from conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def nosigma(tmp_path_factory):
+    """The six lists of lists-nosigma reduced with corpus-a.yaml as given (no mag_limit), then the series."""
+    case = _corpus.corpus_case("lists-nosigma")
+    root = tmp_path_factory.mktemp("nosigma")
+    cam = _corpus.camera("corpus-a")
+    plates = sorted(case.glob("P*.csv"))
+    from pipeline.cli import main
+    rc = main(["reduce", *map(str, plates), "--camera", str(cam), "--out", str(root / "red")])
+    rc_series = main(["series", str(root / "red"), "--camera", str(cam), "--out", str(root / "series")])
+    return root, [p.stem for p in plates], rc, rc_series
+
+
+def test_every_list_identified_and_true(nosigma):
+    root, plates, rc, _ = nosigma
+    assert len(plates) == 6
+    assert rc == 0
+    for p in plates:
+        sol = json.loads((root / "red" / p / "solution.json").read_text())
+        _corpus.assert_geometry(sol, _corpus.truth("lists-nosigma", p))
+
+
+def test_no_list_suspect_for_want_of_errors(nosigma):
+    root, plates, _, _ = nosigma
+    for p in plates:
+        sol = json.loads((root / "red" / p / "solution.json").read_text())
+        assert sol["errors"]["source"] == "none"
+        assert sol["global_test"]["tested"] is False
+        assert sol["status"]["value"] == "ok", sol["status"]
+        # the unit-weight error estimated: the corpus's noise is 1.5 um
+        assert 1.35 < sol["sigma0_um"] < 1.65, sol["sigma0_um"]
+
+
+def test_series_pools_all_at_the_lens_degree(nosigma):
+    root, plates, _, rc_series = nosigma
+    assert rc_series == 0
+    s = json.loads((root / "series" / "series.json").read_text())
+    assert s["n_used"] == len(plates) == s["n_plates"]
+    true = _corpus.series_truth("lists-nosigma")["systematic"]
+    assert s["pooled"]["degree"] == true["degree"]
+    # the pooled coefficients against the lens's own, in their pooled covariance
+    d = np.asarray(s["pooled"]["A"]) - np.asarray(true["A"])
+    chi2 = float(d @ np.linalg.solve(np.asarray(s["pooled"]["A_cov"]), d))
+    assert chi2 < 13.8, (chi2, s["pooled"]["A"], true["A"])   # chi2(2) at 0.001
+
+
+@pytest.fixture(scope="module")
+def targets_measured(tmp_path_factory):
+    case = _corpus.corpus_case("targets")
+    root = tmp_path_factory.mktemp("targets")
+    from pipeline.cli import main
+    plates = sorted(case.glob("P*[0-9].csv"))
+    assert main(["reduce", *map(str, plates), "--camera", str(_corpus.camera("corpus-a")),
+                 "--out", str(root / "red")]) == 0
+    out = {}
+    for p in plates:
+        dst = root / f"{p.stem}.dirs.ecsv"
+        assert main(["measure", str(root / "red" / p.stem), str(case / f"{p.stem}.targets.csv"),
+                     "--out", str(dst)]) == 0
+        out[p.stem] = Table.read(dst)
+    return out
+
+
+def test_targets_within_their_errors(targets_measured):
+    z = np.vstack([_corpus.standardised_targets(t, _corpus.truth("targets", p)) for p, t in targets_measured.items()])
+    assert len(z) == 80
+    rms = float(np.sqrt(np.mean(z**2)))
+    assert 0.8 <= rms <= 1.25, rms
+
+
+def test_targets_errors_as_given(targets_measured):
+    """The targets give their own errors and the lists none: the plate's variance factor must not scale them."""
+    for t in targets_measured.values():
+        rule = t.meta["target_errors"]
+        assert rule["given"] and not rule["scaled_by_variance_factor"] and rule["stars_errors"] == "none"
+
+
+def test_star_table_sky_errors_honest(nosigma):
+    """stars.ecsv's ra/dec of every matched star against its catalogue place at the epoch, in its own errors
+    (the corpus drew its stars from the same catalogue, so that place is the truth)."""
+    root, plates, _, _ = nosigma
+    z = []
+    for p in plates:
+        t = Table.read(root / "red" / p / "stars.ecsv")
+        t = t[np.asarray(t["catalog_id"]) >= 0]
+        t = t[np.asarray(t["used"], bool)]
+        dra = ((np.asarray(t["ra_deg"]) - t["cat_ra_deg"] + 180) % 360 - 180) * np.cos(np.radians(t["dec_deg"]))
+        z.append(np.r_[dra * 3600 / t["sigma_ra_cosdec"], (t["dec_deg"] - t["cat_dec_deg"]) * 3600 / t["sigma_dec"]])
+    rms = float(np.sqrt(np.mean(np.concatenate(z) ** 2)))
+    assert 0.8 <= rms <= 1.25, rms
