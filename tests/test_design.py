@@ -165,6 +165,47 @@ def test_m0_from_distance_3_and_unit_weight(result, base_cfg):
     assert r["m0_mm"] / result["m0_mm"] == pytest.approx(np.sqrt(1.1228618604810452), rel=1e-9)
 
 
+# The printed table of the paper (its absolute mean errors), as far as the project has it: the seed
+# copy withholds the table; these two figures of variant A are the ones quoted to the project.
+# (variant, unknown): (printed value, half a unit of its last printed digit), in mm / cc.
+PRINTED = {
+    ("A", "db"): (0.84, 0.005),
+    ("A", "domega"): (24.8, 0.05),
+}
+
+
+def _m0_window_mm(result):
+    """The m0 [mm] for which every PRINTED figure is reproduced to its rounding (lo, hi)."""
+    rows = {v["variant"]: v["mean_errors"] for v in result["variants"]}
+    lo, hi = 0.0, np.inf
+    for (var, n), (val, half) in PRINTED.items():
+        per_mm = rows[var][n] / result["m0_mm"]   # mean errors are linear in m0
+        lo, hi = max(lo, (val - half) / per_mm), min(hi, (val + half) / per_mm)
+    return lo, hi
+
+
+def test_printed_figures_imply_one_m0(result, base_cfg):
+    """One m0 reproduces every printed figure: the model is the paper's up to m0; that m0 (18.006-18.038 mm)
+    is not the paper's stated one (distance no. 3: 28.36 mm), nor any reading of (8)-(10) in docs section 5."""
+    lo, hi = _m0_window_mm(result)
+    assert lo < hi
+    assert (lo, hi) == (pytest.approx(18.0062, abs=1e-3), pytest.approx(18.0384, abs=1e-3))
+    m_s3 = result["m0_mm"]
+    assert 1.5724 < m_s3 / hi < m_s3 / lo < 1.5753
+    k, unit = stereo.K_PAPER, run_design(dict(base_cfg, m0="unit_weight"))["m0_mm"]
+    readings = {"distance 3": m_s3, "unit weight": unit, "sqrt(2 1.23)": m_s3 / np.sqrt(2 * 1.23),
+                "pi/2": m_s3 / (np.pi / 2), "sqrt(0.4)": m_s3 * np.sqrt(0.4), "18 mm": 18.0,
+                "one end of no. 3": 18.5, "distance 7": unit / np.sqrt(k * stereo.weight_distance_y(24.0, 18.0))}
+    for name, m0 in readings.items():
+        assert not lo <= m0 <= hi, name
+    assert lo <= np.sqrt(k) * 2e-5 * 1e3 <= hi   # would need m_px/(b c_k) = 2e-5 /m, stated nowhere
+    # with an m0 inside the window, every printed figure to its rounding, end to end
+    fitted = run_design(dict(base_cfg, m0={"value_mm": 0.5 * (lo + hi)}))
+    rows = {v["variant"]: v["mean_errors"] for v in fitted["variants"]}
+    for (var, n), (val, half) in PRINTED.items():
+        assert abs(rows[var][n] - val) <= half, (var, n, rows[var][n])
+
+
 # ---- the generic engine ----
 
 def test_one_unknown_closed_form():
