@@ -195,7 +195,8 @@ def test_printed_figures_imply_one_m0(result, base_cfg):
     k, unit = stereo.K_PAPER, run_design(dict(base_cfg, m0="unit_weight"))["m0_mm"]
     readings = {"distance 3": m_s3, "unit weight": unit, "sqrt(2 1.23)": m_s3 / np.sqrt(2 * 1.23),
                 "pi/2": m_s3 / (np.pi / 2), "sqrt(0.4)": m_s3 * np.sqrt(0.4), "18 mm": 18.0,
-                "one end of no. 3": 18.5, "distance 7": unit / np.sqrt(k * stereo.weight_distance_y(24.0, 18.0))}
+                "one end of no. 3": 18.5, "p3 taken as 1.1": unit / np.sqrt(1.1),
+                "distance 7": unit / np.sqrt(k * stereo.weight_distance_y(24.0, 18.0))}
     for name, m0 in readings.items():
         assert not lo <= m0 <= hi, name
     assert lo <= np.sqrt(k) * 2e-5 * 1e3 <= hi   # would need m_px/(b c_k) = 2e-5 /m, stated nowhere
