@@ -64,7 +64,10 @@ plates are drawn. Every key below may be omitted (the default serves) except
 Per-plate overrides: ``name``, ``kind`` (starlist | image), ``epoch`` (ISO
 UTC), ``az_deg``, ``alt_deg``, ``swing_deg``, ``parity``, ``pressure_hpa``,
 ``temperature_c``, ``humidity_pct``, ``c_mm``, ``x0_mm``, ``y0_mm``, ``A``,
-``approx_az_deg``, ``approx_alt_deg``.
+``approx_az_deg``, ``approx_alt_deg``, ``noise_um`` (a star list's noise, um).
+
+``starlist.error_columns: false`` writes star lists as comparators of other
+projects do, ``x_mm, y_mm, flux, id`` without ``sigma_x_um, sigma_y_um``.
 """
 from __future__ import annotations
 
@@ -95,7 +98,7 @@ DEFAULTS = {
     "exptime_s": 4.0,
     "starlist": {"noise_um": 1.5, "noise_slope_um_per_mag": 0.0, "noise_ref_mag": 6.0,
                  "missing_fraction": 0.05, "spurious_fraction": 0.03, "outlier_fraction": 0.01,
-                 "outlier_um": [15.0, 60.0]},
+                 "outlier_um": [15.0, 60.0], "error_columns": True},
     "image": {"pixel_size_um": 25.0, "polarity": "negative", "fwhm_px": [2.0, 4.0], "bright_mag": 2.0,
               "faint_density": 0.3, "fog_density": [0.35, 0.12], "density_limit": 2.2,
               "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1,
@@ -111,7 +114,7 @@ DEFAULTS = {
 
 PLATE_KEYS = ("name", "kind", "epoch", "az_deg", "alt_deg", "swing_deg", "parity", "pressure_hpa",
               "temperature_c", "humidity_pct", "c_mm", "x0_mm", "y0_mm", "A",
-              "approx_az_deg", "approx_alt_deg")
+              "approx_az_deg", "approx_alt_deg", "noise_um")
 # trails / trail_scan: a fixed camera's chopped star trails as a star list / a scan (simulate/trails.py)
 KINDS = ("starlist", "image", "trails", "trail_scan")
 
@@ -170,7 +173,7 @@ def _check_plate(src, i: int, entry) -> dict:
     if out["kind"] not in KINDS:
         raise ConfigError(src, f"'{where}.kind' must be one of {', '.join(KINDS)}")
     for key in ("az_deg", "alt_deg", "swing_deg", "pressure_hpa", "temperature_c", "humidity_pct",
-                "c_mm", "x0_mm", "y0_mm", "approx_az_deg", "approx_alt_deg"):
+                "c_mm", "x0_mm", "y0_mm", "approx_az_deg", "approx_alt_deg", "noise_um"):
         if key in out:
             from pipeline.schema import number  # the one validator: finite numbers only
             out[key] = number(src, f"'{where}.{key}'", out[key])
@@ -240,6 +243,8 @@ def series_from_dict(data: dict, source="<dict>") -> dict:
     for key in ("missing_fraction", "spurious_fraction", "outlier_fraction"):
         if not 0.0 <= sl[key] < 1.0:
             raise ConfigError(source, f"'starlist.{key}' must be in [0, 1)")
+    if not isinstance(sl["error_columns"], bool):
+        raise ConfigError(source, "'starlist.error_columns' must be true or false")
     if sl["noise_um"] < 0 or len(sl["outlier_um"]) != 2:
         raise ConfigError(source, "'starlist.noise_um' must be >= 0 and 'starlist.outlier_um' a range")
     im = cfg["image"]

@@ -134,6 +134,7 @@ def draw_plate_truth(cfg: dict, camera: Camera, index: int) -> dict:
         "exptime_s": cfg["exptime_s"],
         "plate_size_mm": list(camera.plate_size_mm),
         "mag_limit": camera.mag_limit,
+        "noise_um": entry.get("noise_um"),   # a star list's own noise; None: the series' starlist.noise_um
         "seed": [int(cfg["seed"]), index],
     }
 

@@ -84,7 +84,9 @@ def _truth_columns(rows: dict, source: dict, row_source, extra: dict | None = No
 
 def _write_starlist(sim: SimulationDir, truth: dict, stars: dict, cfg: dict, camera: Camera, index: int):
     rng = np.random.default_rng([int(cfg["seed"]), index, 1])
-    sl = cfg["starlist"]
+    sl = dict(cfg["starlist"])
+    if truth.get("noise_um") is not None:   # the plate's own noise (a per-plate override)
+        sl["noise_um"] = truth["noise_um"]
     rows = starlist.make_starlist(stars["x_mm"], stars["y_mm"], stars["mag"], camera.plate_size_mm,
                                   camera.mag_limit, sl, rng)
     name = truth["plate"]
@@ -92,9 +94,10 @@ def _write_starlist(sim: SimulationDir, truth: dict, stars: dict, cfg: dict, cam
     rows["x_mm"], rows["y_mm"] = rows["x_mm"] + sdx / 1000.0, rows["y_mm"] + sdy / 1000.0
     data = np.column_stack([rows["x_mm"], rows["y_mm"], rows["flux"], rows["sigma_um"], rows["sigma_um"],
                             rows["id"]])
-    np.savetxt(sim.plate_file(name, "csv"), data, delimiter=",",
-               fmt=["%.5f", "%.5f", "%.2f", "%.3f", "%.3f", "%d"],
-               header="x_mm,y_mm,flux,sigma_x_um,sigma_y_um,id", comments="")
+    fmt, header = ["%.5f", "%.5f", "%.2f", "%.3f", "%.3f", "%d"], "x_mm,y_mm,flux,sigma_x_um,sigma_y_um,id"
+    if not sl["error_columns"]:   # a comparator list of another project: no a-priori errors
+        data, fmt, header = data[:, [0, 1, 2, 5]], fmt[:3] + fmt[5:], "x_mm,y_mm,flux,id"
+    np.savetxt(sim.plate_file(name, "csv"), data, delimiter=",", fmt=fmt, header=header, comments="")
     sidecar = {k.lower(): v for k, v in keywords(truth).items()}
     (sim.plate_file(name, "yaml")).write_text(yaml.safe_dump(sidecar, sort_keys=False))
 
