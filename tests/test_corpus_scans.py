@@ -1,0 +1,57 @@
+"""Corpus scans (``scan-margin``): a tile-compressed negative with its unexposed margin, dust and hairs,
+reduced from the file as it is, against the corpus's truth (../shared/corpus/README.md)."""
+import json
+
+import numpy as np
+import pytest
+from astropy.table import Table
+from scipy.spatial import cKDTree
+
+import _corpus
+
+MATCH_PX = 3.0          # the README's radius for a detection to be a star
+MAX_SPURIOUS = 0.02     # the README's bound on kept detections that are no star
+
+
+@pytest.fixture(scope="module")
+def margin_scan(tmp_path_factory):
+    from pipeline.cli import main
+
+    case = _corpus.corpus_case("scan-margin")
+    root = tmp_path_factory.mktemp("margin")
+    rc = main(["reduce", str(case / "P001.fits.fz"), "--camera", str(_corpus.camera("corpus-b")),
+               "--out", str(root)])
+    return root / "P001", _corpus.truth("scan-margin", "P001"), rc
+
+
+def test_margin_scan_reduces_to_the_truth(margin_scan):
+    folder, true, rc = margin_scan
+    assert rc == 0
+    sol = json.loads((folder / "solution.json").read_text())
+    assert sol["status"]["value"] == "ok", sol["status"]
+    _corpus.assert_geometry(sol, true)
+
+
+def test_margin_scan_keeps_almost_only_stars(margin_scan):
+    from pipeline.reduce.inputs import _usable
+
+    folder, true, _ = margin_scan
+    t = Table.read(folder / "stars.ecsv")
+    kept = t[_usable(t)]
+    d, _ = cKDTree(np.c_[true["stars"]["col"], true["stars"]["row"]]).query(np.c_[kept["col"], kept["row"]])
+    spurious = float(np.mean(d > MATCH_PX))
+    assert spurious <= MAX_SPURIOUS, (spurious, len(kept))
+    # and the brightest, where identification starts, are stars
+    bright = np.argsort(-np.asarray(kept["flux"], float))[:50]
+    assert np.sum(d[bright] > MATCH_PX) <= 1, np.sort(d[bright])[-5:]
+
+
+def test_margin_scan_sky_errors_honest(margin_scan):
+    """stars.ecsv's ICRS places of the used stars against their catalogue places, in their own errors."""
+    folder, _, _ = margin_scan
+    t = Table.read(folder / "stars.ecsv")
+    t = t[(np.asarray(t["catalog_id"]) >= 0) & np.asarray(t["used"], bool)]
+    dra = ((np.asarray(t["ra_deg"]) - t["cat_ra_deg"] + 180) % 360 - 180) * np.cos(np.radians(t["dec_deg"]))
+    z = np.r_[dra * 3600 / t["sigma_ra_cosdec"], (t["dec_deg"] - t["cat_dec_deg"]) * 3600 / t["sigma_dec"]]
+    rms = float(np.sqrt(np.mean(z**2)))
+    assert 0.8 <= rms <= 1.25, rms
