@@ -7,12 +7,18 @@ Checks (thresholds as named constants):
 
 * camera constant and principal point within ``SIGMA_BOUND`` reported standard errors;
 * the plate's distortion curve within ``CURVE_BOUND_UM`` of its true curve over the radii that
-  carry stars, or, where the plate's own 1-sigma band is wider than ``CURVE_BOUND_UM / CURVE_SIGMA``
-  (the outermost stars of a plate with few stars: no reduction determines the curve there to
-  0.5 um), within ``CURVE_SIGMA`` of its band (docs/spec-notes.md, item 3);
+  carry stars, or, where the 1-sigma band is wider than ``CURVE_BOUND_UM / CURVE_SIGMA`` (the
+  outermost stars of a plate with few stars: no reduction determines the curve there to 0.5 um),
+  within ``CURVE_SIGMA`` of the band *of the fit at the true degree* (the trial of that degree):
+  the band of an overfitted plate grows with its degree, and would forgive what it should catch
+  (docs/spec-notes.md, item 3);
+* the coefficients against the truth in their own covariance: chi-square of ``A - A_true`` (the
+  true coefficients padded with zeros above the true degree) against ``A_cov``, ``p >= P_TRUTH``;
+  the selected degree is reported beside the true one;
 * residual RMS within ``RMS_BOUND`` (relative) of the simulated noise: the configured noise
   for star lists, the RMS of the detected minus true positions of the used stars for scans;
-* the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve;
+* the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve, and the pooled
+  coefficients within their pooled covariance (chi-square, ``p >= P_TRUTH``);
 * a fixed camera's scan: every assigned dash with its true opening (and, matched, its true star).
 """
 from __future__ import annotations
@@ -28,6 +34,24 @@ SIGMA_BOUND = 3.5
 CURVE_BOUND_UM = 0.5
 RMS_BOUND = 0.15
 CURVE_SIGMA = 3.0
+P_TRUTH = 0.001   # level of the coefficients' chi-square against the truth (one plate in a thousand by chance)
+
+
+def coefficient_chi2(A_est, A_true, A_cov) -> tuple:
+    """(chi2, dof, p) of estimated minus true coefficients in the estimate's covariance; the true ones padded
+    with zeros (a higher degree than the truth's) or cut (a lower one: then the chi-square tests the lower
+    coefficients, which a missing term biases)."""
+    from scipy import stats
+
+    A_est, A_true = np.asarray(A_est, float), np.asarray(A_true, float)
+    m = len(A_est)
+    if m == 0 or A_cov is None or not len(A_cov):
+        return None, 0, None
+    t = np.zeros(m)
+    t[:min(m, len(A_true))] = A_true[:m]
+    d = A_est - t
+    chi2 = float(d @ np.linalg.solve(np.asarray(A_cov, float), d))
+    return chi2, m, float(stats.chi2.sf(chi2, m))
 
 
 def _curve_errors(rho_min, rho_max, R_cm, A_est, A_true, A_cov=None, n=200):
@@ -112,11 +136,17 @@ def compare_plate(plate_dir, truth_dir) -> dict:
         "curve_err_um": None, "curve_err_sigma": None,
         "rms_um": sol["rms_um"], "noise_um": noise, "rms_ratio": sol["rms_um"] / noise,
     }
-    trial = next((t for t in d.get("trials", []) if t["degree"] == d["degree"]), None)
-    A_cov = d.get("A_cov") if d.get("fixed") else (trial or {}).get("A_cov")
+    trials = {t["degree"]: t for t in d.get("trials", [])}
+    A_cov = d.get("A_cov") if d.get("fixed") else (trials.get(d["degree"]) or {}).get("A_cov")
+    # the allowance of a wide band is the band a fit of the true degree has, not the selected one's
+    band_cov = A_cov if d.get("fixed") else (trials.get(truth["degree"]) or {}).get("A_cov", A_cov)
     row["curve_err_um"], row["curve_err_sigma"], curve_ok = _curve_errors(
-        d["rho_min_cm"], d["rho_max_cm"], d["R_cm"], d["A"], truth["A"], A_cov)
+        d["rho_min_cm"], d["rho_max_cm"], d["R_cm"], d["A"], truth["A"], band_cov)
     row["curve_ok"] = curve_ok
+    row["true_degree"] = int(truth["degree"])
+    row["A_chi2"], row["A_dof"], row["A_p"] = (None, 0, None) if d.get("fixed") else \
+        coefficient_chi2(d["A"], truth["A"], A_cov)
+    coeff_ok = row["A_p"] is None or row["A_p"] >= P_TRUTH
     row["dashes"] = dash_check(stars, tstars) if truth["kind"] == "trail_scan" and "assignment" in stars.colnames \
         else None
     if row["dashes"]:
@@ -124,7 +154,7 @@ def compare_plate(plate_dir, truth_dir) -> dict:
         row["wrong_identifications"] = wrong
     row["ok"] = bool(row["parity_ok"] and wrong == 0 and
                      max(abs(row["c_err_sigma"]), abs(row["x0_err_sigma"]), abs(row["y0_err_sigma"])) <= SIGMA_BOUND
-                     and curve_ok and abs(row["rms_ratio"] - 1) <= RMS_BOUND)
+                     and curve_ok and coeff_ok and abs(row["rms_ratio"] - 1) <= RMS_BOUND)
     return row
 
 
@@ -137,8 +167,11 @@ def compare_series(series_dir, truth_dir) -> dict:
     err = np.abs(np.asarray(p["curve"]["dr_um"]) - model.radial_distortion_um(rho, p["R_cm"], A_true))
     band = np.asarray(p["curve"]["band_um"])
     inside = err <= 2 * band + 1e-12
+    chi2, dof, pv = coefficient_chi2(p["A"], A_true, p.get("A_cov"))
     return {"pooled_curve_err_um": float(err.max()), "within_2_sigma_band": bool(inside.all()),
-            "degree": p["degree"], "n_used": series["n_used"], "ok": bool(err.max() <= CURVE_BOUND_UM)}
+            "A_chi2": chi2, "A_dof": dof, "A_p": pv,
+            "degree": p["degree"], "n_used": series["n_used"],
+            "ok": bool(err.max() <= CURVE_BOUND_UM and (pv is None or pv >= P_TRUTH))}
 
 
 def cmd_truth(args) -> int:
@@ -151,13 +184,17 @@ def cmd_truth(args) -> int:
     w = max([12] + [len(r["plate"]) + 2 for r in rows])  # plate names of any length keep the columns
     k = max([10] + [len(r["kind"]) + 2 for r in rows])
     hdr = f"{'plate':<{w}}{'kind':<{k}}{'deg':>4}{'used':>6}{'c/σ':>7}{'x0/σ':>7}{'y0/σ':>7}" \
-          f"{'curve um':>9}{'/band':>6}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
+          f"{'curve um':>9}{'/band':>6}{'A p':>8}{'rms um':>8}{'noise':>7}{'ratio':>7}  ok"
     print(hdr)
     for r in rows:
         print(f"{r['plate']:<{w}}{r['kind']:<{k}}{r['degree']:>4}{r['n_used']:>6}{r['c_err_sigma']:>7.2f}"
               f"{r['x0_err_sigma']:>7.2f}{r['y0_err_sigma']:>7.2f}{r['curve_err_um']:>9.3f}"
-              f"{'-' if r['curve_err_sigma'] is None else format(r['curve_err_sigma'], '.1f'):>6}{r['rms_um']:>8.3f}"
+              f"{'-' if r['curve_err_sigma'] is None else format(r['curve_err_sigma'], '.1f'):>6}"
+              f"{'-' if r['A_p'] is None else format(r['A_p'], '.2g'):>8}{r['rms_um']:>8.3f}"
               f"{r['noise_um']:>7.3f}{r['rms_ratio']:>7.3f}  {'yes' if r['ok'] else 'NO'}")
+    for r in rows:
+        if r["degree"] != r["true_degree"]:
+            print(f"{r['plate']}: degree {r['degree']} selected, the truth's is {r['true_degree']}")
     for r in rows:
         if r.get("dashes"):
             d = r["dashes"]
@@ -167,10 +204,13 @@ def cmd_truth(args) -> int:
     if args.series:
         s = compare_series(args.series, args.truth)
         print(f"pooled curve (degree {s['degree']}, {s['n_used']} plates): max error {s['pooled_curve_err_um']:.3f} um"
-              f", within its 2-sigma band: {s['within_2_sigma_band']}  {'yes' if s['ok'] else 'NO'}")
+              f", within its 2-sigma band: {s['within_2_sigma_band']}; coefficients chi2 "
+              f"{'-' if s['A_chi2'] is None else format(s['A_chi2'], '.1f')} on {s['A_dof']} (p = "
+              f"{'-' if s['A_p'] is None else format(s['A_p'], '.2g')})  {'yes' if s['ok'] else 'NO'}")
         ok &= s["ok"]
     print(f"truth checks: {'all passed' if ok else 'FAILED'} (bounds: {SIGMA_BOUND} sigma, curve "
-          f"{CURVE_BOUND_UM} um or {CURVE_SIGMA:g} of its band where wider, rms within {RMS_BOUND:.0%} of the noise)")
+          f"{CURVE_BOUND_UM} um or {CURVE_SIGMA:g} of the true degree's band where wider, coefficients' chi2 at "
+          f"p >= {P_TRUTH:g}, rms within {RMS_BOUND:.0%} of the noise)")
     return 0 if ok else 1
 
 
