@@ -10,10 +10,16 @@ from pipeline.reduce.plate import reduce_plate
 
 def summary_line(folder, solution: dict) -> str:
     """The one line ``reduce`` prints per plate; a suspect solution says so, with its reasons."""
+    from pipeline.report_format import mm_um
+
     s = solution
     top = " (max_degree reached)" if (s["distortion"].get("selection") or {}).get("max_degree_reached") else ""
-    line = (f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}{top}, "
-            f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
+    # the rms also as an angle on the sky: c is ~ the scale, 1 um at c mm is 206.265 / c arcsec
+    rms_as = s["rms_um"] / 1000.0 / s["camera_constant_mm"]["value"] * 206264.806
+    est = ", sigma0 estimated (no a-priori errors)" if (s.get("errors") or {}).get("source") == "none" else ""
+    line = (f"{folder}: {s['n_used']} stars, rms {s['rms_um']:.2f} um ({rms_as:.2f}\"){est}, degree "
+            f"{s['distortion']['degree']}{top}, c = "
+            f"{mm_um(s['camera_constant_mm']['value'], s['camera_constant_mm']['std'])}")
     st = s.get("status") or {}
     if st.get("value") == "suspect":
         line += " -- SUSPECT: " + "; ".join(st.get("reasons", []))
