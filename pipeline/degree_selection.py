@@ -171,7 +171,12 @@ def select_degree(obs: Observations, base0, parity: int, R_cm: float, *, max_deg
     for degree in range(3, max_degree + 1, 2):
         params = with_degree(params, layout, degree)
         layout = model.Layout(degree, terms)
-        fit = fit_plate(obs, params, parity, R_cm, used=used, robust=robust, terms=terms)
+        try:
+            fit = fit_plate(obs, params, parity, R_cm, used=used, robust=robust, terms=terms)
+        except (np.linalg.LinAlgError, ValueError):
+            if chosen is None:
+                raise
+            break   # a trial after the stop that the stars cannot carry: it could not change the choice
         fits[degree] = fit
         prev = fits.get(degree - 2)
         lower = prev if prev is not None and np.array_equal(prev.used, fit.used) else _lower_fit(obs, fit)
