@@ -65,6 +65,8 @@ class OrientedPlate:
     variance_factor: float = 1.0
     sigma0_um: float = 2.0
     sigma_source: str = "given"     # where the stars' a-priori errors came from (solution's errors.source)
+    tracking: str = "sidereal"      # "fixed": a ballistic camera (each image needs its epoch)
+    exposure_s: tuple | None = None  # (first, last) s after the plate epoch that light fell on the plate
     half_format_mm: tuple = (np.inf, np.inf)
     rho_max_cm: float = np.inf
     frame: dict | None = None       # scans: {"naxis": [N1, N2], "pixsize_um": [p1, p2]}
@@ -382,8 +384,23 @@ def from_solution(sol: dict) -> OrientedPlate:
         epoch=Time(sol["epoch_utc"], scale="utc"), site=site, weather=weather,
         variance_factor=float(sol.get("variance_factor", 1.0)), sigma0_um=float(sol.get("sigma0_um", 2.0)),
         sigma_source=(sol.get("errors") or {}).get("source", "detector" if sol.get("frame") else "given"),
+        tracking=md.get("tracking") or "sidereal", exposure_s=exposure_window_s(sol),
         half_format_mm=(size[0] / 2, size[1] / 2) if size else (np.inf, np.inf),
         rho_max_cm=float(sol["distortion"].get("rho_max_cm", np.inf)), frame=sol.get("frame"))
+
+
+def exposure_window_s(sol: dict) -> tuple | None:
+    """(first, last) second after the plate epoch of a solution's exposure: its shutter's openings, its
+    images' epochs, or EXPTIME about mid-exposure; None where the solution does not tell."""
+    md, ep = sol.get("metadata") or {}, sol.get("epochs") or {}
+    if md.get("shutter_s"):
+        sh = np.asarray(md["shutter_s"], float)
+        return float(sh.min()), float(sh.max())
+    if ep.get("t_s_min") is not None:
+        return float(ep["t_s_min"]), float(ep["t_s_max"])
+    if md.get("exptime_s"):
+        return -float(md["exptime_s"]) / 2, float(md["exptime_s"]) / 2
+    return None
 
 
 def solution_blocks(fit, obs, fixed, plate) -> dict:

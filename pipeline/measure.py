@@ -18,6 +18,11 @@ from pipeline import directions
 from pipeline.errors import PipelineError, PlateError
 
 
+MAX_T_S = 86400.0            # a target's epoch more than a day from DATE-OBS is no second of this plate
+EXPOSURE_SLACK_S = 1.0       # a target's epoch may lie this far outside the exposure (timing of the log book)
+FULL_COV_MAX_TARGETS = 1000  # above it the full covariance (2N x 2N: 32 MB at 1,000) only when asked
+
+
 def read_targets(path, oriented: directions.OrientedPlate) -> Table:
     """A target list (CSV or ECSV) with ``x_mm, y_mm`` or, on a scan, ``col, row``; plate coordinates added."""
     path = Path(path)
@@ -41,13 +46,21 @@ def read_targets(path, oriented: directions.OrientedPlate) -> Table:
         raise PlateError(path, "the target list needs columns x_mm, y_mm (or col, row on a scan)")
     for col in ("x_mm", "y_mm", "sigma_x_um", "sigma_y_um", "corr_xy", "t_s"):
         if col in t.colnames:
-            v = np.asarray(t[col], float)
+            # an empty cell reads as masked, whose filled value would pass as a number
+            v = np.asarray(np.ma.filled(np.ma.asarray(t[col], float), np.nan), float)
             if not np.all(np.isfinite(v)):
                 raise PlateError(path, f"column {col} has missing or non-finite values")
+            if col == "t_s" and np.any(np.abs(v) > MAX_T_S):
+                raise PlateError(path, f"column t_s has epochs more than a day from DATE-OBS (seconds expected; "
+                                       f"largest {np.max(np.abs(v)):.6g} s)")
             if col.startswith("sigma") and np.any(v <= 0):
                 raise PlateError(path, f"column {col} must be > 0 um")
             if col == "corr_xy" and np.any(np.abs(v) >= 1):
                 raise PlateError(path, "column corr_xy must lie strictly between -1 and 1")
+    if oriented.tracking == "fixed" and "t_s" not in t.colnames:
+        # under a camera fixed to the ground the sky turns by 15 arcsec a second: no epoch, no ICRS place
+        raise PlateError(path, "the plate is a fixed camera's: each target needs its epoch, column t_s (seconds "
+                               "after DATE-OBS; 0 for DATE-OBS itself)")
     if "sigma_x_um" in t.colnames and "sigma_y_um" not in t.colnames:
         t["sigma_y_um"] = t["sigma_x_um"]
     if "id" not in t.colnames:
@@ -72,8 +85,10 @@ def load_reduction(folder) -> tuple[directions.OrientedPlate, dict]:
 _PARTS = (("", None), ("_meas", "meas"), ("_orient", "orient"))
 
 
-def directions_table(oriented: directions.OrientedPlate, targets: Table):
-    """The directions of the targets (Table) and their full covariance (2N x 2N, arcsec^2, ra cos dec, dec)."""
+def directions_table(oriented: directions.OrientedPlate, targets: Table, full_cov: bool = False):
+    """The directions of the targets (Table) and their full covariance (2N x 2N, arcsec^2, ra cos dec, dec):
+    the matrix for up to ``FULL_COV_MAX_TARGETS`` targets or where ``full_cov``, else its factors (a dict of
+    the per-target blocks, the orientation's design G and covariance C_p)."""
     sx = np.asarray(targets["sigma_x_um"], float) if "sigma_x_um" in targets.colnames else None
     sy = np.asarray(targets["sigma_y_um"], float) if "sigma_y_um" in targets.colnames else None
     t_s = np.asarray(targets["t_s"], float) if "t_s" in targets.colnames else None
@@ -100,6 +115,10 @@ def directions_table(oriented: directions.OrientedPlate, targets: Table):
             out[a + suffix].unit = out[b + suffix].unit = "arcsec"
     out["outside_format"] = d.outside_format
     out["extrapolated"] = d.extrapolated
+    # an epoch outside the exposure: no light of this plate was taken then, whatever the arithmetic gives
+    win = oriented.exposure_s
+    out["outside_exposure"] = np.zeros(len(out), bool) if t_s is None or win is None else \
+        (t_s < win[0] - EXPOSURE_SLACK_S) | (t_s > win[1] + EXPOSURE_SLACK_S)
     for col in ("x_mm", "y_mm"):
         out[col].unit = "mm"
     for col in ("az_deg", "alt_deg", "ra_deg", "dec_deg"):
@@ -110,8 +129,17 @@ def directions_table(oriented: directions.OrientedPlate, targets: Table):
         "directions measured on an oriented plate (docs/directions.md): az/alt observed (refraction "
         "included), ra/dec ICRS; sigma_* in arcsec, total and split into _meas (the target's own "
         "measurement) and _orient (the plate's orientation and calibration, common to all targets); "
-        "outside_format: beyond the plate format; extrapolated: beyond the radius that carried stars")
+        "outside_format: beyond the plate format; extrapolated: beyond the radius that carried stars; "
+        "outside_exposure: an epoch t_s outside the plate's exposure")
     out.meta["target_errors"] = target_error_rule(oriented, sx is not None, scaled)
+    if not full_cov and len(out) > FULL_COV_MAX_TARGETS:
+        # (2N)^2 numbers are not kept for many targets: its factors give any part of it
+        k = directions.RAD2AS
+        parts = {"meas_radec_arcsec2": d.cov_meas_radec * k**2, "G_radec_arcsec": d.G_radec * k, "C_p": d.C_p}
+        out.meta["covariance"] = ("factored (N > %d targets): cov_ik = G_i C_p G_k' + delta_ik meas_i, arcsec^2, "
+                                  "in DIRECTIONS.cov-parts.npz; --full-cov writes the matrix" % FULL_COV_MAX_TARGETS)
+        return out, parts
+    out.meta["covariance"] = "full, DIRECTIONS.cov.npy (2N x 2N, arcsec^2, ra cos dec, dec per target)"
     cov = d.total_cov("radec") * directions.RAD2AS**2
     return out, cov
 
@@ -142,6 +170,9 @@ def add_parser(subparsers):
     p.add_argument("--fit-pass", action="store_true",
                    help="the targets are one pass's images (t_s needed): fit a polynomial in time, degree by "
                         "significance, and write its directions at --at instead")
+    p.add_argument("--full-cov", action="store_true",
+                   help=f"write the full 2N x 2N covariance even for more than {FULL_COV_MAX_TARGETS} targets "
+                        "(else its factors, DIRECTIONS.cov-parts.npz)")
     p.add_argument("--at", metavar="EPOCHS", help="with --fit-pass: seconds after DATE-OBS, 't1,t2,...' or "
                                                   "'start:stop:step'")
     p.set_defaults(func=run)
@@ -153,11 +184,16 @@ def cov_path(out) -> Path:
     return out.with_name(out.name[: -len(out.suffix)] + ".cov.npy" if out.suffix else out.name + ".cov.npy")
 
 
+def cov_parts_path(out) -> Path:
+    return cov_path(out).with_name(cov_path(out).name.replace(".cov.npy", ".cov-parts.npz"))
+
+
 def run(args) -> int:
     oriented, _ = load_reduction(args.reduction)
     targets = read_targets(args.targets, oriented)
-    table, cov = directions_table(oriented, targets)
-    if getattr(args, "fit_pass", False):
+    fit_pass = getattr(args, "fit_pass", False)
+    table, cov = directions_table(oriented, targets, full_cov=getattr(args, "full_cov", False) or fit_pass)
+    if fit_pass:
         table, cov = _fit_pass(args, table, cov)
     elif getattr(args, "at", None):
         raise PipelineError("--at is for --fit-pass")
@@ -168,11 +204,14 @@ def run(args) -> int:
     text = io.StringIO()
     table.write(text, format="ascii.ecsv")
     buf = io.BytesIO()
-    np.save(buf, cov)
+    if isinstance(cov, dict):
+        np.savez(buf, **cov)
+    else:
+        np.save(buf, cov)
     # both through the one atomic writer: a reader never sees half of either
     from pipeline.files import write_file
     write_file(out, text.getvalue())
-    write_file(cov_path(out), buf.getvalue())
+    write_file(cov_parts_path(out) if isinstance(cov, dict) else cov_path(out), buf.getvalue())
     from pipeline.report import targets_report
     write_file(out.with_suffix(".html"), targets_report(args.reduction, table))  # the plate's report + targets
     if "pass_fit" in table.meta:
@@ -181,9 +220,9 @@ def run(args) -> int:
               f"requested epochs; median sigma {np.median(table['sigma_ra_cosdec']):.3f}\" x "
               f"{np.median(table['sigma_dec']):.3f}\"")
         return 0
-    n_flag = int((table["outside_format"] | table["extrapolated"]).sum())
+    n_flag = int((table["outside_format"] | table["extrapolated"] | table["outside_exposure"]).sum())
     print(f"{out}: {len(table)} directions"
-          f"{f', {n_flag} flagged (outside the format or extrapolated)' if n_flag else ''}; "
+          f"{f', {n_flag} flagged (outside the format or the exposure, or extrapolated)' if n_flag else ''}; "
           f"median sigma {np.median(table['sigma_ra_cosdec']):.3f}\" x {np.median(table['sigma_dec']):.3f}\"")
     return 0
 
@@ -198,6 +237,8 @@ def _fit_pass(args, table, cov):
         raise PipelineError("--fit-pass needs --at EPOCHS (seconds after DATE-OBS)")
     try:
         at = passfit.parse_epochs(args.at)
+        if np.size(at) == 0 or not np.all(np.isfinite(at)) or np.any(np.abs(np.asarray(at, float)) > MAX_T_S):
+            raise ValueError(f"--at {args.at!r}: give finite epochs within a day of DATE-OBS, in seconds")
         out, _, cov_at = passfit.fit_pass_table(table, at, full_cov=cov)
     except ValueError as exc:
         raise PipelineError(f"{args.targets}: {exc}") from None
