@@ -43,9 +43,11 @@ DEGREE ?=
 DISTORTION ?=
 REDUCE_OPTS = $(if $(CAMERA),--camera $(CAMERA)) $(if $(DEGREE),--degree $(DEGREE)) \
 	$(if $(DISTORTION),--distortion $(DISTORTION))
-PLATE_EXTS := fits fit fts tif tiff csv ecsv
+PLATE_EXTS := fits fit fts fits.fz fit.fz fts.fz tif tiff csv ecsv
 PLATE_FILES := $(foreach e,$(PLATE_EXTS),$(wildcard $(PLATES)/*.$(e)))
-SOLUTIONS := $(foreach f,$(PLATE_FILES),$(OUT)/$(basename $(notdir $(f)))/solution.json)
+# a plate's stem, as pipeline.io.plate_stem: its name less the plate suffix (P001 of P001.fits.fz)
+plate_stem = $(firstword $(foreach e,$(PLATE_EXTS),$(if $(filter %.$(e),$(1)),$(patsubst %.$(e),%,$(notdir $(1))))))
+SOLUTIONS := $(foreach f,$(PLATE_FILES),$(OUT)/$(call plate_stem,$(f))/solution.json)
 
 # Checked before anything runs (an $(error) stops make even under -k): a mistyped folder, two plates that
 # would share one reduction folder OUT/<stem>/, and names with spaces (make splits words at spaces).
@@ -56,12 +58,12 @@ endif
 ifneq ($(words $(PLATES)),1)
 $(error make reduce: PLATES='$(PLATES)': folder names with a space are not supported by make; use reduce directly)
 endif
-PLATE_EXT_RE := \.($(subst $(eval) ,|,$(strip $(PLATE_EXTS))))$$
+PLATE_EXT_RE := \.($(subst .,\.,$(subst $(eval) ,|,$(strip $(PLATE_EXTS)))))$$
 PLATE_SPACED := $(shell ls -1 -- '$(PLATES)' | grep ' ' | grep -E '$(PLATE_EXT_RE)' | sed 's/^/"/; s/$$/"/' | paste -sd, -)
 ifneq ($(PLATE_SPACED),)
 $(error make reduce: plate file names with a space are not supported by make (rename them, or run python -m pipeline reduce on them): $(PLATE_SPACED))
 endif
-PLATE_DUPS := $(shell ls -1 -- '$(PLATES)' | grep -E '$(PLATE_EXT_RE)' | sed -E 's/\.[^.]*$$//' | sort | uniq -d)
+PLATE_DUPS := $(shell ls -1 -- '$(PLATES)' | grep -E '$(PLATE_EXT_RE)' | sed -E 's/$(PLATE_EXT_RE)//' | sort | uniq -d)
 ifneq ($(PLATE_DUPS),)
 $(error make reduce: plates of the same name would overwrite each other's OUT/<stem>/: $(foreach s,$(PLATE_DUPS),$(filter $(PLATES)/$(s).%,$(PLATE_FILES))); rename them)
 endif

@@ -224,7 +224,7 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
 # ------------------------------------------------------------------------------------------ command
 def add_parser(subparsers):
     b = subparsers.add_parser("batch", help="reduce plates as tasks of a Dask cluster (local or existing)")
-    b.add_argument("plates", nargs="+", metavar="PLATE", help="FITS/TIFF scans or CSV/ECSV star lists")
+    b.add_argument("plates", nargs="+", metavar="PLATE", help="FITS (.fits.fz too)/TIFF scans or CSV/ECSV star lists")
     b.add_argument("--out", required=True, help="output folder: one sub-folder per plate, as reduce")
     where = b.add_mutually_exclusive_group()
     where.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")

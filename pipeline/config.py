@@ -49,7 +49,7 @@ TERM_KEYS = {
 @dataclass(frozen=True)
 class Camera:
     name: str
-    c_mm: float
+    c_mm: float | None             # None only where loaded with c_mm_optional, until a plate supplies it
     plate_size_mm: tuple
     R_cm: float
     max_degree: int = 9
@@ -76,17 +76,23 @@ class Camera:
         return d
 
 
-def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
-    """Validate a camera mapping and fill in the documented defaults."""
+def camera_from_dict(data: dict, source: str = "<dict>", *, c_mm_optional: bool = False) -> Camera:
+    """Validate a camera mapping and fill in the documented defaults.
+
+    ``c_mm_optional``: a config without ``c_mm`` gives ``c_mm = None``, for a plate's FOCLEN or
+    PLTSCALE to supply (``pipeline.reduce.inputs.resolve_camera``; plate-io.md).
+    """
     if not isinstance(data, dict):
         raise ConfigError(source, "a camera config must be a mapping of keys")
     schema.check_keys(source, "camera config", data, CAMERA_KEYS)
-    values = {k: v for k, v in schema.fill_keys(source, data, CAMERA_KEYS).items() if v is not None}
+    keys = {**CAMERA_KEYS, "c_mm": (float, None, CAMERA_KEYS["c_mm"][2])} if c_mm_optional else CAMERA_KEYS
+    values = {k: v for k, v in schema.fill_keys(source, data, keys).items() if v is not None}
+    values.setdefault("c_mm", None)
     size = values["plate_size_mm"]
     if len(size) != 2:
         raise ConfigError(source, "plate_size_mm must be two positive numbers [x, y]")
     values["plate_size_mm"] = tuple(schema.number(source, "plate_size_mm", s, 0.0, open_lo=True) for s in size)
-    if values["c_mm"] <= 0 or values["R_cm"] <= 0:
+    if (values["c_mm"] is not None and values["c_mm"] <= 0) or values["R_cm"] <= 0:
         raise ConfigError(source, "c_mm and R_cm must be positive")
     deg = values.get("max_degree", 9)
     if deg < 1 or deg % 2 == 0:
@@ -119,12 +125,12 @@ def camera_from_dict(data: dict, source: str = "<dict>") -> Camera:
     return Camera(terms=terms, source=str(source), **values)
 
 
-def load_camera(path_or_name) -> Camera:
-    """Load a camera config by path, or by name from configs/cameras/."""
+def load_camera(path_or_name, *, c_mm_optional: bool = False) -> Camera:
+    """Load a camera config by path, or by name from configs/cameras/ (``c_mm_optional``: see camera_from_dict)."""
     path = Path(path_or_name)
     if not path.suffix and not path.exists():
         path = CAMERA_DIR / f"{path_or_name}.yaml"
-    return camera_from_dict(load_yaml(path, what="camera config"), source=str(path))
+    return camera_from_dict(load_yaml(path, what="camera config"), source=str(path), c_mm_optional=c_mm_optional)
 
 
 class _Loader(yaml.SafeLoader):

@@ -40,8 +40,10 @@ def sha256_json(obj) -> str:
 
 def input_files(path) -> list[Path]:
     """The files a plate is read from: the plate file and its keyword sidecar ``<stem>.yaml`` if any."""
+    from pipeline.io import plate_stem
+
     path = Path(path)
-    side = path.with_suffix(".yaml")
+    side = path.with_name(plate_stem(path) + ".yaml")  # P001.yaml beside P001.fits.fz
     return [path] + ([side] if side.is_file() and side != path else [])
 
 

@@ -28,6 +28,7 @@ import numpy as np
 from astropy.io import fits
 
 from pipeline import directions, places
+from pipeline.io import FITS_SUFFIXES, plate_suffix
 
 TOLERANCE_PX = 0.05
 STARLIST_TOLERANCE_MM = 0.05 * 0.025   # a star list has no pixel: 0.05 of a 25-um pixel (docs/spec-notes.md 13)
@@ -345,7 +346,7 @@ def reduction_files(solution: dict, stars, kind="TPV", scan_header_too=False) ->
             f"{info['unit']} (over the {info['tolerance']:.3g} tolerance)")
     files = {"plate.wcs": header_bytes(header), "stars.reg": ds9_regions(stars, oriented)}
     src = str(solution.get("source", ""))
-    if scan_header_too and oriented.frame and src.lower().endswith((".fits", ".fit", ".fts")):
+    if scan_header_too and oriented.frame and plate_suffix(src) in FITS_SUFFIXES:
         from pipeline.io import plate_stem
 
         files[f"{plate_stem(src)}.wcs.hdr"] = header_bytes(merged_header(scan_header(src), header))
@@ -405,7 +406,7 @@ def run(args) -> int:
     out = Path(args.out) if args.out else folder / ("plate-sip.wcs" if args.sip else "plate.wcs")
     outputs = {out: header_bytes(header)}
     if args.write_wcs_header:
-        if not oriented.frame or not str(sol.get("source", "")).lower().endswith((".fits", ".fit", ".fts")):
+        if not oriented.frame or plate_suffix(str(sol.get("source", ""))) not in FITS_SUFFIXES:
             raise PipelineError(f"{args.reduction}: --write-wcs-header needs a reduction of a FITS scan")
         merged = merged_header(scan_header(sol["source"]), header)
         outputs[folder / f"{plate_stem(sol['source'])}.wcs.hdr"] = header_bytes(merged)

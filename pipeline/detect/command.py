@@ -1,98 +1,58 @@
 """Plate in, star table out: ``python -m pipeline detect PLATE --out STARS.ecsv``.
 
-I/O is kept thin: the plate is read by :func:`pipeline.io.read_plate` (FITS
-scans memory-mapped by :func:`pipeline.io.open_fits_memmap`); everything else
-is :func:`pipeline.detect.detect_stars` on the array.
+I/O is kept thin: the plate is read by :func:`pipeline.io.read_plate`, the one
+reader of plates (FITS scans memory-mapped, ``.fits.fz`` decompressed once, the
+plate-archive keywords understood); everything else is
+:func:`pipeline.detect.detect_stars` on the array.
 """
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from pipeline.errors import PipelineError, PlateError
 
 
-def _pixsize_from_keys(keys, source):
-    """PIXSIZE1/2 in um, or SCANRES1/2 in dpi converted, from a case-insensitive mapping."""
-    k = {str(a).upper(): b for a, b in keys.items()}
-    if "PIXSIZE1" in k:
-        p1 = float(k["PIXSIZE1"])
-        return p1, float(k.get("PIXSIZE2", p1))
-    if "SCANRES1" in k:
-        d1 = float(k["SCANRES1"])
-        d2 = float(k.get("SCANRES2", d1))
-        return 25400.0 / d1, 25400.0 / d2
-    raise PlateError(source, "no pixel size: neither PIXSIZE1/2 (um) nor SCANRES1/2 (dpi) is given")
-
-
 def read_scan(path):
-    """The image and pixel size of a scanned plate.
+    """The image, pixel size and keywords of a scanned plate, read by :func:`pipeline.io.read_plate`.
 
-    The plate is read by :func:`pipeline.io.read_plate` (FITS, or TIFF with
-    its YAML sidecar).
+    Only what detection needs is required (see ``read_plate(scan_only=True)``).
 
     Returns
     -------
-    image : ndarray, shape (NAXIS2, NAXIS1)
-    pixsize_um : (float, float)
-    meta : dict
-        Plate keywords as found (may be empty).
+    image : ndarray or ScaledImage, shape (NAXIS2, NAXIS1)
+    pixsize_um : (float, float) or None
+        From PIXSIZE1/2 or SCANRES1/2; None when the plate gives neither.
+    meta : pipeline.io.PlateMeta
     """
-    path = Path(path)
-    if not path.exists():
-        raise PlateError(path, "no such file")
     from pipeline.io import read_plate
 
-    plate = read_plate(path)
-    image = getattr(plate, "image", None)
-    if image is None:
-        raise PlateError(path, "not a scanned image (a star list needs no detection)")
-    meta = getattr(plate, "meta", None)
-    keys = dict(meta) if isinstance(meta, dict) else (dict(vars(meta)) if meta is not None else {})
-    px = keys.get("pixsize_um")
-    if px is None:
-        px = _pixsize_from_keys(keys, path)
-    px = tuple(float(v) for v in np.broadcast_to(np.asarray(px, dtype=float), (2,)))
-    if "plate" in keys:
-        keys["PLATENUM"] = keys["plate"]
-    return image, px, keys
+    plate = read_plate(path, scan_only=True)
+    return plate.image, plate.meta.pixsize_um, plate.meta
 
 
 def detect_plate(plate_image_path, **kwargs):
     """Detect the stars of a scanned plate file (see :func:`detect_stars` for ``kwargs``).
 
-    FITS scans are memory-mapped (:func:`pipeline.io.open_fits_memmap`)
-    and read tile by tile, so peak memory stays a few tiles whatever the scan
-    size; TIFF scans go through :func:`read_scan`. ``pixsize_um`` defaults
-    to the plate's own keywords.
+    FITS scans are memory-mapped and read tile by tile, so peak memory stays a
+    few tiles whatever the scan size. ``pixsize_um`` defaults to the plate's own
+    keywords.
     """
     from pipeline.detect.core import detect_stars
-
-    path = Path(plate_image_path)
-    if path.suffix.lower() in (".fits", ".fit", ".fts") and path.exists():
-        # Memory-mapped, scaled tile by tile: the scan is never copied whole.
-        from pipeline.io import open_fits_memmap
-
-        image, keys = open_fits_memmap(path)
-        px = None
-        if "pixsize_um" not in kwargs:
-            try:
-                px = _pixsize_from_keys(keys, path)
-            except PlateError:
-                # Keywords may live elsewhere (a sidecar): ask the I/O stage.
-                _, px, keys = read_scan(path)
-    else:
-        image, px, keys = read_scan(path)
-    if px is not None:
-        kwargs.setdefault("pixsize_um", px)
     from pipeline.guards import check_scan_values
-    check_scan_values(image, path)
+
+    image, px, meta = read_scan(plate_image_path)
+    if kwargs.get("pixsize_um") is None:
+        if px is None:
+            raise PlateError(plate_image_path, "no pixel size: neither PIXSIZE1/2 (um) nor SCANRES1/2 (dpi) is "
+                                               "given (or give --pixsize)")
+        kwargs["pixsize_um"] = tuple(float(v) for v in np.broadcast_to(np.asarray(px, dtype=float), (2,)))
+    check_scan_values(image, plate_image_path)
     tab = detect_stars(image, **kwargs)
-    tab.meta["plate"] = str(keys.get("PLATENUM", keys.get("platenum", Path(plate_image_path).stem)))
-    if keys.get("TELESCOP") or keys.get("telescop"):
-        tab.meta["telescop"] = str(keys.get("TELESCOP") or keys.get("telescop"))
+    tab.meta["plate"] = meta.plate
+    if meta.telescop:
+        tab.meta["telescop"] = meta.telescop
     tab.meta["source"] = str(plate_image_path)
     return tab
 
@@ -107,7 +67,7 @@ def write_table_atomic(table, out_path):
 def add_detect_parser(subparsers):
     """Register ``detect PLATE --out STARS.ecsv`` on an argparse subparsers object."""
     p = subparsers.add_parser("detect", help="detect and measure star images on a scanned plate")
-    p.add_argument("plate", help="scanned plate (FITS, or TIFF with a YAML sidecar)")
+    p.add_argument("plate", help="scanned plate (FITS, .fits.fz, or TIFF with a YAML sidecar)")
     p.add_argument("--out", required=True, help="output star table (ECSV)")
     p.add_argument("--polarity", choices=("auto", "negative", "positive"), default=None,
                    help="stars dark on bright (negative) or bright on dark (positive); "

@@ -1,6 +1,7 @@
 """What a plate's reduction starts from: its camera, a fixed distortion, the certificate, the weather, the measured stars."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,18 +14,31 @@ from pipeline.io import Plate
 
 
 def resolve_camera(meta, camera=None) -> Camera:
-    """The camera of a plate: ``--camera`` (name or path) or its TELESCOP keyword."""
+    """The camera of a plate: ``--camera`` (name or path) or its TELESCOP keyword.
+
+    A config without ``c_mm`` takes the plate's approximate one (FOCLEN or PLTSCALE, plate-io.md);
+    ``meta.keyword_sources["c_mm"]`` then names that keyword, else the camera config.
+    """
     if isinstance(camera, Camera):
-        return camera
-    if camera is not None:
-        return load_camera(camera)
-    if meta.telescop:
+        cam = camera
+    elif camera is not None:
+        cam = load_camera(camera, c_mm_optional=True)
+    elif meta.telescop:
         path = CAMERA_DIR / f"{meta.telescop}.yaml"
-        if path.is_file():
-            return load_camera(path)
-        raise PlateError(meta.source, f"TELESCOP '{meta.telescop}' names no camera config ({path} missing); "
-                                      f"give --camera")
-    raise PlateError(meta.source, "no camera: the plate has no TELESCOP keyword and no --camera was given")
+        if not path.is_file():
+            raise PlateError(meta.source, f"TELESCOP '{meta.telescop}' names no camera config ({path} missing); "
+                                          f"give --camera")
+        cam = load_camera(path, c_mm_optional=True)
+    else:
+        raise PlateError(meta.source, "no camera: the plate has no TELESCOP keyword and no --camera was given")
+    if cam.c_mm is not None:
+        if meta.c_mm_approx is not None:
+            meta.keyword_sources["c_mm"] = "camera config"
+        return cam
+    if meta.c_mm_approx is None:
+        raise PlateError(meta.source, f"no camera constant: camera config {cam.source} has no c_mm and the plate "
+                                      f"no FOCLEN or PLTSCALE")
+    return replace(cam, c_mm=meta.c_mm_approx)
 
 
 def load_distortion(path, camera: Camera) -> dict:
