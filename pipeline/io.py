@@ -118,7 +118,7 @@ _HEMISPHERE = {"N": 1.0, "E": 1.0, "S": -1.0, "W": -1.0}
 
 
 def _is_sexagesimal(value) -> bool:
-    """A string of two or three fields (``'13:03:51'``, ``'-22 57 09'``, ``'13d03m51s'``), not a plain number."""
+    """A string that is no plain number: to be read as sexagesimal (``'13:03:51'``, ``'-22 57 09'``, ``'13d03m51s'``)."""
     if not isinstance(value, str):
         return False
     try:

@@ -332,3 +332,41 @@ def test_camera_without_c_mm_takes_the_plates(tmp_path):
     from pipeline.config import ConfigError, load_camera
     with pytest.raises(ConfigError, match="missing required key 'c_mm'"):   # elsewhere c_mm stays required
         load_camera(tmp_path / "arc.yaml")
+
+
+def test_archive_keywords_reduce_as_the_contracts(plate_copy, tmp_path, capsys):
+    """ts-003 with its keywords rewritten as an archive writes them reduces to the same solution, which says
+    which keywords it read."""
+    from tests.conftest import run_cli
+
+    side = yaml.safe_load(plate_copy.with_suffix(".yaml").read_text())
+    assert side["date-obs"] == "1976-06-17T20:09:57.387" and side["exptime"] == 4.0
+    archive = tmp_path / "arch"
+    archive.mkdir()
+    (archive / "ts-003.csv").write_text(plate_copy.read_text())
+    keys = {k: v for k, v in side.items() if k not in ("date-obs", "sitelat", "sitelong", "platenum", "telescop")}
+    # Switzerland kept no summer time in 1976: Europe/Zurich is UT + 1 h; the 4-s exposure centred on DATE-OBS
+    keys.update({"dateorig": "1976-06-17", "tms-orig": "21:09:55.387", "tme-orig": "21:09:59.387",
+                 "tz-orig": "Europe/Zurich", "sitelat": "46 52 37.92 N", "sitelong": "7:27:54.72",
+                 "wfpdb-id": "ts-003", "foclen": 0.1})
+    (archive / "ts-003.yaml").write_text(yaml.safe_dump(keys))
+    cam = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs/cameras/test-small.yaml").read_text())
+    cam.pop("c_mm")                                   # the plate's FOCLEN gives it
+    (tmp_path / "nocmm.yaml").write_text(yaml.safe_dump(cam))
+    rc, _, err = run_cli(capsys, "reduce", plate_copy, "--camera", "test-small", "--out", tmp_path / "a")
+    assert rc == 0, err
+    rc, _, err = run_cli(capsys, "reduce", archive / "ts-003.csv", "--camera", tmp_path / "nocmm.yaml",
+                         "--out", tmp_path / "b")
+    assert rc == 0, err
+    a = json.loads((tmp_path / "a" / "ts-003" / "solution.json").read_text())
+    b = json.loads((tmp_path / "b" / "ts-003" / "solution.json").read_text())
+    assert b["plate"] == a["plate"] == "ts-003" and b["epoch_utc"] == a["epoch_utc"] == "1976-06-17T20:09:57.387"
+    assert b["metadata"]["site"] == pytest.approx(a["metadata"]["site"], abs=1e-9)
+    assert (b["n_used"], b["distortion"]["degree"]) == (a["n_used"], a["distortion"]["degree"])
+    assert b["camera_constant_mm"]["value"] == pytest.approx(a["camera_constant_mm"]["value"], abs=1e-9)
+    assert b["axis"]["azimuth_deg"] == pytest.approx(a["axis"]["azimuth_deg"], abs=1e-9)
+    assert b["metadata"]["keyword_sources"] == {
+        "SITELAT": "SITELAT (sexagesimal)", "SITELONG": "SITELONG (sexagesimal)",
+        "DATE-OBS": "DATEORIG+TMS-ORIG+TME-ORIG+TZ-ORIG", "SITEELEV": "SITEELEV", "PLATENUM": "WFPDB-ID",
+        "OBJCTAZ": "OBJCTAZ/OBJCTALT", "OBJCTALT": "OBJCTAZ/OBJCTALT", "c_mm": "FOCLEN"}
+    assert a["metadata"]["keyword_sources"]["DATE-OBS"] == "DATE-OBS"
