@@ -5,6 +5,7 @@ import csv
 import io
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from pipeline import model
@@ -52,8 +53,11 @@ def _csv_text(rows) -> str:
 
 def distortion_yaml(result) -> str:
     p = result["pooled"]
-    doc = {"camera": result["camera"], "R_cm": p["R_cm"], "degree": p["degree"], "A": p["A"], "A_cov": p["A_cov"],
-           "n_plates": result["n_used"],
+    # what the correction is worth on one later plate: the mean's error and that plate's own deviation from it
+    tau2 = np.asarray(p.get("tau2_later_plate", p.get("tau2", [0.0] * len(p["A"]))), float)
+    A_cov_later = (np.asarray(p["A_cov"], float) + np.diag(tau2)).tolist()
+    doc = {"camera": result["camera"], "R_cm": p["R_cm"], "degree": p["degree"], "A": p["A"], "A_cov": A_cov_later,
+           "A_cov_mean": p["A_cov"], "tau2": tau2.tolist(), "n_plates": result["n_used"],
            "units": {"R_cm": "cm", "A": [model.parameter_unit(f"A{2 * j + 1}") for j in range(len(p["A"]))]}}
     sp = result.get("scanner_pattern") or {}
     if sp.get("significant"):       # a fixed correction of every later scan, like the distortion (issue 15)

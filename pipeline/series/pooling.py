@@ -30,7 +30,7 @@ from scipy import stats
 from pipeline import errormodel, model
 from pipeline.errors import PipelineError
 from pipeline.series.homogeneity import (OUTLIER_QUANTILE, _distance2, _extra_variance, coefficient_statistics,
-                                         pool)
+                                         plate_to_plate_variance, pool)
 from pipeline.series.solutions import _trial, common_degree
 from pipeline.series.trends import series_trends
 
@@ -89,6 +89,9 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
             break
         active[worst] = False
         d2[worst] = d2_loo
+    # a later plate's own deviation from the mean: the REML estimate whether or not the test rejected
+    # homogeneity (a test that cannot reject on few plates has not shown the deviation to be zero)
+    tau2_later = plate_to_plate_variance(A[active], C[active])[0] if active.sum() > 2 else np.asarray(tau2)
     coeffs = coefficient_statistics(A[active], np.array([np.diag(c) for c in C[active]]))
     for c, t2 in zip(coeffs, tau2):
         c["tau2"] = float(t2)
@@ -114,6 +117,7 @@ def pool_series(solutions, camera=None, degree=None) -> dict:
             "A_std": np.sqrt(np.diag(cov)).tolist(),
             "a": model.expanded_coefficients(R, mean).tolist(),
             "tau2": tau2.tolist(),
+            "tau2_later_plate": np.asarray(tau2_later, float).tolist(),
             "curve": {"r_cm": rho.tolist(), "dr_um": model.radial_distortion_um(rho, R, mean).tolist(),
                       "band_um": distortion_band_um(rho, R, cov).tolist()},
         },
