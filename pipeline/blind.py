@@ -59,7 +59,7 @@ from pipeline.blind_index import (  # noqa: F401  (re-exported: the index lives 
 from pipeline.blind_solve import (  # noqa: F401  (re-exported: the solving lives in pipeline.blind_solve)
     Hypothesis, _affine_fit, _log_binom_tail, _Verifier, plate_vectors, solve_icrs)
 from pipeline.emulsion import BLUE, Emulsion, emulsion_magnitude  # noqa: F401  (re-exported)
-from pipeline.identify import Identification, IdentificationError, mutual_matches
+from pipeline.identify import K_SIGMA_FLOOR, Identification, IdentificationError, mutual_matches
 
 MIN_ALTITUDE_DEG = 5.0                                      # as in pipeline.reduce: refraction untrusted below
 
@@ -145,15 +145,20 @@ def _observed_axis(rot, parity, epoch_utc, site, weather):
     return az0, alt0, math.atan2(eta[0], xi[0]) % (2 * math.pi), float(ra[0]), float(dec[0])
 
 
-def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, n_rounds=4):
+def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, floor_mm, pairs=None, n_rounds=4):
     """Match in plate mm with the camera model, fitting orientation, c and a cubic distortion, shrinking the
-    tolerance: (det_index, cat_index, params, tolerance_mm, history)."""
+    tolerance to 6 x the residuals' robust RMS, never below ``floor_mm``: (det_index, cat_index, params,
+    tolerance_mm, history). ``pairs`` (det rows, e_obs rows): the first round's pairs (the verified ones)
+    instead of a match at ``tol_mm``."""
     history = []
     tol = tol_mm
     i = j = np.zeros(0, int)
     for it in range(n_rounds):
         xs, ys = model.project(params, e_obs, parity, R_cm)
-        i, j = mutual_matches(det_xy, np.c_[xs, ys], tol)
+        if it == 0 and pairs is not None:
+            i, j = (np.asarray(a, int) for a in pairs)
+        else:
+            i, j = mutual_matches(det_xy, np.c_[xs, ys], tol)
         if len(i) < 8:
             raise IdentificationError(f"only {len(i)} stars matched at {tol:.3f} mm after the blind solution")
         obs = adjust.Observations(det_xy[i, 0], det_xy[i, 1], np.ones(len(i)), np.ones(len(i)), e_obs[j])
@@ -165,7 +170,7 @@ def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, n_rounds=4):
         rms = float(1.4826 * np.median(v)) if len(v) else 0.0
         history.append({"iteration": it, "tolerance_mm": round(tol, 4), "n_pairs": int(len(i)),
                         "rms_um": round(rms * 1000.0, 3)})
-        tol = float(np.clip(6.0 * rms, 0.03, tol))
+        tol = float(np.clip(6.0 * rms, floor_mm, max(tol, floor_mm)))
     xs, ys = model.project(params, e_obs, parity, R_cm)
     i, j = mutual_matches(det_xy, np.c_[xs, ys], tol)
     return i, j, params, tol, history
@@ -173,7 +178,7 @@ def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, n_rounds=4):
 
 def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site, weather, camera,
                    index: AsterismIndex | None = None, emulsion: Emulsion = BLUE, mag_limit=None,
-                   alpha: float = 1e-9, fov_range_deg=None, depths=None) -> BlindIdentification:
+                   alpha: float = 1e-9, fov_range_deg=None, depths=None, sigma_mm=None) -> BlindIdentification:
     """Identify a plate with no approximate axis.
 
     Parameters
@@ -194,6 +199,9 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     mag_limit : emulsion magnitude tried first (a hint); default ``camera.mag_limit``; None: the ladder alone.
     alpha : accepted bound on the probability that the solution is wrong.
     depths : the index depths (emulsion magnitude) to try, in order, instead of :func:`depth_ladder`.
+    sigma_mm : typical centroid error of the detections, mm (:func:`pipeline.identify.position_sigma_mm` of
+        their errors); default the camera's ``position_sigma_um``. Every match radius is a fraction of the
+        plate or a multiple of it, never a fixed length (docs/identify.md, "Tolerances").
 
     Returns
     -------
@@ -212,6 +220,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     if len(xy) < 8:
         raise IdentificationError(f"only {len(xy)} star images: too few to identify blind")
     half = np.asarray(camera.plate_size_mm, float) / 2.0
+    sigma = camera.position_sigma_um / 1000.0 if sigma_mm is None or not np.isfinite(sigma_mm) else float(sigma_mm)
     hint = camera.mag_limit if mag_limit is None else mag_limit
     field_deg2 = 4.0 * math.degrees(math.atan(half[0] / camera.c_mm)) * math.degrees(math.atan(half[1] / camera.c_mm))
     if index is not None:
@@ -225,7 +234,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
         if len(depths) > 1 or index is None:
             index = open_index(catalog, mag_limit=depth, fov_min_deg=fov_range_deg[0],
                                fov_max_deg=fov_range_deg[1], emulsion=emulsion)
-        sol, stats = solve_icrs(xy, det_flux, index, c_mm=camera.c_mm, half_plate_mm=half,
+        sol, stats = solve_icrs(xy, det_flux, index, c_mm=camera.c_mm, half_plate_mm=half, sigma_mm=sigma,
                                 alpha=alpha / len(depths))
         tried.append({"depth_mag": depth, "hypotheses_tested": stats["hypotheses_tested"],
                       "quads_looked_up": stats["quads_looked_up"], "passed": sol is not None})
@@ -252,13 +261,20 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     sub = catalog.subset(rows)
     obs_places = places.observed_places(sub, epoch_utc, site, weather)
     keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
-    sub, obs_places = sub.subset(keep), obs_places.subset(keep)
+    sub, obs_places, rows = sub.subset(keep), obs_places.subset(keep), rows[keep]
     if len(sub) < 8:
         raise IdentificationError(f"blind solution at RA {ra0:.2f}, Dec {dec0:.2f} deg has only {len(sub)} "
                                   f"catalogue stars above {MIN_ALTITUDE_DEG} deg altitude")
     params = model.pack(az0, alt0, swing, sol.c_mm, 0.0, 0.0)
+    # the first fit on the test's own pairs (their stars in the field's subset): the quad's rotation is only good
+    # to the test's wide radius, and matching every star at that radius is ambiguous on a crowded plate
+    at = {int(r): k for k, r in enumerate(rows)}
+    ver_rows = index.ver_row[sol.ver_index]
+    known = np.array([int(r) in at for r in ver_rows], bool)
+    pairs = (sol.det_index[known], np.array([at[int(r)] for r in ver_rows[known]], int))
     i, j, params, tol, history = refine_observed(xy, obs_places.enu, params, sol.parity, camera.R_cm,
-                                                 tol_mm=max(sol.tolerance_mm, 0.05))
+                                                 tol_mm=sol.tolerance_mm, floor_mm=K_SIGMA_FLOOR * sigma,
+                                                 pairs=pairs if known.sum() >= 8 else None)
     xs, ys = model.project(params, obs_places.enu, sol.parity, camera.R_cm)
     n_cand = int(((np.abs(xs) < half[0]) & (np.abs(ys) < half[1])).sum())
     chance = len(xy) * n_cand * math.pi * tol**2 / (4 * half[0] * half[1])

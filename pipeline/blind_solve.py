@@ -13,6 +13,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import binom
 
 from pipeline.blind_index import AsterismIndex, best_permutation, edge_angles, kabsch, quad_codes
+from pipeline.identify import K_SIGMA_FLOOR
 
 
 # --------------------------------------------------------------------------------------------
@@ -74,7 +75,7 @@ def _affine_fit(src, dst):
 class _Verifier:
     """The whole-field test of hypotheses for one plate (state shared across hypotheses)."""
 
-    def __init__(self, index, det_xy, order, half_mm, *, n_verify, alpha, quad_tol_mm_frac):
+    def __init__(self, index, det_xy, order, half_mm, *, n_verify, alpha, quad_tol_mm_frac, sigma_mm):
         self.index = index
         self.det_xy = det_xy
         self.order = order
@@ -82,7 +83,10 @@ class _Verifier:
         self.top = order[:n_verify]
         self.alpha = alpha
         self.area = 4.0 * half_mm[0] * half_mm[1]
-        self.r_wide = max(quad_tol_mm_frac * float(np.hypot(*half_mm)), 0.2)
+        # lengths of the plate only: a fraction of its half-diagonal (what a quad's rotation and scale get wrong
+        # across the field), never below what the centroid errors alone spread
+        self.r_floor = K_SIGMA_FLOOR * sigma_mm
+        self.r_wide = max(quad_tol_mm_frac * float(np.hypot(*half_mm)), 4.0 * self.r_floor)
         self.tested = 0
 
     def predict(self, rot, flip, c_mm, max_stars):
@@ -124,7 +128,7 @@ class _Verifier:
         b = _affine_fit(pred[j[hit]], self.det_xy[det[hit]])
         moved = np.c_[pred, np.ones(m)] @ b
         resid = np.linalg.norm(moved[j[hit]] - self.det_xy[det[hit]], axis=1)
-        r = float(np.clip(5.0 * 1.4826 * np.median(resid), 0.02, self.r_wide))
+        r = float(np.clip(5.0 * 1.4826 * np.median(resid), self.r_floor, self.r_wide))
         d2, j2 = cKDTree(moved).query(self.det_xy[det], distance_upper_bound=r)
         hit2 = np.isfinite(d2)
         k2 = int(hit2.sum())
@@ -140,7 +144,7 @@ class _Verifier:
 
 
 def solve_icrs(det_xy_mm, det_flux, index: AsterismIndex, *, c_mm: float, half_plate_mm,
-               n_quad_stars: int = 25, n_verify: int = 150, alpha: float = 1e-9,
+               sigma_mm: float, n_quad_stars: int = 25, n_verify: int = 150, alpha: float = 1e-9,
                max_tests: int = 4000) -> tuple[Hypothesis | None, dict]:
     """Find the rotation plate -> ICRS of a plate with no pointing.
 
@@ -151,6 +155,8 @@ def solve_icrs(det_xy_mm, det_flux, index: AsterismIndex, *, c_mm: float, half_p
     index : the asterism index (with its catalogue attached).
     c_mm : nominal camera constant, mm.
     half_plate_mm : (2,) half the plate size, mm.
+    sigma_mm : typical centroid error of the detections, mm (floors the test's match radius at
+        ``K_SIGMA_FLOOR`` of it).
     n_quad_stars : brightest detections whose quads are looked up.
     n_verify : brightest detections counted in the verification.
     alpha : accepted bound on the probability of a wrong solution.
@@ -166,7 +172,8 @@ def solve_icrs(det_xy_mm, det_flux, index: AsterismIndex, *, c_mm: float, half_p
     meta = index.meta
     weight = meta["scale_weight"]
     tol = meta["code_tolerance"]
-    ver = _Verifier(index, xy, order, half, n_verify=n_verify, alpha=alpha, quad_tol_mm_frac=0.02)
+    ver = _Verifier(index, xy, order, half, n_verify=n_verify, alpha=alpha, quad_tol_mm_frac=0.02,
+                    sigma_mm=float(sigma_mm))
     stats = {"quads_looked_up": 0, "code_hits": 0, "hypotheses_tested": 0}
     top = order[:n_quad_stars]
     v_top = plate_vectors(xy[top], c_mm)

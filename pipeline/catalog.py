@@ -13,6 +13,7 @@ registers the commands on the CLI's argparse sub-parsers, each with
 """
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 
@@ -70,21 +71,49 @@ def open_catalog(path=None) -> tuple[Catalog, ConeIndex]:
     return _CACHE[key]
 
 
+STARS_PER_DETECTION = 1.5   # catalogue stars expected on the plate per detection when no mag_limit is given
+
+
+def plate_solid_angle_sr(c_mm: float, plate_size_mm) -> float:
+    """Solid angle of a rectangular format of sides ``plate_size_mm`` behind a camera constant ``c_mm``
+    (gnomonic; the rectangle's exact formula ``4 atan(a b / (c sqrt(a^2 + b^2 + c^2)))`` for half-sides a, b), sr."""
+    a, b = (float(s) / 2.0 for s in plate_size_mm)
+    return 4.0 * math.atan(a * b / (c_mm * math.sqrt(a * a + b * b + c_mm * c_mm)))
+
+
+def depth_for_detections(mag_sorted, n_detections: int, cone_radius_deg: float, c_mm: float, plate_size_mm,
+                         per_detection: float = STARS_PER_DETECTION) -> int:
+    """How many of a cone's stars (sorted brightest first) to keep so that the plate is expected to show
+    ``per_detection`` of them per detection: the cone's density taken as the plate's (a local count, not
+    the all-sky mean), the count scaled by the cone's solid angle over the plate's.
+
+    The plate's own content sets the depth: a list of N detections is compared with about 1.5 N catalogue
+    stars, deep enough to hold the stars it shows (detections also hold spurious images, and stars are lost),
+    shallow enough that the matching is not crowded with stars the plate cannot show."""
+    cone_sr = 2.0 * math.pi * (1.0 - math.cos(math.radians(min(cone_radius_deg, 180.0))))
+    n = int(math.ceil(per_detection * n_detections * cone_sr / plate_solid_angle_sr(c_mm, plate_size_mm)))
+    return min(len(mag_sorted), max(n, 0))
+
+
 def field_stars(index: ConeIndex, ra_deg: float, dec_deg: float, radius_deg: float, camera,
-                epoch_jyear=None) -> Catalog:
+                epoch_jyear=None, n_detections=None) -> Catalog:
     """The catalogue stars a plate of ``camera`` shows in a cone, brightest first.
 
     Their ``mag`` is the emulsion's magnitude (``camera.emulsion_model``, see
     pipeline/emulsion.py) and the cut is ``mag <= camera.mag_limit``: the B-V
-    colour enters the selection.
+    colour enters the selection. Without a ``mag_limit`` and with
+    ``n_detections`` (the plate's usable detections) the depth follows from the
+    plate: :func:`depth_for_detections`; with neither, the whole cone.
     """
     from pipeline.emulsion import emulsion_magnitude
 
     cone = index.cone(ra_deg, dec_deg, radius_deg, epoch_jyear=epoch_jyear)
     m = emulsion_magnitude(cone.mag, cone.bv, camera.emulsion_model)
     keep = np.flatnonzero(m <= camera.mag_limit) if camera.mag_limit is not None else \
-        np.flatnonzero(np.isfinite(m))   # no limit: the whole catalogue, brightest first (cut by the caller)
+        np.flatnonzero(np.isfinite(m))
     keep = keep[np.argsort(m[keep], kind="stable")]
+    if camera.mag_limit is None and n_detections is not None:
+        keep = keep[:depth_for_detections(m[keep], n_detections, radius_deg, camera.c_mm, camera.plate_size_mm)]
     sub = cone.subset(keep)
     sub.mag = m[keep]
     return sub

@@ -6,11 +6,17 @@ The axis may be a few degrees off, the swing and the parity unknown:
    catalogue stars with the nominal camera constant and vote for the plate
    translation with the displacement vectors between them and the brightest
    detections (a 2-D histogram); the hypothesis with the strongest peak wins;
-2. match every star by a k-d tree (mutual nearest neighbours within a
-   tolerance), fit the orientation and camera constant, re-predict, and
-   shrink the tolerance until the set of pairs no longer changes.
+2. match the stars of the vote (mutual nearest neighbours) within the
+   vote's own bound, fit the orientation and camera constant, then match
+   every star within a tolerance set by that fit's residuals, re-predict,
+   and shrink the tolerance until the set of pairs no longer changes.
 
-Blind identification (no axis) is not done here (issue 4).
+No tolerance is a fixed length: each follows from the plate (docs/identify.md,
+"Tolerances"): the vote's bin from what a hypothesis on the swing grid with
+the axis off by its stated uncertainty can get wrong across the format
+(:func:`hypothesis_error_mm`), the matching tolerances from the fits'
+residuals, floored at a multiple of the centroid errors (``sigma_mm``).
+Blind identification (no axis) is in pipeline/blind.py.
 """
 from __future__ import annotations
 
@@ -47,6 +53,34 @@ class Identification:
             "final_tolerance_mm": self.tolerance_mm, "chance_pairs": self.chance_pairs,
             "iterations": self.history,
         }
+
+
+C_REL_UNCERTAINTY = 0.01   # a nominal camera constant (lens data sheet, earlier reductions) known to 1%
+K_SIGMA_FLOOR = 5.0        # a true pair lies within 5 sigma of its prediction (2-D: chance exp(-12.5) ~ 4e-6)
+
+
+def position_sigma_mm(sigma_x_um, sigma_y_um) -> float:
+    """The typical centroid error of a plate's detections, mm: the median of ``sqrt((sx^2 + sy^2) / 2)``
+    over the given (or formal, or the camera's a-priori) errors in um; NaN if none is finite."""
+    s = np.sqrt((np.square(np.asarray(sigma_x_um, float)) + np.square(np.asarray(sigma_y_um, float))) / 2.0)
+    s = s[np.isfinite(s) & (s > 0)]
+    return float(np.median(s)) / 1000.0 if s.size else float("nan")
+
+
+def hypothesis_error_mm(c_mm, half_plate_mm, axis_uncertainty_deg, swing_step_deg, sigma_mm=0.0) -> float:
+    """How far a star can lie from where a vote hypothesis (the swing on its grid, a pure translation for an
+    axis off by up to ``axis_uncertainty_deg``, the nominal c) puts it, mm, over the whole format.
+
+    Terms (plate corner at ``rho`` mm, ``t = rho / c``): half a swing step turns it ``rho step / 2``; a tilt
+    of the axis by ``theta`` shifts the plate by ``c theta`` at the centre and by ``c theta (1 + t^2)``
+    along, ``c theta t^2`` across at the corner, so a translation misses by ``2 c theta t^2`` at most; c wrong
+    by ``C_REL_UNCERTAINTY`` moves the corner by that fraction of ``rho``; the centroids' ``K_SIGMA_FLOOR``
+    sigma. Summed (the worst case: the bin must hold the true pairs)."""
+    rho = float(np.hypot(*half_plate_mm))
+    t2 = (rho / c_mm) ** 2
+    theta = np.radians(axis_uncertainty_deg)
+    return float(rho * np.radians(swing_step_deg) / 2.0 + 2.0 * c_mm * np.tan(theta) * t2
+                 + C_REL_UNCERTAINTY * rho + K_SIGMA_FLOOR * (sigma_mm if np.isfinite(sigma_mm) else 0.0))
 
 
 def _on_plate(x, y, half_mm, margin_mm=0.0):
@@ -92,7 +126,8 @@ def mutual_matches(det_xy, pred_xy, tol_mm):
 
 
 def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axis_alt_deg,
-             det_flux=None, axis_uncertainty_deg=3.0, R_cm=7.0, n_bright=60, swing_step_deg=1.0):
+             det_flux=None, axis_uncertainty_deg=3.0, R_cm=7.0, n_bright=60, swing_step_deg=1.0,
+             sigma_mm=None):
     """Identify measured stars (N,2 mm) with catalogue directions ``e_cat`` (M,3 ENU).
 
     Parameters
@@ -104,7 +139,9 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
     half_plate_mm : (2,) half the plate size, mm.
     axis_az_deg, axis_alt_deg : approximate axis, degrees.
     det_flux : (N,) brightness of the detections (larger is brighter); None: use all in given order.
-    axis_uncertainty_deg : how far the axis may be off, degrees (sets the vote's range).
+    axis_uncertainty_deg : how far the axis may be off, degrees (sets the vote's range and bin).
+    sigma_mm : typical centroid error of the detections, mm (:func:`position_sigma_mm`); floors the
+        matching tolerance at ``K_SIGMA_FLOOR`` of it. None: the fits' residuals alone set it.
     """
     det_xy = np.asarray(det_xy_mm, float)
     half = np.asarray(half_plate_mm, float)
@@ -113,7 +150,9 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
         raise IdentificationError(f"only {len(det_xy)} star images: too few to identify")
     order_d = np.argsort(-np.asarray(det_flux)) if det_flux is not None else np.arange(len(det_xy))
     bright_det = det_xy[order_d[:n_bright]]
-    range_mm = c_mm * np.tan(np.radians(axis_uncertainty_deg)) + 5.0
+    sigma = float(sigma_mm) if sigma_mm is not None and np.isfinite(sigma_mm) else 0.0
+    bin_mm = hypothesis_error_mm(c_mm, half, axis_uncertainty_deg, swing_step_deg, sigma)
+    range_mm = c_mm * np.tan(np.radians(axis_uncertainty_deg)) + bin_mm
     margin = range_mm
     _, _, w = model.camera_frame(az0, alt0, 0.0)
     front = e_cat @ w > np.cos(np.radians(80))
@@ -125,13 +164,15 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
             y = parity * eta
             on = _on_plate(xi, y, half, margin)
             cat_xy = np.c_[xi[on], y[on]][: int(n_bright * 1.5)]
-            votes, dx, dy = vote_translation(bright_det, cat_xy, bin_mm=2.5, range_mm=range_mm)
+            votes, dx, dy = vote_translation(bright_det, cat_xy, bin_mm=bin_mm, range_mm=range_mm)
             hypotheses.append((votes, parity, k_deg, dx, dy))
     hypotheses.sort(key=lambda h: -h[0])
     votes, parity, k_deg, dx, dy = hypotheses[0]
-    # the runner-up that is not a neighbour of the winner (same parity, adjacent swing)
+    # the runner-up that is not a neighbour of the winner (same parity, a swing that still puts the corner
+    # stars in the winner's bin: twice the bin over the half-diagonal)
+    near_deg = max(3 * swing_step_deg, 2.0 * np.degrees(bin_mm / float(np.hypot(*half))))
     second = next((h[0] for h in hypotheses[1:]
-                   if h[1] != parity or abs(((h[2] - k_deg + 180) % 360) - 180) > 3 * swing_step_deg), 0)
+                   if h[1] != parity or abs(((h[2] - k_deg + 180) % 360) - 180) > near_deg), 0)
     if votes < 6:
         raise IdentificationError(f"no consistent pattern between stars and catalogue (best vote {votes})")
 
@@ -140,8 +181,11 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
     params = model.pack(az0, alt0, k, c_mm, 0.0, 0.0)
     xi_all, eta_all = model.ideal_coordinates(e_cat, az0, alt0, k, c_mm)
     pred = np.c_[xi_all + dx, parity * eta_all + dy]
-    tol = 3.0
-    i, j = mutual_matches(det_xy, pred, tol)
+    # first pairs: the vote's own stars within the vote's bound (every star at that tolerance would be
+    # ambiguous on a crowded plate: 2000 stars on 130 mm leave ~2.4 mm between neighbours)
+    tol = bin_mm
+    floor = K_SIGMA_FLOOR * sigma
+    i, j = _vote_pairs(det_xy, pred, order_d[:n_bright], order_c, half, margin, int(n_bright * 1.5), tol)
     history = []
     obs_all = None
     for it in range(12):
@@ -157,7 +201,7 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
         xs, ys = model.project(params, e_cat, parity, R_cm)
         pred = np.c_[xs, ys]
         resid_mm = fit.rms_um / 1000.0
-        new_tol = float(np.clip(6 * resid_mm, 0.05, tol))
+        new_tol = float(np.clip(6 * resid_mm, floor, max(tol, floor)))
         i2, j2 = mutual_matches(det_xy, pred, new_tol)
         history.append({"iteration": it, "tolerance_mm": round(tol, 4), "n_pairs": int(len(i)),
                         "rms_um": round(fit.rms_um, 3)})
@@ -169,12 +213,21 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
     # verification: chance pairs at the final tolerance between as many random points on the plate
     chance = len(det_xy) * n_cand * np.pi * tol**2 / (4 * half[0] * half[1])
     rms_um = history[-1]["rms_um"]
-    if len(i) < max(10.0, 5 * chance + 5 * np.sqrt(chance)) or rms_um > 100.0:
+    # a residual RMS beyond a third of the vote's bound: the pairs do not fit one plate
+    if len(i) < max(10.0, 5 * chance + 5 * np.sqrt(chance)) or rms_um > bin_mm * 1000.0 / 3.0:
         raise IdentificationError(f"no reliable solution: {len(i)} pairs (chance alone gives {chance:.1f}) "
                                   f"with residual RMS {rms_um:.0f} um")
     return Identification(det_index=i, cat_index=j, parity=parity, params=params[:6].copy(),
                           method="approximate-axis", n_candidates=n_cand, votes=votes, votes_second=second,
                           tolerance_mm=tol, history=history, chance_pairs=float(chance))
+
+
+def _vote_pairs(det_xy, pred, bright_det, order_c, half, margin, n_cat, tol):
+    """Mutual pairs between the vote's detections (rows ``bright_det``) and its catalogue stars (the
+    ``n_cat`` brightest of ``order_c`` predicted on the plate, ``pred``) within ``tol`` mm; rows of all."""
+    on = order_c[_on_plate(pred[order_c, 0], pred[order_c, 1], half, margin)][:n_cat]
+    i, j = mutual_matches(det_xy[bright_det], pred[on], tol)
+    return bright_det[i], on[j]
 
 
 def _fit_start(obs, params, parity, dx, dy):

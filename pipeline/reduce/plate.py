@@ -51,13 +51,13 @@ def _approximate_axis(meta, site, weather):
     return tuple(float(np.squeeze(v)) for v in (az0, alt0, ra0, dec0))
 
 
-def _identify_blind(meta, cam, cat, index, xy, flux, site, weather):
+def _identify_blind(meta, cam, cat, index, xy, flux, site, weather, sigma_mm):
     """No axis: the asterism index over the whole sky (pipeline/blind.py); (catalogue, places, identification)."""
     from pipeline import blind
 
     try:
         ident = blind.identify_blind(xy, flux, catalog=cat, cone_index=index, epoch_utc=meta.epoch, site=site,
-                                     weather=weather, camera=cam, emulsion=cam.emulsion_model)
+                                     weather=weather, camera=cam, emulsion=cam.emulsion_model, sigma_mm=sigma_mm)
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"blind identification failed: {exc}") from None
     return ident.catalog, ident.places, ident
@@ -84,6 +84,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     usable = np.flatnonzero(_usable(stars))
     xy = np.c_[np.asarray(stars["x_mm"])[usable], np.asarray(stars["y_mm"])[usable]]
     flux = np.asarray(stars["flux"])[usable] if "flux" in stars.colnames else None
+    sigma = _sigma_mm(stars, usable)
     cat, index = open_catalog(catalog_path)
     half = np.asarray(cam.plate_size_mm) / 2
     axis = _approximate_axis(meta, site, weather)
@@ -91,15 +92,14 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     if axis is None and "t_s" in stars.colnames:  # per-image epochs: the axis of a blind solution at one epoch
         axis, axis_from_blind = _blind_axis(meta, cam, cat, index, stars, usable, site, weather)
     if axis is None:
-        sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather)
+        sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather, sigma)
     else:
         az0, alt0, ra0, dec0 = axis
         radius = np.degrees(np.arctan(np.hypot(*half) / cam.c_mm)) + cam.axis_uncertainty_deg + 1.0
         if "t_s" in stars.colnames:  # a fixed camera: the sky turns under it during the exposure
             radius += 15.05 / 3600.0 * float(np.nanmax(np.abs(np.asarray(stars["t_s"], float))))
-        sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear)
-        if cam.mag_limit is None:  # no depth given: the brightest stars, three per detection (docs/identify.md)
-            sub = sub.subset(np.arange(min(len(sub), 3 * len(xy))))
+        # no mag_limit: a depth that puts 1.5 catalogue stars on the plate per detection (docs/identify.md)
+        sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear, n_detections=len(xy))
     field_cat = sub if axis is not None else None
     if axis is not None and "t_s" in stars.colnames:
         sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
@@ -112,7 +112,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
                                           f"field")
         try:
             ident = identify.identify(xy, obs_places.enu, obs_places.mag, c_mm=cam.c_mm, half_plate_mm=half,
-                                      axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux,
+                                      axis_az_deg=az0, axis_alt_deg=alt0, det_flux=flux, sigma_mm=sigma,
                                       axis_uncertainty_deg=cam.axis_uncertainty_deg, R_cm=cam.R_cm)
         except (identify.IdentificationError, np.linalg.LinAlgError) as exc:
             # a singular trial adjustment: the stars matched do not fix the orientation (wrong epoch, field)
@@ -280,13 +280,19 @@ def _epoch_images(stars, usable):
             np.asarray(t["flux"]) if "flux" in t.colnames else None)
 
 
+def _sigma_mm(stars, usable) -> float:
+    """The usable detections' typical centroid error, mm: what the identification's tolerances scale with."""
+    return identify.position_sigma_mm(*(np.asarray(stars[c], float)[usable] for c in ("sigma_x_um", "sigma_y_um")))
+
+
 def _blind_axis(meta, cam, cat, index, stars, usable, site, weather):
     """Per-image epochs, no axis: (az, alt, ra, dec) deg from a blind solution at one epoch, and its block."""
     from pipeline.trails import epochs
 
     try:
         az, alt, info = epochs.blind_axis(*_epoch_images(stars, usable), catalog=cat, cone_index=index,
-                                          epoch=meta.epoch, site=site, weather=weather, camera=cam)
+                                          epoch=meta.epoch, site=site, weather=weather, camera=cam,
+                                          sigma_mm=_sigma_mm(stars, usable))
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"blind identification failed: {exc}") from None
     ra, dec = places.observed_to_icrs(az, alt, meta.epoch, site, weather)
@@ -300,7 +306,7 @@ def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis)
     try:
         m = epochs.identify_images(*_epoch_images(stars, usable), field=field, epoch=meta.epoch, site=site,
                                    weather=weather, camera=cam, half_mm=half, axis=axis[:2],
-                                   min_alt_deg=MIN_ALTITUDE_DEG)
+                                   min_alt_deg=MIN_ALTITUDE_DEG, sigma_mm=_sigma_mm(stars, usable))
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"identification failed: {exc}") from None
     return m.catalog, m.places, m.ident

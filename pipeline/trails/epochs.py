@@ -116,7 +116,7 @@ def reference_points(xy_mm, t_s, trail, flux):
     return t_ref, xy[sel], (None if flux is None else np.asarray(flux)[sel]), "images of the best-filled opening"
 
 
-def blind_axis(xy_mm, t_s, trail, flux, *, catalog, cone_index, epoch, site, weather, camera):
+def blind_axis(xy_mm, t_s, trail, flux, *, catalog, cone_index, epoch, site, weather, camera, sigma_mm=None):
     """The approximate axis of a fixed camera with no pointing: a blind identification at one epoch.
 
     The points of :func:`reference_points` are identified by
@@ -130,7 +130,7 @@ def blind_axis(xy_mm, t_s, trail, flux, *, catalog, cone_index, epoch, site, wea
     xy_mm : (N, 2) usable images, mm;  t_s : (N,) their epochs, s after ``epoch``;
     trail : (N,) int or None;  flux : (N,) or None
     catalog, cone_index : the whole catalogue and its cone index;  epoch : astropy Time (DATE-OBS)
-    site, weather : pipeline.places;  camera : Camera
+    site, weather : pipeline.places;  camera : Camera;  sigma_mm : the images' typical centroid error, mm
 
     Returns
     -------
@@ -148,7 +148,7 @@ def blind_axis(xy_mm, t_s, trail, flux, *, catalog, cone_index, epoch, site, wea
     t_ref, pts, pflux, method = reference_points(xy_mm, t_s, trail, flux)
     b = blind.identify_blind(pts, pflux, catalog=catalog, cone_index=cone_index,
                              epoch_utc=epoch + TimeDelta(t_ref, format="sec"), site=site, weather=weather,
-                             camera=camera, emulsion=camera.emulsion_model)
+                             camera=camera, emulsion=camera.emulsion_model, sigma_mm=sigma_mm)
     info = {"t_ref_s": t_ref, "points": method, **b.to_dict()}
     return float(np.degrees(b.params[0]) % 360.0), float(np.degrees(b.params[1])), info
 
@@ -166,7 +166,7 @@ class ImageMatch:
 
 
 def identify_images(xy_mm, t_s, trail, flux, *, field, epoch, site, weather, camera, half_mm, axis,
-                    min_alt_deg=5.0) -> ImageMatch:
+                    min_alt_deg=5.0, sigma_mm=None) -> ImageMatch:
     """Identify a fixed camera's images and give each its star (see the module docstring).
 
     Parameters
@@ -175,7 +175,7 @@ def identify_images(xy_mm, t_s, trail, flux, *, field, epoch, site, weather, cam
     trail : (N,) int or None;  flux : (N,) or None
     field : Catalog of the field (the cone around the axis);  epoch : astropy Time (DATE-OBS)
     site, weather : pipeline.places;  camera : Camera;  half_mm : half the plate size
-    axis : (az, alt) degrees of the approximate axis
+    axis : (az, alt) degrees of the approximate axis;  sigma_mm : the images' typical centroid error, mm
 
     Raises
     ------
@@ -191,11 +191,14 @@ def identify_images(xy_mm, t_s, trail, flux, *, field, epoch, site, weather, cam
         raise identify.IdentificationError(f"only {len(keep)} catalogue stars above {min_alt_deg} deg")
     ident = identify.identify(pts, ref_places.enu[keep], ref_places.mag[keep], c_mm=camera.c_mm,
                               half_plate_mm=half_mm, axis_az_deg=axis[0], axis_alt_deg=axis[1], det_flux=pflux,
-                              axis_uncertainty_deg=camera.axis_uncertainty_deg, R_cm=camera.R_cm)
+                              axis_uncertainty_deg=camera.axis_uncertainty_deg, R_cm=camera.R_cm,
+                              sigma_mm=sigma_mm)
     # the camera is fixed: predict every catalogue star at every epoch with this orientation
-    # (the identification's orientation without its distortion: hence the tolerance's floor)
+    # (the identification's orientation without its distortion: the tolerance adds the distortion's largest size)
     p = ident.params[:6]
-    tol = max(ident.tolerance_mm, 0.1)
+    rho_cm = np.linspace(0.0, float(np.hypot(*half_mm)) / 10.0, 64)
+    dr_mm = float(np.max(np.abs(model.radial_distortion_um(rho_cm, camera.R_cm, ident.params[6:])))) / 1000.0
+    tol = ident.tolerance_mm + dr_mm
     star = np.full(len(xy), -1, np.int64)
     for tk in np.unique(t_s):
         rows = np.flatnonzero(t_s == tk)
