@@ -145,7 +145,7 @@ def _observed_axis(rot, parity, epoch_utc, site, weather):
     return az0, alt0, math.atan2(eta[0], xi[0]) % (2 * math.pi), float(ra[0]), float(dec[0])
 
 
-def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, floor_mm, pairs=None, n_rounds=4):
+def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, floor_mm, half_mm, pairs=None, n_rounds=4):
     """Match in plate mm with the camera model, fitting orientation, c and a cubic distortion, shrinking the
     tolerance to 6 x the residuals' robust RMS, never below ``floor_mm``: (det_index, cat_index, params,
     tolerance_mm, history). ``pairs`` (det rows, e_obs rows): the first round's pairs (the verified ones)
@@ -161,10 +161,11 @@ def refine_observed(det_xy, e_obs, params, parity, R_cm, *, tol_mm, floor_mm, pa
             i, j = mutual_matches(det_xy, np.c_[xs, ys], tol)
         if len(i) < 8:
             raise IdentificationError(f"only {len(i)} stars matched at {tol:.3f} mm after the blind solution")
-        obs = adjust.Observations(det_xy[i, 0], det_xy[i, 1], np.ones(len(i)), np.ones(len(i)), e_obs[j])
+        s_um = np.full(len(i), 1000.0 * floor_mm / K_SIGMA_FLOOR)   # the centroids' error: weight against the prior
+        obs = adjust.Observations(det_xy[i, 0], det_xy[i, 1], s_um, s_um, e_obs[j])
         degree = 1 if it == 0 else 3
         p0 = np.r_[params[:6], params[6:7] if degree == 3 and len(params) > 6 else np.zeros((degree - 1) // 2)]
-        fit = adjust.fit_plate(obs, p0, parity, R_cm, robust=False)
+        fit = adjust.fit_plate(obs, p0, parity, R_cm, robust=False, prior=identify.principal_point_held(half_mm))
         params = fit.params
         v = np.hypot(fit.vx_um, fit.vy_um) / 1000.0
         rms = float(1.4826 * np.median(v)) if len(v) else 0.0
@@ -273,7 +274,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     known = np.array([int(r) in at for r in ver_rows], bool)
     pairs = (sol.det_index[known], np.array([at[int(r)] for r in ver_rows[known]], int))
     i, j, params, tol, history = refine_observed(xy, obs_places.enu, params, sol.parity, camera.R_cm,
-                                                 tol_mm=sol.tolerance_mm, floor_mm=K_SIGMA_FLOOR * sigma,
+                                                 tol_mm=sol.tolerance_mm, floor_mm=K_SIGMA_FLOOR * sigma, half_mm=half,
                                                  pairs=pairs if known.sum() >= 8 else None)
     xs, ys = model.project(params, obs_places.enu, sol.parity, camera.R_cm)
     n_cand = int(((np.abs(xs) < half[0]) & (np.abs(ys) < half[1])).sum())

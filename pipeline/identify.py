@@ -83,6 +83,22 @@ def hypothesis_error_mm(c_mm, half_plate_mm, axis_uncertainty_deg, swing_step_de
                  + C_REL_UNCERTAINTY * rho + K_SIGMA_FLOOR * (sigma_mm if np.isfinite(sigma_mm) else 0.0))
 
 
+PRINCIPAL_POINT_PRIOR = 0.01   # the principal point lies within ~1% of the half-diagonal of the centre
+
+
+def principal_point_held(half_plate_mm):
+    """A prior for ``adjust.fit_plate`` on the principal point (x0, y0): at the plate centre, standard
+    deviation ``PRINCIPAL_POINT_PRIOR`` of the half-diagonal (a length of the plate).
+
+    Over a field of angle ``t`` a shift of the principal point differs from a tilt of the axis only by
+    ``~t^2`` of it: with both free the identification's fits crawl along that valley (a 4.5 degree field:
+    30 iterations without converging, the orientation wherever they stopped, different for the same image
+    at another pixel size). Where the data fix x0, y0 (wide fields) the prior hardly pulls; the adjustment
+    has its own treatment of them."""
+    s_mm = PRINCIPAL_POINT_PRIOR * float(np.hypot(*half_plate_mm))
+    return [4, 5], [0.0, 0.0], np.eye(2) / s_mm**2
+
+
 def _on_plate(x, y, half_mm, margin_mm=0.0):
     return (np.abs(x) < half_mm[0] + margin_mm) & (np.abs(y) < half_mm[1] + margin_mm)
 
@@ -185,23 +201,29 @@ def identify(det_xy_mm, e_cat, cat_mag, *, c_mm, half_plate_mm, axis_az_deg, axi
     # ambiguous on a crowded plate: 2000 stars on 130 mm leave ~2.4 mm between neighbours)
     tol = bin_mm
     floor = K_SIGMA_FLOOR * sigma
+    # the fits' a-priori error (their weight against the principal point's prior): the centroids' own, or
+    # with none given a length of the plate
+    sigma_um = 1000.0 * (sigma if sigma > 0 else 1e-5 * float(np.hypot(*half)))
     i, j = _vote_pairs(det_xy, pred, order_d[:n_bright], order_c, half, margin, int(n_bright * 1.5), tol)
     history = []
     obs_all = None
     for it in range(12):
         if len(i) < 6:
             raise IdentificationError(f"only {len(i)} stars matched at tolerance {tol:.2f} mm")
-        obs_all = adjust.Observations(det_xy[i, 0], det_xy[i, 1], np.ones(len(i)), np.ones(len(i)), e_cat[j])
+        obs_all = adjust.Observations(det_xy[i, 0], det_xy[i, 1], np.full(len(i), sigma_um),
+                                      np.full(len(i), sigma_um), e_cat[j])
         if it == 0:
-            params = _fit_start(obs_all, params, parity, dx, dy)
+            params = _fit_start(obs_all, params, parity, dx, dy, half)
         degree = 1 if it < 2 else 3
         p0 = np.r_[params[:6], np.zeros((degree - 1) // 2)]
-        fit = adjust.fit_plate(obs_all, p0, parity, R_cm, robust=True)
+        fit = adjust.fit_plate(obs_all, p0, parity, R_cm, robust=True, prior=principal_point_held(half))
         params = fit.params
         xs, ys = model.project(params, e_cat, parity, R_cm)
         pred = np.c_[xs, ys]
         resid_mm = fit.rms_um / 1000.0
-        new_tol = float(np.clip(6 * resid_mm, floor, max(tol, floor)))
+        # the current fit's residuals set it (it may grow back): the pairs' final tolerance then does not depend
+        # on which bright pairs the first fit happened to get
+        new_tol = float(np.clip(6 * resid_mm, floor, max(bin_mm, floor)))
         i2, j2 = mutual_matches(det_xy, pred, new_tol)
         history.append({"iteration": it, "tolerance_mm": round(tol, 4), "n_pairs": int(len(i)),
                         "rms_um": round(fit.rms_um, 3)})
@@ -230,7 +252,7 @@ def _vote_pairs(det_xy, pred, bright_det, order_c, half, margin, n_cat, tol):
     return bright_det[i], on[j]
 
 
-def _fit_start(obs, params, parity, dx, dy):
+def _fit_start(obs, params, parity, dx, dy, half):
     """First orientation from the voted translation: a fit of axis, swing, c with the principal point held at 0."""
     p = params.copy()
     # the shift (dx, dy) of the image means the axis points at the plate point -(dx, p dy) of the old frame
@@ -240,5 +262,5 @@ def _fit_start(obs, params, parity, dx, dy):
     t /= np.linalg.norm(t)
     p[0] = np.arctan2(t[0], t[1]) % (2 * np.pi)
     p[1] = np.arcsin(np.clip(t[2], -1, 1))
-    fit = adjust.fit_plate(obs, p, parity, 7.0, robust=True)
+    fit = adjust.fit_plate(obs, p, parity, 7.0, robust=True, prior=principal_point_held(half))
     return fit.params
