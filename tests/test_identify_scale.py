@@ -55,7 +55,7 @@ def _check_pairs(red, truth):
     m = got >= 0
     hip, _ = _nearest_truth_hip(truth, np.asarray(t["x_mm"])[m], np.asarray(t["y_mm"])[m])
     assert np.array_equal(got[m], hip), f"{int(np.sum(got[m] != hip))} pairs are not the nearest truth star"
-    n_listed = int(np.sum(np.asarray(truth["starlist"]["rows"]["kind"]) != "spurious"))
+    n_listed = int(np.sum(np.asarray(truth["starlist"]["rows"]["kind"]) == "star"))   # outliers: 15-200 um off
     return int(m.sum()), n_listed
 
 
@@ -79,8 +79,8 @@ def test_solid_angle_and_depth_closed_forms():
 @needs_catalog
 @pytest.mark.parametrize("plate", PLATES)
 def test_corpus_lists_identify_without_mag_limit(plate):
-    """(a) Each list with corpus-a.yaml as given: identified, every pair the nearest truth star, >= 97% of the
-    listed stars matched, the parity and swing of the truth."""
+    """(a) Each list with corpus-a.yaml as given: identified, every pair the nearest truth star, >= 99.5% of the
+    listed stars (outliers aside) matched, the parity and swing of the truth."""
     from pipeline.reduce import reduce_plate
 
     cam = load_camera(CAMERA_A)
@@ -88,7 +88,7 @@ def test_corpus_lists_identify_without_mag_limit(plate):
     truth = _truth(plate)
     red = reduce_plate(_corpus() / f"{plate}.csv", camera=str(CAMERA_A))
     n, n_listed = _check_pairs(red, truth)
-    assert n >= 0.97 * n_listed, f"{n} of {n_listed} listed stars matched"
+    assert n >= 0.995 * n_listed, f"{n} of {n_listed} listed stars matched"
     g = truth["geometry"]
     assert red.ident.parity == g["parity"]
     assert abs((math.degrees(red.ident.params[2]) - g["swing_deg"] + 180) % 360 - 180) < 0.01
@@ -109,7 +109,7 @@ def test_axis_off_by_0_8_degrees(tmp_path, plate, d_az, d_alt):
     (tmp_path / f"{plate}.yaml").write_text(yaml.safe_dump(side))
     red = reduce_plate(tmp_path / f"{plate}.csv", camera=str(CAMERA_A))
     n, n_listed = _check_pairs(red, truth)
-    assert n >= 0.97 * n_listed
+    assert n >= 0.995 * n_listed
 
 
 def test_hypothesis_bound_follows_the_format():
