@@ -203,3 +203,22 @@ def test_small_sensor_same_solution_at_any_pixel_size(small_frame):
         assert res.params[3] == pytest.approx(ref.params[3] * p / 8.0, rel=1e-9)
         assert res.false_alarm == pytest.approx(ref.false_alarm, rel=1e-6)
         assert res.tolerance_mm == pytest.approx(ref.tolerance_mm * p / 8.0, rel=1e-6)
+
+
+@needs_catalog
+@pytest.mark.parametrize("small_frame", [6], indirect=True)
+def test_small_sensor_noise_refused(small_frame):
+    """The small camera's floors (5 sigma of sub-pixel centroids) keep the bound honest: random points with the
+    frame's count and brightness, at 5 and 24 um, are refused by the same index."""
+    counts, t, sub, sub_cone, index = small_frame
+    rng = np.random.default_rng(8)
+    for pixel_um in (5.0, 24.0):
+        cam = _small_camera(pixel_um)
+        hx, hy = np.asarray(cam.plate_size_mm) / 2
+        for _ in range(10):
+            xy = np.c_[rng.uniform(-hx, hx, 30), rng.uniform(-hy, hy, 30)]
+            with pytest.raises(identify.IdentificationError, match="no blind solution"):
+                blind.identify_blind(xy, rng.uniform(1, 100, 30), catalog=sub, cone_index=sub_cone,
+                                     epoch_utc=Time(t["epoch_utc"]), site=places.Site(45.0, 10.0, 300.0),
+                                     weather=places.Weather(pressure_hpa=980.0), camera=cam,
+                                     emulsion=cam.emulsion_model, index=index, sigma_mm=0.15 * pixel_um / 1000.0)
