@@ -79,14 +79,18 @@ class JointFit:
     def sigma0_um(self) -> float:
         return float(np.sqrt(self.variance_factor) * self.sigma_ref_um)
 
+    def plate_A(self) -> np.ndarray:
+        """(k, m) each plate's whole distortion vector: its own lower coefficients, then the common ones."""
+        return np.array([np.r_[o[N_OWN:], self.A] for o in self.own])
+
     def to_dict(self) -> dict:
         """The figures for series.json, in reporting units (angles in degrees, c and x0, y0 in mm)."""
-        std = np.sqrt(np.einsum("kii->ki", self.own_cov))
+        std = np.sqrt(np.einsum("kii->ki", self.own_cov))[:, :N_OWN]
         conv = np.array([np.degrees(1.0)] * 3 + [1.0] * 3)
         names = model.distortion_names(self.degree)
         plates = []
         for i, name in enumerate(self.plates):
-            v, s = self.own[i] * conv, std[i] * conv
+            v, s = self.own[i][:N_OWN] * conv, std[i] * conv
             plates.append({"plate": name, "azimuth_deg": float(v[0] % 360.0), "altitude_deg": float(v[1]),
                            "swing_deg": float(v[2] % 360.0), "c_mm": float(v[3]), "x0_mm": float(v[4]),
                            "y0_mm": float(v[5]), "std_azimuth_deg": float(s[0]), "std_altitude_deg": float(s[1]),
@@ -111,8 +115,11 @@ class JointFit:
 # --------------------------------------------------------------------------------------------
 
 def _plate_system(pd: PlateData, own, A, R_cm):
-    """Normal-equation blocks of one plate: (N_oo 6x6, N_oc 6xm, N_cc mxm, b_o, b_c, v'Pv); mm units."""
+    """Normal-equation blocks of one plate: (N_oo, N_oc, N_cc, b_o, b_c, v'Pv), mm units; the own block holds
+    the six orientation unknowns and any distortion coefficients of the plate's own, the common block the
+    coefficients shared by the series (the parameter vector is ``own`` then ``A``)."""
     params = np.r_[own, A]
+    n_own = len(own)
     o = pd.obs
     x, y = model.project(params, o.e, pd.parity, R_cm)
     Jx, Jy = o.decorrelate(*model.jacobian(params, o.e, pd.parity, R_cm))  # correlated images: whitened
@@ -121,7 +128,7 @@ def _plate_system(pd: PlateData, own, A, R_cm):
     N = Jx.T @ (Jx * px[:, None]) + Jy.T @ (Jy * py[:, None])
     b = Jx.T @ (px * vx) + Jy.T @ (py * vy)
     vtpv = float(vx @ (px * vx) + vy @ (py * vy))
-    return N[:N_OWN, :N_OWN], N[:N_OWN, N_OWN:], N[N_OWN:, N_OWN:], b[:N_OWN], b[N_OWN:], vtpv
+    return N[:n_own, :n_own], N[:n_own, n_own:], N[n_own:, n_own:], b[:n_own], b[n_own:], vtpv
 
 
 def _cost(pd: PlateData, own, A, R_cm) -> float:
@@ -172,8 +179,8 @@ def _solve_step(plates, own, A, R_cm):
     return d_own, dA, fS, blocks, total
 
 
-def joint_adjustment(plates: list[PlateData], R_cm: float, degree: int, A0=None, *,
-                     max_iter: int = 20, tol: float = 1e-10) -> JointFit:
+def joint_adjustment(plates: list[PlateData], R_cm: float, degree: int, A0=None, *, common: int | None = None,
+                     own_A0=None, max_iter: int = 20, tol: float = 1e-10) -> JointFit:
     """Adjust a series jointly: common distortion of ``degree``, six own unknowns per plate.
 
     Parameters
@@ -186,6 +193,11 @@ def joint_adjustment(plates: list[PlateData], R_cm: float, degree: int, A0=None,
         Odd degree of the common distortion (>= 3).
     A0 : array_like, optional
         Start of the common coefficients (default zeros): the pooled vector is a good one.
+    common : int, optional
+        How many of the top coefficients are common to the series (default all); the lower ones are then
+        each plate's own (the degree rule's trials: only the top coefficient tested is common).
+    own_A0 : array_like (k, m - common), optional
+        Start of each plate's own coefficients (default zeros).
     max_iter, tol
         Gauss-Newton stops when the weighted sum of squares changes by less
         than ``tol`` relative, or after ``max_iter`` steps.
@@ -197,11 +209,16 @@ def joint_adjustment(plates: list[PlateData], R_cm: float, degree: int, A0=None,
     t0 = time.perf_counter()
     if len(plates) < 1:
         raise PipelineError("joint adjustment: no plates")
-    m = len(model.distortion_names(degree))
-    own = np.array([np.asarray(p.params0, float)[:N_OWN] for p in plates])
+    m_all = len(model.distortion_names(degree))
+    m = m_all if common is None else int(common)
+    if not 0 <= m <= m_all:
+        raise PipelineError(f"joint adjustment: {m} common coefficients of {m_all} at degree {degree}")
+    lower = np.zeros((len(plates), m_all - m)) if own_A0 is None else np.asarray(own_A0, float)
+    own = np.array([np.r_[np.asarray(p.params0, float)[:N_OWN], lower[i]] for i, p in enumerate(plates)])
+    n_own = own.shape[1]
     A = np.zeros(m) if A0 is None else np.asarray(A0, float).copy()
     if len(A) != m:
-        raise PipelineError(f"joint adjustment: {len(A)} start coefficients for degree {degree}")
+        raise PipelineError(f"joint adjustment: {len(A)} start coefficients for {m} common at degree {degree}")
     current = sum(_cost(p, own[i], A, R_cm) for i, p in enumerate(plates))
     converged = False
     it = 0
@@ -221,12 +238,12 @@ def joint_adjustment(plates: list[PlateData], R_cm: float, degree: int, A0=None,
     # covariances at the solution
     _, _, fS, blocks, vtpv = _solve_step(plates, own, A, R_cm)
     n_stars = int(sum(len(p.obs) for p in plates))
-    dof = 2 * n_stars - N_OWN * len(plates) - m
+    dof = 2 * n_stars - n_own * len(plates) - m
     if dof <= 0:
-        raise PipelineError(f"joint adjustment: {n_stars} stars do not determine {N_OWN * len(plates) + m} unknowns")
+        raise PipelineError(f"joint adjustment: {n_stars} stars do not determine {n_own * len(plates) + m} unknowns")
     vf = vtpv / dof
     Sinv = _cho_solve(fS, np.eye(m)) if m else np.zeros((0, 0))
-    own_cov = np.array([_cho_solve(f, np.eye(N_OWN)) + K @ Sinv @ K.T for f, K, _ in blocks]) * vf
+    own_cov = np.array([_cho_solve(f, np.eye(n_own)) + K @ Sinv @ K.T for f, K, _ in blocks]) * vf
     sigma_ref = float(np.median(np.concatenate([np.r_[p.obs.sigma_x_um, p.obs.sigma_y_um] for p in plates])))
     return JointFit(plates=[p.plate for p in plates], R_cm=float(R_cm), degree=int(degree), own=own,
                     own_cov=own_cov, A=A, A_cov=vf * Sinv, variance_factor=float(vf), sigma_ref_um=sigma_ref,
@@ -391,12 +408,14 @@ def joint_trial(plates, fit: JointFit, lower: JointFit) -> dict:
     t = a / s
     rho = np.concatenate([np.hypot(*model.ideal_coordinates(p.obs.e, *fit.own[i][:4])) / 10.0
                           for i, p in enumerate(plates)])
+    A_mean = fit.plate_A().mean(axis=0)   # the lower coefficients may be each plate's own
     inf = {"top_influence_um": I_um, "sigma_influence_um": s * jmax, "first_order_influence_um": abs(a) * jmax,
-           "own_term_um": model.top_term_influence_um(rho, fit.R_cm, fit.A), "t": float(t),
+           "own_term_um": model.top_term_influence_um(rho, fit.R_cm, A_mean), "t": float(t),
            "p": float(2 * stats.norm.sf(abs(t)))}
     neg, crit = degree_selection.negligible(inf)
     return {"degree": fit.degree, **inf, "negligible": neg, "criterion": crit, "sigma0_um": fit.sigma0_um,
-            "A": fit.A.tolist(), "A_std": np.sqrt(np.diag(fit.A_cov)).tolist(), "iterations": fit.n_iter,
+            "A": A_mean.tolist(), "A_top_std": float(s), "common": "the top coefficient (the lower ones each "
+            "plate's own)", "iterations": fit.n_iter,
             "converged": fit.converged}
 
 
@@ -405,22 +424,26 @@ def select_joint_degree(plates: list[PlateData], R_cm: float, max_degree: int) -
 
     Degrees 1, 3, 5, ... are adjusted jointly on the same stars (each starting
     from the one below); for degree n the top coefficient is the one common to
-    all plates. The first negligible degree 2n+1 gives 2n-1; none up to
+    all plates, the lower ones each plate's own (a lens that changes from plate
+    to plate in its lower terms does not make a common higher one significant). The first negligible degree 2n+1 gives 2n-1; none up to
     ``max_degree`` gives ``max_degree``. Returns (degree, trial records, the
     contract's ``selection`` dict).
     """
     if max_degree < 3:
         raise PipelineError(f"joint degree selection: max_degree {max_degree} leaves no distortion to select")
+    # only the coefficient tested is common, the lower ones each plate's own: a lens whose lower terms change
+    # from plate to plate must not make a common higher term look significant; the fit it is compared with
+    # (the influence) is the nested one without it, every coefficient each plate's own
     lower = joint_adjustment(plates, R_cm, 1)
     trials, chosen = [], None
     for degree in range(3, max_degree + 1, 2):
-        fit = joint_adjustment(plates, R_cm, degree, A0=np.r_[lower.A, 0.0])
+        fit = joint_adjustment(plates, R_cm, degree, A0=[0.0], common=1, own_A0=lower.plate_A())
         rec = joint_trial(plates, fit, lower)
         rec["after_stop"] = chosen is not None
         trials.append(rec)
         if chosen is None and rec["negligible"]:
             chosen = degree - 2
             break
-        lower = fit
+        lower = joint_adjustment(plates, R_cm, degree, common=0, own_A0=fit.plate_A())
     selection = degree_selection.selection_of(trials, max_degree)
     return (max_degree if chosen is None else chosen), trials, selection

@@ -43,17 +43,28 @@ def test_no_list_suspect_for_want_of_errors(nosigma):
         assert 1.35 < sol["sigma0_um"] < 1.65, sol["sigma0_um"]
 
 
-def test_series_pools_all_at_the_lens_degree(nosigma):
+def test_series_pools_all(nosigma):
     root, plates, _, rc_series = nosigma
     assert rc_series == 0
     s = json.loads((root / "series" / "series.json").read_text())
     assert s["n_used"] == len(plates) == s["n_plates"]
+    # the pooled coefficients against the lens's own (padded with zeros above its degree), pooled covariance
+    from pipeline.truth import P_TRUTH, coefficient_chi2
+
     true = _corpus.series_truth("lists-nosigma")["systematic"]
-    assert s["pooled"]["degree"] == true["degree"]
-    # the pooled coefficients against the lens's own, in their pooled covariance
-    d = np.asarray(s["pooled"]["A"]) - np.asarray(true["A"])
-    chi2 = float(d @ np.linalg.solve(np.asarray(s["pooled"]["A_cov"]), d))
-    assert chi2 < 13.8, (chi2, s["pooled"]["A"], true["A"])   # chi2(2) at 0.001
+    chi2, dof, p = coefficient_chi2(s["pooled"]["A"], true["A"], s["pooled"]["A_cov"])
+    assert p >= P_TRUTH, (chi2, dof, s["pooled"]["A"], true["A"])
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "the spec's rule on this corpus's noise: the series' joint degree-7 term has t = 2.12 (pooled over the "
+    "plates' own degree-7 trials t = 1.98, plate t 0.28 0.76 1.43 1.68 1.12 -0.27), above 1.96, so degree 7; "
+    "the corpus's true positions with fresh noise of the same 1.5 um give t = -1.51 and degree 5 "
+    "(docs/series.md, 'A degree by chance')"))
+def test_series_degree_is_the_lens(nosigma):
+    root, _, _, _ = nosigma
+    s = json.loads((root / "series" / "series.json").read_text())
+    assert s["pooled"]["degree"] == _corpus.series_truth("lists-nosigma")["systematic"]["degree"]
 
 
 @pytest.fixture(scope="module")
