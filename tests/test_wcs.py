@@ -130,11 +130,17 @@ def test_measure_targets_in_scan_pixels(scan, tmp_path):
     _, folder, sol, stars = scan
     plate = directions.from_solution(sol)
     col, row = plate.mm_to_pixel(stars["x_mm"][:5], stars["y_mm"][:5])
-    t = Table({"col": col, "row": row, "sigma_x_um": stars["sigma_x_um"][:5], "sigma_y_um": stars["sigma_y_um"][:5]})
+    # a target's given errors stand as given on a scan (the plate's variance factor is its detector's): give
+    # the stars' own as the star table has them, the error model's and in the plate's a-posteriori scale
+    em, k = sol["error_model"], np.sqrt(sol["variance_factor"])
+    model_um = lambda s: k * np.sqrt(em["s_floor_um"] ** 2 + em["k"] ** 2 * np.asarray(s[:5]) ** 2)  # noqa: E731
+    t = Table({"col": col, "row": row, "sigma_x_um": model_um(stars["sigma_x_um"]),
+               "sigma_y_um": model_um(stars["sigma_y_um"])})
     t.write(tmp_path / "t.csv", format="ascii.csv")
     assert main(["measure", str(folder), str(tmp_path / "t.csv"), "--out", str(tmp_path / "d.ecsv")]) == 0
     d = Table.read(tmp_path / "d.ecsv")
     assert list(d["id"]) == [1, 2, 3, 4, 5]
+    assert not d.meta["target_errors"]["scaled_by_variance_factor"]
     assert np.allclose(d["ra_deg"], stars["ra_deg"][:5], atol=1e-9)
     assert np.allclose(d["sigma_dec"], stars["sigma_dec"][:5], rtol=1e-9)
 
