@@ -109,7 +109,12 @@ def plate_warnings(solution, stars) -> list[str]:
             out.append(f"Only {n_beyond} of the {n_used:,} used stars lie beyond R = {d['R_cm']:g} cm: the curve "
                        f"out to {r_out:.2f} cm rests on them.")
     g = solution.get("global_test") or {}
-    if g.get("tested") is False:
+    if g.get("tested") is False and "estimated on this plate" in g.get("not_tested_because", ""):
+        out.append("The centroid error model was estimated on this plate's own residuals, so the variance "
+                   "factor is 1 by construction and the global test says nothing. The test that means "
+                   "something is against the camera's pooled model: pool it over a series (series.json, "
+                   "error_model) and give it in the camera config as error_model.")
+    elif g.get("tested") is False:
         out.append("The star list gives no a-priori errors and the camera config states none: the unit-weight "
                    f"error sigma0 = {solution.get('sigma0_um', float('nan')):.2f} µm is estimated from the "
                    "residuals, and the global test has nothing to test.")

@@ -66,7 +66,12 @@ def solution_status(solution: dict) -> dict:
     return {"value": "suspect" if reasons else "ok", "reasons": reasons}
 
 
-def global_test(chi2: float, dof: int, tested: bool) -> dict:
+NOT_TESTED_NO_ERRORS = "no a-priori errors: sigma0 is estimated from the residuals"
+NOT_TESTED_OWN_MODEL = ("the error model was estimated on this plate, so its variance factor is 1 by construction; "
+                        "a test against the camera's pooled model (camera config error_model) means something")
+
+
+def global_test(chi2: float, dof: int, tested: bool, note: str | None = None) -> dict:
     """The ``global_test`` block: chi-square of the variance factor against 1, two-sided ``p`` and each tail.
 
     ``p_high``: the chance of a chi-square this large (the fit worse than its
@@ -76,8 +81,11 @@ def global_test(chi2: float, dof: int, tested: bool) -> dict:
     from scipy import stats
 
     p_low, p_high = float(stats.chi2.cdf(chi2, dof)), float(stats.chi2.sf(chi2, dof))
-    return {"chi2": float(chi2), "dof": int(dof), "p": float(min(1.0, 2 * min(p_low, p_high))), "p_low": p_low,
-            "p_high": p_high, "tested": bool(tested)}
+    out = {"chi2": float(chi2), "dof": int(dof), "p": float(min(1.0, 2 * min(p_low, p_high))), "p_low": p_low,
+           "p_high": p_high, "tested": bool(tested)}
+    if note:
+        out["not_tested_because"] = note
+    return out
 
 
 def global_test_warning(solution: dict) -> str | None:

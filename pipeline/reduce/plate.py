@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, classical, directions, identify, model, places, wcs
+from pipeline import adjust, classical, directions, identify, model, places, status, wcs
 from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import Camera
 from pipeline.errors import PipelineError, PlateError
@@ -184,6 +184,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
             table[col].unit = unit
     solution["certificate"] = cert
     solution["error_model"] = emodel
+    if emodel.get("source") == "plate":   # its components fitted to these residuals: the test is tautological
+        g = solution["global_test"]
+        solution["global_test"] = status.global_test(g["chi2"], g["dof"], tested=False,
+                                                     note=status.NOT_TESTED_OWN_MODEL)
     if emodel.get("converged") is False:   # its components, and so every weight, are not the estimate's
         notes.append(f"error model: the variance components did not converge in {emodel['iterations']} "
                      f"iterations")
