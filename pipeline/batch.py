@@ -14,15 +14,19 @@ each worker also writes its plate's rows into the results database.
 from __future__ import annotations
 
 import logging
+import signal
 import sys
+import threading
 import time
 import traceback
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.errors import PipelineError
 
 DEFAULT_MEMORY_LIMIT = "3GiB"   # per worker: a 7200^2 scan is detected tile by tile well inside it
+CONNECT_TIMEOUT_S = 10.0        # to reach an existing scheduler (dask's default waits 30 s, then retries)
 
 
 # ------------------------------------------------------------------------------------------ staleness
@@ -54,43 +58,34 @@ def reduction_inputs(plate, *, camera=None, distortion=None) -> list[Path]:
     return files
 
 
-def is_stale(plate, out_dir, *, camera=None, distortion=None) -> bool:
-    """True when ``OUT/<stem>/solution.json`` is missing, older than any of :func:`reduction_inputs`, or
-    of other content than the plate's files now.
+def is_stale(plate, out_dir, *, camera=None, distortion=None, options=None) -> bool:
+    """True when ``OUT/<stem>/`` does not hold the current result of ``plate`` (and of ``options``).
 
-    make's rule first: a target is remade when a prerequisite is newer (modification
-    time) than it. A missing input counts as stale so that the reduction runs and
-    reports the problem. Then the content: where the size or modification time of
-    the plate or its sidecar differs from what ``run.json`` recorded (a file
-    restored from a backup keeps an older time), their checksums are compared with
-    the solution's (:func:`pipeline.paths.up_to_date`); a folder written before
-    ``run.json`` recorded them is judged by make's rule alone.
+    make's rule first: a target is remade when a prerequisite
+    (:func:`reduction_inputs`) is newer (modification time) than it; a missing or
+    unreadable input counts as stale so that the reduction runs and reports the
+    problem. Then the one rule of "current" (:func:`pipeline.paths.up_to_date`):
+    the checksums of plate and sidecar against the solution's (a file edited
+    and given its old time back, or restored from a backup, is caught) and,
+    given ``options`` (:func:`pipeline.provenance.reduction_options`), the
+    options run.json recorded.
     """
-    import json
-
     from pipeline.io import plate_stem
     from pipeline.paths import up_to_date
-    from pipeline.provenance import input_stats
     from pipeline.reduce import PlateDir
 
     d = PlateDir(out_dir, plate_stem(plate))
     try:
         t_out = d.solution.stat().st_mtime
-    except FileNotFoundError:
+    except OSError:
         return True
     for f in reduction_inputs(plate, camera=camera, distortion=distortion):
         try:
             if f.stat().st_mtime > t_out:
                 return True
-        except FileNotFoundError:
+        except OSError:  # gone, or a link loop
             return True
-    try:
-        recorded = json.loads(d.run.read_text()).get("inputs_stat")
-    except (OSError, ValueError, AttributeError):
-        recorded = None
-    if recorded and recorded != input_stats(plate):
-        return not up_to_date(out_dir, plate)
-    return False
+    return not up_to_date(out_dir, plate, options)
 
 
 # ------------------------------------------------------------------------------------------ one task
@@ -106,10 +101,13 @@ class PlateResult:
 
 
 def reduce_one(plate, out_dir, *, camera=None, degree=None, distortion=None, catalog=None, db=None,
-               options=None, debug=False) -> PlateResult:
+               options=None, debug=False, recorded=None) -> PlateResult:
     """Reduce one plate into ``out_dir`` as ``reduce`` does (and fill the database); never raises.
 
-    ``options``: further keyword arguments of ``reduce_plate`` (the WCS options, :func:`pipeline.wcs.reduce_options`).
+    ``options``: further keyword arguments of ``reduce_plate`` (the WCS options, :func:`pipeline.wcs.reduce_options`);
+    ``recorded``: the options as run.json records them (:func:`pipeline.provenance.reduction_options`).
+    A plate that fails leaves its folder as it was, and the database says what
+    the folder holds: its earlier reduction when there is one, else the failure.
     """
     from pipeline.reduce import reduce_plate, write_reduction
 
@@ -118,7 +116,7 @@ def reduce_one(plate, out_dir, *, camera=None, degree=None, distortion=None, cat
     try:
         red = reduce_plate(plate, camera=camera, degree=degree, distortion=distortion, catalog_path=catalog,
                            **(options or {}))
-        folder = write_reduction(red, out_dir)
+        folder = write_reduction(red, out_dir, options=recorded)
         s = red.solution
         summary = (f"{s['n_used']} stars, rms {s['rms_um']:.2f} um, degree {s['distortion']['degree']}, "
                    f"c = {s['camera_constant_mm']['value']:.4f} +- {s['camera_constant_mm']['std']:.4f} mm")
@@ -135,8 +133,14 @@ def reduce_one(plate, out_dir, *, camera=None, degree=None, distortion=None, cat
         try:
             from pipeline import db as results
 
+            from pipeline.io import plate_stem
+            from pipeline.paths import ReductionDir
+
+            kept = ReductionDir(out_dir, plate_stem(plate))
             if folder is not None:
                 results.ingest_reduction(db, folder)
+            elif kept.solution.is_file():  # a failed re-reduction: the folder keeps the earlier one
+                results.ingest_reduction(db, kept.root)
             else:
                 results.record_failure(db, plate, out_dir, error.splitlines()[0])
         except Exception as exc:
@@ -154,16 +158,39 @@ def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT):
     limit (the nanny restarts a worker that exceeds it, and the task is retried
     elsewhere).
     """
+    import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None
+        # bounded: a scheduler that refuses, or accepts and never answers, is one line within seconds
+        limit = f"{CONNECT_TIMEOUT_S}s"
+        try:
+            with dask.config.set({"distributed.comm.timeouts.connect": limit, "distributed.comm.timeouts.tcp": limit}):
+                return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
+        except Exception as exc:  # OSError, TimeoutError, and dask's own on a silent peer
+            raise PipelineError(f"{scheduler}: no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
+                                f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no reply'})"
+                                ) from None
     if workers < 1:
         raise PipelineError(f"--workers must be >= 1, got {workers}")
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
-                           host="127.0.0.1", dashboard_address="127.0.0.1:0",  # loopback only, any free port
-                           silence_logs=logging.ERROR)
+    with _sigint_ignored():  # the workers inherit it: Ctrl-C stops the driver, which closes them, no tracebacks
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, memory_limit=memory_limit,
+                               host="127.0.0.1", dashboard_address="127.0.0.1:0",  # loopback only, any free port
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster
+
+
+@contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while child processes are started (they keep it ignored), restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT, camera=None,
@@ -177,9 +204,18 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     from dask.distributed import as_completed
     from tqdm import tqdm
 
+    from pipeline.paths import claim_folder
+    from pipeline.provenance import reduction_options
+
     out_dir = Path(out_dir)
     plates = [str(p) for p in plates]
-    todo = plates if force else [p for p in plates if is_stale(p, out_dir, camera=camera, distortion=distortion)]
+    claimed = {}
+    for p in plates:  # as reduce: two plates of one name would share OUT/<stem>/, one lost
+        claim_folder(p, out_dir, claimed)
+    recorded = reduction_options(camera=camera, degree=degree, distortion=distortion, catalog=catalog,
+                                 **{k: v for k, v in (options or {}).items() if k in ("wcs_kind", "wcs_header")})
+    todo = plates if force else [p for p in plates
+                                 if is_stale(p, out_dir, camera=camera, distortion=distortion, options=recorded)]
     skipped = [p for p in plates if p not in set(todo)]
     if db is not None:
         from sqlalchemy.exc import SQLAlchemyError
@@ -197,7 +233,7 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     results_ = []
     try:
         futures = [client.submit(reduce_one, p, str(out_dir), camera=camera, degree=degree, distortion=distortion,
-                                 catalog=catalog, db=db, options=options, debug=debug,
+                                 catalog=catalog, db=db, options=options, debug=debug, recorded=recorded,
                                  key=f"reduce-{i}-{Path(p).name}",
                                  pure=False, retries=1)
                    for i, p in enumerate(todo)]

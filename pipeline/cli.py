@@ -11,7 +11,7 @@ success               0      (the command's own output)
 a check failed        1      the command says which (e.g. ``truth``, a bad plate of several)
 PipelineError         2      its one line on stderr (names the file and the problem)
 anything else         3      ``internal error: <Type>: <message>``; ``--debug`` adds the traceback
-Ctrl-C                130
+Ctrl-C                130    ``interrupted``
 ====================  =====  ==========================================
 
 No command ever ends in a traceback unless ``--debug`` asks for one.
@@ -67,7 +67,10 @@ def main(argv=None) -> int:
         if debug:
             traceback.print_exc()
         return EXIT_USER
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # one line; every output is written whole or not at all (pipeline/files.py)
+        print("interrupted", file=sys.stderr)
+        if debug:
+            traceback.print_exc()
         return EXIT_INTERRUPT
     except SystemExit as exc:  # argparse: --help (0) and usage errors (2)
         return exc.code if isinstance(exc.code, int) else EXIT_USER

@@ -64,6 +64,8 @@ def load_reduction(folder) -> tuple[directions.OrientedPlate, dict]:
         raise PlateError(folder, "not a reduction folder (no solution.json)")
     try:
         sol = json.loads(path.read_text())
+        if not isinstance(sol, dict):
+            raise TypeError(f"a JSON object expected, got {type(sol).__name__}")
         return directions.from_solution(sol), sol
     except (ValueError, KeyError, TypeError) as exc:
         raise PlateError(path, f"cannot use this solution: {type(exc).__name__} {exc}") from None
@@ -137,14 +139,16 @@ def cov_path(out) -> Path:
 
 
 def run(args) -> int:
-    oriented, _ = load_reduction(args.reduction)
+    oriented, sol = load_reduction(args.reduction)
+    from pipeline.paths import check_outputs, plate_source
+    out = Path(args.out)  # the table, its covariance and its report: none onto an input or a reduction's file
+    check_outputs([out, cov_path(out), out.with_suffix(".html")], [args.targets, plate_source(sol, args.reduction)])
     targets = read_targets(args.targets, oriented)
     table, cov = directions_table(oriented, targets)
     if getattr(args, "fit_pass", False):
         table, cov = _fit_pass(args, table, cov)
     elif getattr(args, "at", None):
         raise PipelineError("--at is for --fit-pass")
-    out = Path(args.out)
     if out.is_dir():
         raise PipelineError(f"{out}: --out names a folder; give the table's file name")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -147,22 +147,25 @@ class ReductionDir:
         Known: the files of ``FILES`` and those the ``wcs`` command adds later
         (``plate-sip.wcs``, ``<stem>.wcs.hdr``).
         """
-        known = set(self.FILES.values()) | {"plate-sip.wcs", f"{self.name}.wcs.hdr"}
+        known = self.written_names()
+        return sorted(e.name for e in self.root.iterdir() if e.name not in known)
+
+    def written_names(self) -> set[str]:
+        """The names of the files the pipeline writes into this folder: ``FILES``, those the ``wcs`` command
+        adds later (``plate-sip.wcs``, ``<stem>.wcs.hdr``, ``<stem>-sip.wcs.hdr``) and run.json's list."""
+        known = set(self.FILES.values()) | {"plate-sip.wcs", f"{self.name}.wcs.hdr", f"{self.name}-sip.wcs.hdr"}
         try:
             listed = self.load_run().get("files", [])
             if isinstance(listed, list):
                 known |= {str(f) for f in listed}
         except PipelineError:
             pass
-        return sorted(e.name for e in self.root.iterdir() if e.name not in known)
+        return known
 
     def check_replaceable(self, inputs=()) -> None:
         """Raise PipelineError unless writing this folder loses nothing the pipeline did not make."""
         for p in inputs:
-            try:
-                inside = Path(p).resolve().is_relative_to(self.root.resolve())
-            except OSError:
-                inside = False
+            inside = Path(os.path.realpath(p)).is_relative_to(os.path.realpath(self.root))  # a link loop: as it is
             if inside:
                 raise PipelineError(f"{p}: the input lies inside its own reduction folder {self.root}, "
                                     f"which reduce would replace: choose another --out")
@@ -216,8 +219,38 @@ def reductions(red_dir) -> list[ReductionDir]:
             if not d.name.startswith(".") and d.is_dir() and (d / "solution.json").is_file()]
 
 
+def claim_folder(plate, out_dir, claimed: dict) -> ReductionDir:
+    """The reduction folder of ``plate`` in ``out_dir``, refused (PlateError) when an earlier plate of the same
+    run (``claimed``: {stem: plate}, filled here) is reduced into it: one would silently replace the other."""
+    from pipeline.errors import PlateError
+    from pipeline.io import plate_stem
+
+    stem = plate_stem(plate)
+    d = ReductionDir(out_dir, stem)
+    if stem in claimed:
+        raise PlateError(plate, f"same name as {claimed[stem]}: both would be reduced into {d.root}; rename one "
+                                f"or reduce them into different --out folders")
+    claimed[stem] = str(plate)
+    return d
+
+
+def plate_source(solution: dict, folder) -> Path:
+    """The plate file a solution was reduced from, wherever the command runs.
+
+    ``source`` is the path as given to ``reduce`` (relative to where it ran), so
+    the absolute ``provenance.input_path`` comes first; then ``source`` as it is,
+    then against the reduction folder. The first that is a file, else the first.
+    """
+    prov = solution.get("provenance") if isinstance(solution.get("provenance"), dict) else {}
+    src = str(solution.get("source") or "")
+    tries = [Path(p) for p in (prov.get("input_path"), src) if p] + ([Path(folder) / src] if src else [])
+    return next((p for p in tries if p.is_file()), tries[0] if tries else Path(src))
+
+
 class SeriesDir:
     """The files of a series folder (``series ... --out DIR``)."""
+
+    FILES = ("series.json", "series.csv", "series.parquet", "distortion.yaml", "report.html")
 
     def __init__(self, root):
         self.root = Path(root)
@@ -296,24 +329,78 @@ class SimulationDir:
         return self.targets / f"{name}.csv"
 
 
-def up_to_date(out_dir, plate_path) -> bool:
-    """Whether ``OUT/<stem>/`` holds a solution of exactly this input (checksums of plate and sidecar).
+def up_to_date(out_dir, plate_path, options=None) -> bool:
+    """Whether ``OUT/<stem>/`` holds the current result of this plate file (and, given, these options).
 
-    For a reader holding a plate file that must not take an outdated solution for
-    a current one. ``batch`` (:func:`pipeline.batch.is_stale`) asks it when make's
-    rule says current but the file's size or time differs from what run.json
-    recorded; ``series`` asks :func:`pipeline.provenance.outdated` of the
-    solution's own recorded input.
+    The one rule of :func:`pipeline.provenance.outdated` (checksums of plate
+    and sidecar, the options run.json recorded); ``batch`` (:func:`pipeline.batch.is_stale`)
+    and ``series`` ask the same.
     """
     from pipeline.io import plate_stem
-    from pipeline.provenance import input_checksums
+    from pipeline.provenance import outdated
 
     d = ReductionDir(out_dir, plate_stem(plate_path))
     if not d.solution.is_file():
         return False
     try:
         sol = d.load_solution(check=False)
+        run = d.load_run() if options is not None else {}
     except PipelineError:
         return False
-    want = (sol.get("provenance") or {}).get("inputs")
-    return bool(want) and want == input_checksums(plate_path)
+    recorded = run.get("options") if isinstance(run, dict) else None
+    return outdated(sol, plate_path, options=options, recorded_options=recorded) is None
+
+
+# ------------------------------------------------------------------------------------------------ --out
+SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def _same_file(a, b) -> bool:
+    """Whether two paths name one file: the same inode when both exist (hard and symbolic links), else the
+    same resolved path."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _pipeline_file(path: Path) -> str | None:
+    """What of the pipeline's ``path`` already is: a file of a reduction or series folder, a results database."""
+    folder = path.parent
+    if (folder / "solution.json").is_file() and path.name in ReductionDir.at(folder).written_names():
+        return f"the reduction folder {folder}'s {path.name}"
+    if (folder / "series.json").is_file() and path.name in SeriesDir.FILES:
+        return f"the series folder {folder}'s {path.name}"
+    try:
+        with open(path, "rb") as f:
+            if f.read(len(SQLITE_MAGIC)) == SQLITE_MAGIC:
+                return "a results database"
+    except OSError:
+        pass
+    return None
+
+
+def check_outputs(outputs, inputs=(), *, own=()) -> None:
+    """Refuse (PipelineError, one line) to write any of ``outputs`` onto what must survive the command.
+
+    An output may not be one of the ``inputs`` (compared as files: links and
+    relative spellings name the same file), another of the outputs, nor a file
+    the pipeline wrote into a reduction or series folder or a results database,
+    except the files ``own`` names (those the command itself makes there,
+    e.g. ``wcs``'s plate.wcs). Every command's ``--out`` goes through here.
+    """
+    outputs = [Path(o) for o in outputs]
+    inputs = [Path(i) for i in inputs if i]
+    for k, out in enumerate(outputs):
+        for i in inputs:
+            if _same_file(out, i):
+                raise PipelineError(f"{out}: --out is the input {i}; it would be overwritten: choose another file")
+        for other in outputs[:k]:
+            if _same_file(out, other):
+                raise PipelineError(f"{out}: two outputs of this command would be written to one file "
+                                    f"({other} too): choose another --out")
+        if any(_same_file(out, o) for o in own):
+            continue
+        what = _pipeline_file(out)
+        if what:
+            raise PipelineError(f"{out}: --out would overwrite {what}: choose another file")

@@ -72,20 +72,72 @@ def versions() -> dict:
             "astropy": astropy.__version__, "erfa": erfa.__version__, "scipy": scipy.__version__}
 
 
-def outdated(solution: dict) -> str | None:
-    """Why a solution no longer describes its input (changed or gone), or None when it still does.
-
-    Solutions without checksums (written before them) are taken as current.
-    """
-    want = (solution.get("provenance") or {}).get("inputs") or {}
-    if not want and solution.get("input_sha256") is None:
+def _file_sha256(path) -> str | None:
+    """sha256 of a file, or None when it cannot be read (the reduction then reports it)."""
+    try:
+        return sha256_file(path)
+    except OSError:
         return None
-    src = Path(str((solution.get("provenance") or {}).get("input_path") or solution.get("source", "")))
-    if not src.is_file():
-        return f"its input {src} is gone"
-    if solution.get("input_sha256") and sha256_file(src) != solution["input_sha256"]:
-        return f"its input {src} changed since it was reduced"
-    for p in input_files(src)[1:]:
-        if p.name in want and sha256_file(p) != want[p.name]:
-            return f"its input {p} changed since it was reduced"
+
+
+def reduction_options(*, camera=None, degree=None, distortion=None, catalog=None, wcs_kind="tpv",
+                      wcs_header=False) -> dict:
+    """What a reduction depends on beside its plate files: the options of ``reduce``/``batch``, files by content.
+
+    run.json records it (``options``); a result made with other options is not
+    current (:func:`outdated`). ``camera``: the config file named (by path, or
+    by name in configs/cameras/), by checksum; None when TELESCOP picks it.
+    """
+    from pipeline.catalog import default_catalog_path
+    from pipeline.config import CAMERA_DIR
+
+    cam = None
+    if camera is not None:
+        path = Path(camera)
+        if not path.suffix and not path.exists():
+            path = CAMERA_DIR / f"{camera}.yaml"
+        cam = _file_sha256(path) or f"unreadable {camera}"
+    cat = Path(catalog) if catalog is not None else default_catalog_path()
+    try:
+        cat_sha = sha256_cached(cat)
+    except OSError:
+        cat_sha = None
+    return {"camera_sha256": cam, "degree": None if degree is None else int(degree),
+            "distortion_sha256": None if distortion is None else (_file_sha256(distortion) or f"unreadable {distortion}"),
+            "catalog_sha256": cat_sha, "wcs": str(wcs_kind).lower(), "wcs_header": bool(wcs_header)}
+
+
+def outdated(solution: dict, plate=None, *, options=None, recorded_options=None) -> str | None:
+    """Why a solution is not the current result of its input, or None when it is: the one rule of "current".
+
+    The plate's files (plate and keyword sidecar) by content: the checksums
+    the solution recorded against those of ``plate`` now (default: the file it
+    was reduced from). With ``options`` (:func:`reduction_options`, asked now)
+    also the options the result was made with (``recorded_options``, run.json's).
+    Solutions without checksums (written before them) are taken as current;
+    with options asked, a result that recorded none is not.
+    ``series`` asks it of each solution, ``batch`` of each plate.
+    """
+    prov = solution.get("provenance") if isinstance(solution.get("provenance"), dict) else {}
+    want = prov.get("inputs") or {}
+    if plate is None:
+        if not want and solution.get("input_sha256") is None:
+            return None
+        plate = Path(str(prov.get("input_path") or solution.get("source", "")))
+    plate = Path(plate)
+    if not plate.is_file():
+        return f"its input {plate} is gone"
+    if want:
+        now = input_checksums(plate)
+        changed = sorted(set(now) ^ set(want) | {k for k in now if k in want and now[k] != want[k]})
+        if changed:
+            return f"its input {plate.parent / changed[0]} changed since it was reduced"
+    elif solution.get("input_sha256") and sha256_file(plate) != solution["input_sha256"]:
+        return f"its input {plate} changed since it was reduced"
+    if options is not None:
+        if not isinstance(recorded_options, dict):
+            return "the options it was reduced with are not recorded"
+        diff = sorted(k for k in set(options) | set(recorded_options) if options.get(k) != recorded_options.get(k))
+        if diff:
+            return f"reduced with other options ({', '.join(diff)})"
     return None

@@ -401,15 +401,22 @@ def run(args) -> int:
     if args.order is not None and not (1 <= args.order <= (MAX_TPV_ORDER if kind == "TPV" else 9)):
         raise PipelineError(f"--order {args.order} outside 1..{MAX_TPV_ORDER if kind == 'TPV' else 9} for {kind}")
     _, header, info = fit_wcs(oriented, kind=kind, order=args.order)
+    from pipeline.files import write_file
+    from pipeline.paths import check_outputs, plate_source
+
     folder = Path(args.reduction)
-    out = Path(args.out) if args.out else folder / ("plate-sip.wcs" if args.sip else "plate.wcs")
+    source = plate_source(sol, folder)  # wherever wcs runs from
+    suffix = "-sip" if args.sip else ""  # the SIP files beside the TPV ones, never over them
+    out = Path(args.out) if args.out else folder / f"plate{suffix}.wcs"
     outputs = {out: header_bytes(header)}
     if args.write_wcs_header:
-        if not oriented.frame or not str(sol.get("source", "")).lower().endswith((".fits", ".fit", ".fts")):
+        if not oriented.frame or not source.name.lower().endswith((".fits", ".fit", ".fts")):
             raise PipelineError(f"{args.reduction}: --write-wcs-header needs a reduction of a FITS scan")
-        merged = merged_header(scan_header(sol["source"]), header)
-        outputs[folder / f"{plate_stem(sol['source'])}.wcs.hdr"] = header_bytes(merged)
-    from pipeline.files import write_file
+        merged = merged_header(scan_header(source), header)
+        outputs[folder / f"{plate_stem(source)}{suffix}.wcs.hdr"] = header_bytes(merged)
+    own = [folder / n for n in ("plate.wcs", "plate-sip.wcs", f"{plate_stem(source)}.wcs.hdr",
+                                f"{plate_stem(source)}-sip.wcs.hdr")]
+    check_outputs(list(outputs), [source], own=own)
     for path, data in outputs.items():
         write_file(path, data)
     unit = info["unit"]

@@ -6,15 +6,23 @@ lock is taken at the start, so two workers never deadlock upgrading a read lock
 (SQLite then answers "database is locked" without waiting). A transaction that
 still meets a lock, or a PostgreSQL serialisation failure or deadlock, is
 retried whole (:func:`transact`). Read-only access is the database's own:
-SQLite opened with ``mode=ro``, PostgreSQL with ``default_transaction_read_only``.
+SQLite opened with ``mode=ro`` (and ATTACH, which creates files, refused by an
+authorizer), PostgreSQL in a transaction block with ``default_transaction_read_only``
+on fresh connections never reused (:func:`engine`, :func:`pipeline.db.queries.query`).
+Every connection attempt and read statement is bounded in time.
 """
 from __future__ import annotations
 
+import os
 import random
+import sqlite3
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 from sqlalchemy import create_engine, event
+from sqlalchemy.exc import ArgumentError
+from sqlalchemy.pool import NullPool
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import DBAPIError, OperationalError
 
@@ -24,6 +32,8 @@ DEFAULT_NAME = "results.sqlite"
 SQLITE_BUSY_TIMEOUT_MS = 60_000
 RETRIES = 8
 _RETRY_SQLSTATES = {"40001", "40P01", "23505"}   # serialisation failure, deadlock, a racing insert of a key
+CONNECT_TIMEOUT_S = 10        # a server that accepts and never answers is given up after this
+READ_TIMEOUT_S = 300          # the longest a read-only statement (query, cone, export) may run
 _ENGINES: dict[tuple[str, bool], Engine] = {}
 
 
@@ -39,7 +49,8 @@ def resolve_url(target, *, default_dir=None) -> str:
     if "://" in target:
         scheme, rest = target.split("://", 1)
         if scheme in ("postgresql", "postgres"):
-            return f"postgresql+psycopg://{rest}"
+            target = f"postgresql+psycopg://{rest}"
+        _parse(target)
         return target
     if not target:
         if default_dir is None:
@@ -48,7 +59,18 @@ def resolve_url(target, *, default_dir=None) -> str:
     path = Path(target)
     if path.suffix.lower() not in (".sqlite", ".sqlite3", ".db"):
         path = path / DEFAULT_NAME
-    return f"sqlite:///{path.resolve()}"
+    # a path is a path: '?', '#' and '%' in it are quoted, never read as a URL's query, fragment or escape
+    return "sqlite:///" + quote(os.path.abspath(path), safe="/")
+
+
+def _parse(url: str):
+    """The SQLAlchemy URL object of ``url``; a malformed one is one line."""
+    try:
+        u = make_url(url)
+        u.port  # parsed lazily: a port that is not a number fails here
+        return u
+    except (ArgumentError, ValueError) as exc:
+        raise PipelineError(f"{url}: not a database URL ({exc})") from None
 
 
 def first_line(exc: Exception) -> str:
@@ -59,7 +81,18 @@ def first_line(exc: Exception) -> str:
 
 def describe(url: str) -> str:
     """The URL for a message: without its password."""
-    return make_url(url).render_as_string(hide_password=True)
+    return _parse(url).render_as_string(hide_password=True)
+
+
+def sqlite_path(url: str) -> Path | None:
+    """The database file of an SQLite URL, None for another database (or SQLite in memory)."""
+    u = _parse(url)
+    return Path(u.database) if u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:") else None
+
+
+def _deny_attach(action, *_args):
+    # ATTACH (and VACUUM INTO, which attaches) would create a file even on a read-only connection
+    return sqlite3.SQLITE_DENY if action in (sqlite3.SQLITE_ATTACH, sqlite3.SQLITE_DETACH) else sqlite3.SQLITE_OK
 
 
 def engine(url: str, *, readonly: bool = False) -> Engine:
@@ -67,20 +100,36 @@ def engine(url: str, *, readonly: bool = False) -> Engine:
     key = (url, readonly)
     if key in _ENGINES:
         return _ENGINES[key]
-    u = make_url(url)
+    u = _parse(url)
     if u.get_backend_name() == "sqlite":
         path = Path(u.database or "")
         if readonly:
             if not path.is_file():
                 raise PipelineError(f"{path}: no results database there")
-            eng = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+            uri = f"file:{quote(str(path.resolve()), safe='/')}?mode=ro"
+
+            def connect():
+                conn = sqlite3.connect(uri, uri=True, check_same_thread=False)
+                conn.set_authorizer(_deny_attach)
+                return conn
+
+            eng = create_engine("sqlite://", creator=connect)
         else:
-            path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise PipelineError(f"{path}: cannot make its folder ({exc.strerror or exc})") from None
             eng = create_engine(u)
         _sqlite_setup(eng, readonly)
     elif u.get_backend_name() == "postgresql":
-        args = {"options": "-c default_transaction_read_only=on"} if readonly else {}
-        eng = create_engine(u, connect_args=args, pool_pre_ping=True)
+        args = {"connect_timeout": int(CONNECT_TIMEOUT_S)}
+        if readonly:
+            # every transaction read-only and bounded; a connection is never reused, so nothing a statement
+            # sets in its session outlives it
+            args["options"] = f"-c default_transaction_read_only=on -c statement_timeout={READ_TIMEOUT_S * 1000}"
+            eng = create_engine(u, connect_args=args, poolclass=NullPool)
+        else:
+            eng = create_engine(u, connect_args=args, pool_pre_ping=True)
     else:
         raise PipelineError(f"{describe(url)}: unsupported database (SQLite or PostgreSQL)")
     _ENGINES[key] = eng

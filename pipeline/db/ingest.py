@@ -25,8 +25,13 @@ from pipeline.db import sky
 from pipeline.db.engine import engine, transact
 from pipeline.db.schema import create_schema_in, plates, series, sources
 from pipeline.errors import PipelineError
+from pipeline.paths import shape_problem
 
 _schema_done: set[str] = set()
+_NUM = (int, float)
+# the fields of solution.json a plates row is made of (pipeline/paths.py's shape_problem; None: a number or null)
+INGEST_SHAPE = {"epoch_utc": str, "camera_constant_mm": {"value": _NUM}, "principal_point_mm": {"x": _NUM, "y": _NUM},
+                "axis": {"azimuth_deg": _NUM, "altitude_deg": _NUM}, "distortion": {"degree": int, "A": list}}
 
 
 def create_schema(url: str):
@@ -142,7 +147,14 @@ def ingest_reduction(url: str, folder) -> int:
         stars = Table.read(folder / "stars.ecsv", format="ascii.ecsv")
     except (OSError, ValueError) as exc:
         raise PipelineError(f"{folder}: not a readable reduction folder ({exc})") from None
-    row = plate_row(sol, folder)
+    problem = shape_problem(sol, INGEST_SHAPE)
+    if problem:
+        raise PipelineError(f"{folder / 'solution.json'}: not a solution of this pipeline: {problem}")
+    try:
+        row = plate_row(sol, folder)
+    except ValueError:  # an epoch astropy cannot read
+        raise PipelineError(f"{folder / 'solution.json'}: not a solution of this pipeline: epoch_utc "
+                            f"{sol['epoch_utc']!r} is not an ISO 8601 date") from None
     srcs = source_rows(stars, row["epoch_mjd"])
     create_schema(url)
     transact(engine(url), lambda conn: _replace_plate(conn, row, srcs))

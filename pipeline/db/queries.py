@@ -1,16 +1,17 @@
 """Reading the results database: cone search, plate listing, read-only SQL, Parquet export."""
 from __future__ import annotations
 
+import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 from astropy.time import Time
 from erfa import ErfaWarning
-from sqlalchemy import and_, between, or_, select, text
-from sqlalchemy.exc import DBAPIError
+from sqlalchemy import and_, between, or_, select
 
 from pipeline.db import sky
-from pipeline.db.engine import describe, engine, first_line
+from pipeline.db.engine import READ_TIMEOUT_S, describe, engine, first_line, sqlite_path
 from pipeline.db.schema import metadata, plates, sources, units
 from pipeline.errors import PipelineError
 
@@ -69,24 +70,59 @@ def list_plates(url: str, *, camera=None, epoch_from=None, epoch_to=None, status
 
 
 def query(url: str, sql: str) -> tuple[list[str], list[tuple]]:
-    """Run one SQL statement read-only; (column names, rows). A write is refused by the database itself."""
+    """Run one SQL statement read-only; (column names, rows). A write is refused by the database itself.
+
+    One statement only, as the database parses it (PostgreSQL's extended
+    protocol and SQLite's driver refuse a second), inside a read-only
+    transaction that is rolled back, on a connection used for nothing else;
+    bounded by ``READ_TIMEOUT_S``.
+    """
+    eng = engine(url, readonly=True)
     try:
-        with engine(url, readonly=True).connect() as conn:
-            res = conn.execute(text(sql))
-            if not res.returns_rows:
+        with eng.connect() as conn:
+            raw = conn.connection.driver_connection
+            cur = raw.cursor()
+            if eng.dialect.name == "postgresql":
+                cur.execute(sql, prepare=True)   # prepared: one statement, never a script
+            else:
+                deadline = time.monotonic() + READ_TIMEOUT_S
+                raw.set_progress_handler(lambda: int(time.monotonic() > deadline), 10_000)
+                try:
+                    cur.execute(sql)
+                finally:
+                    raw.set_progress_handler(None, 0)
+            if cur.description is None:
                 return [], []
-            return list(res.keys()), [tuple(r) for r in res.all()]
-    except DBAPIError as exc:
+            names = [d[0] for d in cur.description]
+            rows = [tuple(r) for r in cur.fetchall()]
+            raw.rollback()
+            return names, rows
+    except eng.dialect.dbapi.Error as exc:
         raise PipelineError(f"{describe(url)}: query refused: {first_line(exc)}") from None
 
 
 def export(url: str, table: str, out_path, *, batch_rows: int = 200_000) -> int:
-    """Write one table to Parquet, each column's unit in its field metadata; returns the number of rows."""
+    """Write one table to Parquet, each column's unit in its field metadata; returns the number of rows.
+
+    Written whole or not at all (:func:`pipeline.files.write_file`): a failed
+    export leaves an earlier file as it was. Never onto the database itself
+    nor into a folder that does not exist.
+    """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from pipeline.files import write_file
+    from pipeline.paths import check_outputs
+
     if table not in metadata.tables or table == "schema_version":
         raise PipelineError(f"export: no table {table!r} (plates, sources, series)")
+    out_path = Path(out_path)
+    if out_path.is_dir():
+        raise PipelineError(f"{out_path}: --out names a folder; give the .parquet file's name")
+    if not out_path.parent.is_dir():
+        raise PipelineError(f"{out_path}: no folder {out_path.parent} to export into")
+    db_file = sqlite_path(url)
+    check_outputs([out_path], [db_file, Path(f"{db_file}-wal"), Path(f"{db_file}-shm")] if db_file else [])
     t = metadata.tables[table]
     unit = units(t)
     kinds = {"INTEGER": pa.int64(), "BIGINT": pa.int64(), "FLOAT": pa.float64(), "BOOLEAN": pa.bool_()}
@@ -95,11 +131,16 @@ def export(url: str, table: str, out_path, *, batch_rows: int = 200_000) -> int:
               for c in t.columns]
     schema = pa.schema(fields, metadata={"table": table, "source": "plate pipeline results database"})
     n = 0
-    with engine(url, readonly=True).connect() as conn, pq.ParquetWriter(str(out_path), schema) as w:
-        res = conn.execution_options(stream_results=True, yield_per=batch_rows).execute(select(t))
-        for chunk in res.partitions(batch_rows):
-            cols = list(zip(*chunk))
-            w.write_table(pa.Table.from_arrays([pa.array(list(c), type=f.type) for c, f in zip(cols, fields)],
-                                               schema=schema))
-            n += len(chunk)
+
+    def write(tmp):
+        nonlocal n
+        with engine(url, readonly=True).connect() as conn, pq.ParquetWriter(str(tmp), schema) as w:
+            res = conn.execution_options(stream_results=True, yield_per=batch_rows).execute(select(t))
+            for chunk in res.partitions(batch_rows):
+                cols = list(zip(*chunk))
+                w.write_table(pa.Table.from_arrays([pa.array(list(c), type=f.type) for c, f in zip(cols, fields)],
+                                                   schema=schema))
+                n += len(chunk)
+
+    write_file(out_path, write)
     return n

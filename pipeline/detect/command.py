@@ -139,6 +139,9 @@ def cmd_detect(args):
             kwargs["progress"] = callback("detect: tiles", "tile")  # tqdm, quiet off a terminal
         if args.pixsize:
             kwargs["pixsize_um"] = tuple(args.pixsize) if len(args.pixsize) == 2 else args.pixsize[0]
+        from pipeline.paths import check_outputs
+        from pipeline.provenance import input_files
+        check_outputs([args.out], input_files(args.plate))  # before the work: never onto the scan or its sidecar
         tab = detect_plate(args.plate, **kwargs)
         write_table_atomic(tab, args.out)
     except PipelineError:

@@ -2,9 +2,10 @@
 from __future__ import annotations
 
 from pipeline import wcs
-from pipeline.errors import PipelineError, PlateError
-from pipeline.io import plate_stem
-from pipeline.reduce.folder import reduction_dir, write_reduction
+from pipeline.errors import PipelineError
+from pipeline.paths import claim_folder
+from pipeline.provenance import reduction_options
+from pipeline.reduce.folder import write_reduction
 from pipeline.reduce.plate import reduce_plate
 
 
@@ -43,17 +44,13 @@ def run(args) -> int:
     failed = 0
     seen = {}
     for plate in args.plates:
-        stem = plate_stem(plate)
         try:
-            if stem in seen:
-                raise PlateError(plate, f"same name as {seen[stem]}: both would be reduced into "
-                                        f"{reduction_dir(args.out, plate).root}; rename one or reduce them "
-                                        f"into different --out folders")
-            seen[stem] = plate
-            reduction_dir(args.out, plate).check_replaceable([plate])  # before the work, not after it
+            claim_folder(plate, args.out, seen).check_replaceable([plate])  # before the work, not after it
             red = reduce_plate(plate, camera=args.camera, degree=args.degree, distortion=args.distortion,
                                catalog_path=args.catalog, **wcs.reduce_options(args))
-            folder = write_reduction(red, args.out)
+            folder = write_reduction(red, args.out, options=reduction_options(
+                camera=args.camera, degree=args.degree, distortion=args.distortion, catalog=args.catalog,
+                **wcs.reduce_options(args)))
             if getattr(args, "db", None) is not None:  # results database (pipeline/db)
                 from pipeline.db import ingest_reduction, resolve_url
                 ingest_reduction(resolve_url(args.db, default_dir=args.out), folder)

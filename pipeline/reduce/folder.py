@@ -38,12 +38,13 @@ def reduction_dir(out_dir, source) -> ReductionDir:
     return ReductionDir(out_dir, plate_stem(source))
 
 
-def write_reduction(red: Reduction, out_dir) -> Path:
+def write_reduction(red: Reduction, out_dir, *, options=None) -> Path:
     """Write the reduction folder OUT/<plate>/ (pipeline/paths.py), all or nothing.
 
     Refuses (PipelineError) a folder the pipeline did not make and one that
     holds the input; solution.json is a function of the inputs alone, the
-    run's timings and host go to run.json.
+    run's timings and host go to run.json, with ``options``
+    (:func:`pipeline.provenance.reduction_options`: what a later run compares).
     """
     import platform
     import socket
@@ -55,7 +56,7 @@ def write_reduction(red: Reduction, out_dir) -> Path:
     solution, timings = split_timings(red.solution)
     run = {"host": socket.gethostname(), "python": platform.python_version(),
            "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "timings_s": timings,
-           "inputs_stat": input_stats(red.solution["source"])}
+           "inputs_stat": input_stats(red.solution["source"]), "options": options}
     with d.writing(run, inputs=[red.solution["source"]]) as tmp:
         (tmp / d.solution.name).write_text(dump_json(solution))
         red.stars.write(tmp / d.stars.name, format="ascii.ecsv", overwrite=True)

@@ -253,6 +253,9 @@ def fit_pass_table(table, at_s, full_cov=None, **kw):
     return out, fit, r["cov"]
 
 
+MAX_EPOCHS = 100_000  # --at: far more than a pass has images; a mistyped range would otherwise fill the memory
+
+
 def parse_epochs(text: str) -> np.ndarray:
     """``--at`` epochs: comma-separated seconds after DATE-OBS, or ``start:stop:step``."""
     text = str(text).strip()
@@ -261,7 +264,11 @@ def parse_epochs(text: str) -> np.ndarray:
             a, b, s = (float(v) for v in text.split(":"))
             if s <= 0 or b < a:
                 raise ValueError
+            if (b - a) / s >= MAX_EPOCHS:
+                raise OverflowError
             return np.arange(a, b + 0.5 * s, s)
         return np.array([float(v) for v in text.split(",") if v.strip()])
+    except OverflowError:
+        raise ValueError(f"--at {text!r} asks for {(b - a) / s + 1:.3g} epochs, more than {MAX_EPOCHS}") from None
     except ValueError:
         raise ValueError(f"--at takes seconds 't1,t2,...' or 'start:stop:step', got {text!r}") from None
