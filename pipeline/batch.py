@@ -182,7 +182,13 @@ def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT):
 
 @contextmanager
 def _sigint_ignored():
-    """SIGINT ignored while child processes are started (they keep it ignored), restored after."""
+    """SIGINT ignored while the local cluster starts its processes, restored after.
+
+    An ignored signal stays ignored across fork and exec (a blocked one does
+    not: multiprocessing's spawn clears the mask), so the workers never take
+    the terminal's Ctrl-C: the driver alone does and closes them. A Ctrl-C
+    in those few seconds of start is lost.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return

@@ -113,11 +113,11 @@ def test_a_changed_plate_with_an_older_time_is_stale(runs, tmp_path):
         src.write_text("\n".join(lines[:-1]) + "\n")   # one star fewer
         os.utime(src, (t - 100, t - 100))
         assert is_stale(str(src), out)
-        # a folder whose run.json recorded no file statistics (an earlier version): make's rule alone
+        # a folder whose run.json recorded no file statistics (an earlier version): the content still counts
         run = out / PLATES[1] / "run.json"
         info = json.loads(run.read_text())
         run.write_text(json.dumps({k: v for k, v in info.items() if k != "inputs_stat"}))
-        assert not is_stale(str(src), out)
+        assert is_stale(str(src), out)
         run.write_text(json.dumps(info))
     finally:
         shutil.copy2(keep, src)
@@ -157,3 +157,58 @@ def test_cone_finds_the_reduced_stars(runs):
     _, rows = db.query(url, f"SELECT count(ra_deg) FROM sources s JOIN plates p ON p.id = s.plate_id "
                             f"WHERE p.plate = '{PLATES[0]}'")
     assert rows == [(n_sky,)] and n_sky > 100
+
+
+def test_an_edit_of_the_same_size_with_its_old_time_is_stale(runs, tmp_path):
+    """One notion of current for batch, the reader's up_to_date and series: the content, not size and time."""
+    from pipeline.paths import ReductionDir, up_to_date
+    from pipeline.provenance import outdated
+    from pipeline.series import screen_solutions
+
+    root, plates, bad, rc = runs
+    out = root / "dask"
+    src = Path(plates[0])
+    keep = tmp_path / "keep.csv"
+    shutil.copy2(src, keep)
+    st = src.stat()
+    text = src.read_text()
+    i = text.rindex(",") + 1                     # a digit of the last row's last field, changed in place
+    new = text[:i] + ("1" if text[i] != "1" else "2") + text[i + 1:]
+    try:
+        src.write_text(new)
+        os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert src.stat().st_size == st.st_size and src.stat().st_mtime_ns == st.st_mtime_ns
+        sol = ReductionDir(out, PLATES[0]).load_solution()
+        assert is_stale(plates[0], out) and not up_to_date(out, plates[0])
+        assert "changed" in outdated(sol)
+        kept, left = screen_solutions([sol])
+        assert kept == [] and "outdated" in left[0]["reasons"][0]
+    finally:
+        shutil.copy2(keep, src)
+        os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert not is_stale(plates[0], out) and up_to_date(out, plates[0])
+
+
+def test_a_failed_plate_keeps_the_good_row(runs, tmp_path):
+    """A failing re-reduction (another file of the same name into the same --out) leaves the folder as it was,
+    and the database says what the folder holds."""
+    from pipeline.batch import reduce_one
+
+    root, plates, bad, rc = runs
+    out = root / "dask"
+    url = db.resolve_url(str(out))
+    other = tmp_path / "C"
+    other.mkdir()
+    shutil.copy(bad, other / f"{PLATES[0]}.csv")
+    shutil.copy(root / "data" / "plates" / f"{PLATES[0]}.yaml", other)
+    before = (out / PLATES[0] / "solution.json").read_bytes()
+    n = len(Table.read(out / PLATES[0] / "stars.ecsv"))
+    res = reduce_one(str(other / f"{PLATES[0]}.csv"), str(out), db=url)
+    assert res.error and res.error.startswith(str(other)) and res.folder is None
+    assert (out / PLATES[0] / "solution.json").read_bytes() == before
+    got = db.list_plates(url)
+    k = got["plate"].index(PLATES[0])
+    assert got["status"][k] != "failed" and got["n_used"][k] == json.loads(before)["n_used"]
+    _, rows = db.query(url, f"SELECT count(*) FROM sources s JOIN plates p ON p.id = s.plate_id "
+                            f"WHERE p.plate = '{PLATES[0]}'")
+    assert rows == [(n,)]

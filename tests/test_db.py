@@ -205,3 +205,69 @@ def test_ingest_command(tmp_path, capsys):
     assert db.query(db.resolve_url(str(tmp_path)), "SELECT count(*) FROM sources")[1] == [(50,)]
     assert main(["db", str(tmp_path), "ingest", str(tmp_path / "r")]) == 2
     assert "neither a reduction" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------ hostile use
+@pytest.mark.parametrize("sql", [
+    "SET TRANSACTION READ WRITE; DROP TABLE sources; COMMIT",
+    "SET TRANSACTION READ WRITE; DELETE FROM sources; COMMIT",
+    "COMMIT; SET SESSION CHARACTERISTICS AS TRANSACTION READ WRITE; DROP TABLE sources",
+    "DO $$BEGIN PERFORM set_config('default_transaction_read_only', 'off', false); COMMIT; "
+    "DROP TABLE sources; END$$",
+    "SELECT 1; DROP TABLE sources",
+])
+def test_readonly_query_cannot_write(url, folders, sql, capsys):
+    """A "read-only" query is refused by the database, whatever it says about its own transaction."""
+    db.ingest_reduction(url, folders[0][0])
+    before = db.query(url, "SELECT count(*) FROM sources")[1]
+    assert before == [(300,)]
+    assert main(["db", url, "query", sql]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "query refused" in err[0]
+    # and the session it ran in does not carry over to the next query (a fresh connection each time)
+    assert main(["db", url, "query", "DELETE FROM sources"]) == 2
+    capsys.readouterr()
+    assert db.query(url, "SELECT count(*) FROM sources")[1] == before
+
+
+def test_sqlite_query_cannot_create_files(tmp_path, folders, capsys):
+    url = db.resolve_url(str(tmp_path / "dbdir"))
+    db.ingest_reduction(url, folders[0][0])
+    for sql in (f"ATTACH '{tmp_path / 'new.db'}' AS x", f"VACUUM INTO '{tmp_path / 'copy.db'}'"):
+        assert main(["db", url, "query", sql]) == 2
+        assert "query refused" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dbdir"]
+
+
+def test_failed_export_keeps_the_earlier_one(url, folders, tmp_path, capsys):
+    for f, _ in folders[:2]:
+        db.ingest_reduction(url, f)
+    out = tmp_path / "exports" / "plates.parquet"
+    out.parent.mkdir()
+    assert main(["db", url, "export", "--table", "plates", "--out", str(out)]) == 0
+    before = out.read_bytes()
+    assert pq.read_table(out).num_rows == 2
+    from sqlalchemy import text
+    with db.engine(url).begin() as conn:  # the export now fails half-way: no table to read
+        conn.execute(text("DROP TABLE sources"))
+        conn.execute(text("DROP TABLE plates"))
+    capsys.readouterr()
+    assert main(["db", url, "export", "--table", "plates", "--out", str(out)]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert out.read_bytes() == before
+    assert [p.name for p in out.parent.iterdir()] == ["plates.parquet"]   # no temporary left
+
+
+@pytest.mark.parametrize("name", ["qq?x", "pc%41", "hh#x", "sp ace"])
+def test_a_path_is_a_path(tmp_path, folders, name, capsys):
+    """Characters of URLs in a folder's name: the database goes to that folder, never elsewhere."""
+    target = tmp_path / "archive" / name
+    assert main(["db", str(target), "ingest", str(folders[0][0])]) == 0
+    assert (target / "results.sqlite").is_file()
+    assert main(["db", str(target), "query", "CREATE TABLE pwned(x)"]) == 2
+    assert main(["db", str(target / "results.sqlite"), "query", "SELECT count(*) FROM sources"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["count(*)", "300"]
+    assert sorted(p.name for p in (tmp_path / "archive").iterdir()) == [name]
+    assert sorted(p.name for p in target.iterdir() if not p.name.endswith(("-wal", "-shm"))) == ["results.sqlite"]
+    _, rows = db.query(db.resolve_url(str(target)), "SELECT name FROM sqlite_master WHERE name = 'pwned'")
+    assert rows == []

@@ -303,6 +303,7 @@ def test_ingest_of_a_solution_of_the_wrong_shape(red, tmp_path, capsys):
         assert line.startswith(str(bad / "solution.json")), line
 
 
+@pytest.mark.slow  # a local cluster started and interrupted: 10 to 40 s on two shared cores
 def test_ctrl_c_on_batch(small_plates, tmp_path):
     """SIGINT to the whole process group (as a terminal sends it) while the workers reduce."""
     plates = []
