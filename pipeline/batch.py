@@ -167,9 +167,10 @@ def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT):
         try:
             with dask.config.set({"distributed.comm.timeouts.connect": limit, "distributed.comm.timeouts.tcp": limit}):
                 return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
-        except Exception as exc:  # OSError, TimeoutError, and dask's own on a silent peer
-            raise PipelineError(f"{scheduler}: no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
-                                f"({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else 'no reply'})"
+        except Exception as exc:  # OSError when refused; on a silent peer dask's own (an assertion of its timeout)
+            why = (str(exc).splitlines() or [type(exc).__name__])[0] if isinstance(exc, OSError) else \
+                "the connection was accepted, nothing answered"
+            raise PipelineError(f"{scheduler}: no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s ({why})"
                                 ) from None
     if workers < 1:
         raise PipelineError(f"--workers must be >= 1, got {workers}")

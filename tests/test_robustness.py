@@ -15,6 +15,7 @@ import pytest
 from astropy.io import fits
 
 from conftest import REPO, run_cli
+from test_hostile import CLASSES as HOSTILE_CLASSES
 
 # (class of input, outcome): the README's reliability table, in this order
 CLASSES = [
@@ -44,6 +45,7 @@ CLASSES = [
     ("make: a plate whose re-reduction fails", "non-zero exit, retried by the next make; the old result outdated"),
     ("random bytes or mutations of FITS, TIFF, CSV, YAML inputs", "a result or one line (tests/test_fuzz_readers.py)"),
 ]
+CLASSES += HOSTILE_CLASSES  # db, batch, measure, wcs, detect under hostile use (tests/test_hostile.py)
 
 
 def _one_line(err):

@@ -117,9 +117,9 @@ def test_wcs_command_sip_and_merged_header_leave_the_scan_alone(scan):
     assert hashlib.sha256(src.read_bytes()).hexdigest() == before
     h = fits.getheader(folder / "plate-sip.wcs")
     assert h["CTYPE1"] == "RA---TAN-SIP" and h["WCSDEV"] < 0.05
-    merged = fits.getheader(folder / "ts-004.wcs.hdr")
+    merged = fits.getheader(folder / "ts-004-sip.wcs.hdr")  # beside the TPV one, never over it
     assert merged["PLATENUM"] == "ts-004" and merged["CTYPE1"] == "RA---TAN-SIP"
-    w_tpv, w_sip = _read_wcs(folder / "plate.wcs"), _read_wcs(folder / "ts-004.wcs.hdr")
+    w_tpv, w_sip = _read_wcs(folder / "plate.wcs"), _read_wcs(folder / "ts-004-sip.wcs.hdr")
     g = np.linspace(0, 2399, 9)
     a1, d1 = w_tpv.all_pix2world(*np.meshgrid(g, g), 0)
     a2, d2 = w_sip.all_pix2world(*np.meshgrid(g, g), 0)

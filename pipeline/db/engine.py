@@ -122,7 +122,8 @@ def engine(url: str, *, readonly: bool = False) -> Engine:
             eng = create_engine(u)
         _sqlite_setup(eng, readonly)
     elif u.get_backend_name() == "postgresql":
-        args = {"connect_timeout": int(CONNECT_TIMEOUT_S)}
+        # libpq tries twice under sslmode=prefer (with TLS, then without), each attempt up to connect_timeout
+        args = {"connect_timeout": max(1, int(CONNECT_TIMEOUT_S / 2))}
         if readonly:
             # every transaction read-only and bounded; a connection is never reused, so nothing a statement
             # sets in its session outlives it
