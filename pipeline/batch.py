@@ -132,7 +132,6 @@ def reduce_one(plate, out_dir, *, camera=None, degree=None, distortion=None, cat
     if db is not None:
         try:
             from pipeline import db as results
-
             from pipeline.io import plate_stem
             from pipeline.paths import ReductionDir
 
