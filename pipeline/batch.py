@@ -4,8 +4,9 @@ Each plate is one task that calls exactly what ``reduce`` calls
 (:func:`pipeline.reduce.reduce_plate`, :func:`pipeline.reduce.write_reduction`),
 so the reduction folders are the same plate by plate. The task catches the
 plate's error and returns it as a line of text: a bad plate is listed, the
-others go on. A plate whose outputs are up to date (:func:`is_stale`, the same
-rule as make's) is not submitted at all.
+others go on. A plate whose outputs are up to date (:func:`is_stale`: make's
+rule, then the checksums of its files and the options run.json recorded) is
+not submitted at all; two plates of one name are refused before any work.
 
 Workers write into ``--out`` themselves, so on a real cluster ``--out`` must be
 a file system every worker sees (the same path on every node); with ``--db``

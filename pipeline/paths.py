@@ -14,7 +14,10 @@ A reduction folder ``OUT/<plate>/`` (plate-io.md)::
 
 ``reduce`` replaces a reduction folder only when it is one (signature, or the
 shape of an earlier version's solution.json) and holds nothing the pipeline
-did not write; it never replaces the folder its input lies in.
+did not write; it never replaces the folder its input lies in, and two plates
+of one run never share one (``claim_folder``, for ``batch`` too). No command's
+``--out`` lands on an input, on a file the pipeline wrote into a reduction or
+series folder, or on a results database (``check_outputs``).
 """
 from __future__ import annotations
 
