@@ -212,3 +212,17 @@ def test_series_with_joint_and_compare_writes_everything(folders):
 def test_compare_refuses_a_folder_without_fixed_distortion(folders):
     with pytest.raises(series.PipelineError, match="not reduced with --distortion"):
         series.run_series(folders / "free", compare=folders / "free")
+
+
+def test_joint_coefficients_honest_by_monte_carlo():
+    """40 series of 4 plates: the joint A off the truth in its own reported covariance, RMS of the
+    standardised (whitened) errors within 0.8-1.25 (the brief's band for honest errors)."""
+    A = np.array([1.0e-2, -4.0e-5])
+    z = []
+    for seed in range(40):
+        plates, _ = synthetic_plates(4, 150, A=A, noise_um=1.5, seed=100 + seed)
+        fit = joint.joint_adjustment(plates, 7.0, 5)
+        L = np.linalg.cholesky(fit.A_cov)
+        z.append(np.linalg.solve(L, fit.A - A))
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    assert 0.8 <= rms <= 1.25, rms
