@@ -9,7 +9,7 @@ from astropy.table import Table
 from pipeline import adjust, classical, degree_selection, model, places, provenance, status
 from pipeline.config import Camera
 from pipeline.errors import PipelineError
-from pipeline.reduce.inputs import SIGMA_SOURCES
+from pipeline.reduce.inputs import NOMINAL_SIGMA_UM, SIGMA_SOURCES
 
 
 def _provenance(path, cam: Camera, fixed, catalog_path, epoch) -> dict:
@@ -158,7 +158,8 @@ def _solution(meta, cam, stars, ident, fit, trials, fixed, obs, seconds) -> dict
         "variance_factor": fit.variance_factor,
         "global_test": status.global_test(chi2, dof, tested=source != "none",
                                           note=status.NOT_TESTED_NO_ERRORS if source == "none" else None),
-        "errors": {"source": source, "description": SIGMA_SOURCES[source]},
+        "errors": {"source": source, "description": SIGMA_SOURCES[source],
+                   **({"weight_unit_um": NOMINAL_SIGMA_UM} if source == "none" else {})},
         "camera_constant_mm": {"value": fit.value("c"), "std": fit.stddev("c")},
         "principal_point_mm": {"x": fit.value("x0"), "y": fit.value("y0"),
                                "std_x": fit.stddev("x0"), "std_y": fit.stddev("y0")},
