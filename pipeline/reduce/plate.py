@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from astropy.table import Table
 
-from pipeline import adjust, classical, directions, identify, model, places, status, wcs
+from pipeline import adjust, classical, directions, identify, model, places, star_columns, status, wcs
 from pipeline.catalog import field_stars, open_catalog
 from pipeline.config import Camera
 from pipeline.errors import PipelineError, PlateError
@@ -213,6 +213,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         why = doubt(stars.meta["polarity"], *stars.meta["polarity_star_images"])
         solution["warnings"] += [why] if why else []
     solution["status"] = solution_status(solution)
+    star_columns.describe(table, solution)
     return Reduction(plate, cam, table, fit, trials, ident, obs, solution, fixed, files)
 
 
