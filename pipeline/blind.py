@@ -221,7 +221,7 @@ def identify_blind(det_xy_mm, det_flux, *, catalog, cone_index, epoch_utc, site,
     if len(xy) < 8:
         raise IdentificationError(f"only {len(xy)} star images: too few to identify blind")
     half = np.asarray(camera.plate_size_mm, float) / 2.0
-    sigma = camera.position_sigma_um / 1000.0 if sigma_mm is None or not np.isfinite(sigma_mm) else float(sigma_mm)
+    sigma = camera.nominal_sigma_um / 1000.0 if sigma_mm is None or not np.isfinite(sigma_mm) else float(sigma_mm)
     hint = camera.mag_limit if mag_limit is None else mag_limit
     field_deg2 = 4.0 * math.degrees(math.atan(half[0] / camera.c_mm)) * math.degrees(math.atan(half[1] / camera.c_mm))
     if index is not None:

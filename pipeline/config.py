@@ -40,6 +40,9 @@ CAMERA_KEYS = {
                                 "sigma^2 = s_floor^2 + k^2 sigma_formal^2; default estimated per plate "
                                 "(docs/errormodel.md)"),
 }
+# The weight unit of a star list that carries no a-priori error (no sigma columns, no position_sigma_um): any
+# value gives the same solution, the variance factor takes it up; 2 um keeps sigma0 readable against it.
+NOMINAL_SIGMA_UM = 2.0
 EMULSION_KEYS = {"colour_coeff": 0.8, "zero_mag": -0.11, "bv_default": 0.6}
 TERM_KEYS = {
     "decentering": False,
@@ -65,6 +68,12 @@ class Camera:
     emulsion: dict = field(default_factory=lambda: dict(EMULSION_KEYS))
     error_model: dict | None = None
     source: str = ""
+
+    @property
+    def nominal_sigma_um(self) -> float:
+        """A coordinate's a-priori std where nothing gives one, um: the config's, else the weight unit of a list
+        without errors (``NOMINAL_SIGMA_UM``), which the unit-weight error then scales."""
+        return NOMINAL_SIGMA_UM if self.position_sigma_um is None else float(self.position_sigma_um)
 
     @property
     def emulsion_model(self):

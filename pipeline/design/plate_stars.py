@@ -129,5 +129,6 @@ def base_sigmas_um(stars: DesignStars, cfg: dict) -> tuple[np.ndarray, np.ndarra
     if stars.sigma_x_um is not None:
         ref = float(np.median(np.r_[stars.sigma_x_um, stars.sigma_y_um])) if n else 1.0
         return stars.sigma_x_um, stars.sigma_y_um, ref, "the star list's sigma_x_um, sigma_y_um"
-    v = cfg["_camera"].position_sigma_um
-    return np.full(n, v), np.full(n, v), float(v), f"{v:g} um per coordinate (camera position_sigma_um)"
+    v = cfg["_camera"].nominal_sigma_um
+    return np.full(n, v), np.full(n, v), float(v), f"{v:g} um per coordinate (camera position_sigma_um, or the " \
+        f"weight unit where it gives none)"

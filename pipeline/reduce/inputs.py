@@ -100,14 +100,10 @@ def star_table(plate: Plate, camera: Camera, log=None) -> Table:
     t.meta["sigma_source"] = sigma_source(t, camera, plate.kind, plate.meta.source)
     for col in ("sigma_x_um", "sigma_y_um"):
         if col not in t.colnames:
-            stated = camera.position_sigma_um
-            t[col] = np.full(len(t), NOMINAL_SIGMA_UM if stated is None else stated)
+            t[col] = np.full(len(t), camera.nominal_sigma_um)
     return t
 
 
-# The weight unit of a star list that carries no a-priori error (no sigma columns, no position_sigma_um): any
-# value gives the same solution, the variance factor takes it up; 2 um keeps sigma0 readable against it.
-NOMINAL_SIGMA_UM = 2.0
 SIGMA_SOURCES = {
     "given": "the star list's sigma_x_um, sigma_y_um",
     "camera": "the camera config's position_sigma_um",

@@ -7,9 +7,9 @@ import numpy as np
 from astropy.table import Table
 
 from pipeline import adjust, classical, degree_selection, model, places, provenance, status
-from pipeline.config import Camera
+from pipeline.config import NOMINAL_SIGMA_UM, Camera
 from pipeline.errors import PipelineError
-from pipeline.reduce.inputs import NOMINAL_SIGMA_UM, SIGMA_SOURCES
+from pipeline.reduce.inputs import SIGMA_SOURCES
 
 
 def _provenance(path, cam: Camera, fixed, catalog_path, epoch) -> dict:
