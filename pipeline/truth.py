@@ -13,8 +13,9 @@ Checks (thresholds as named constants):
   the band of an overfitted plate grows with its degree, and would forgive what it should catch
   (docs/spec-notes.md, item 3);
 * the coefficients against the truth in their own covariance: chi-square of ``A - A_true`` (the
-  true coefficients padded with zeros above the true degree) against ``A_cov``, ``p >= P_TRUTH``;
-  the selected degree is reported beside the true one;
+  true coefficients padded with zeros above the true degree) against ``A_cov``, ``p >= P_TRUTH``,
+  where the selected degree is the truth's or higher; the selected degree is reported beside the
+  true one;
 * residual RMS within ``RMS_BOUND`` (relative) of the simulated noise: the configured noise
   for star lists, the RMS of the detected minus true positions of the used stars for scans;
 * the pooled curve within ``CURVE_BOUND_UM`` of the true systematic curve, and the pooled
@@ -38,14 +39,15 @@ P_TRUTH = 0.001   # level of the coefficients' chi-square against the truth (one
 
 
 def coefficient_chi2(A_est, A_true, A_cov) -> tuple:
-    """(chi2, dof, p) of estimated minus true coefficients in the estimate's covariance; the true ones padded
-    with zeros (a higher degree than the truth's) or cut (a lower one: then the chi-square tests the lower
-    coefficients, which a missing term biases)."""
+    """(chi2, dof, p) of estimated minus true coefficients in the estimate's covariance, the true ones padded
+    with zeros above the truth's degree; (None, 0, None) below it: the decorrelated coefficients of a lower
+    degree are another polynomial's (a term left out as negligible moves the others), which only the curve
+    check can judge."""
     from scipy import stats
 
     A_est, A_true = np.asarray(A_est, float), np.asarray(A_true, float)
     m = len(A_est)
-    if m == 0 or A_cov is None or not len(A_cov):
+    if m == 0 or A_cov is None or not len(A_cov) or m < len(A_true):
         return None, 0, None
     t = np.zeros(m)
     t[:min(m, len(A_true))] = A_true[:m]

@@ -15,6 +15,8 @@ def test_coefficients_chi2_closed_form():
     # a higher degree than the truth's: the true coefficients padded with zeros
     chi2, dof, _ = truth.coefficient_chi2([0.2, -6e-3, 2e-4], [0.2, -6e-3], np.diag([1e-6, 1e-8, 1e-8]))
     assert dof == 3 and chi2 == pytest.approx(4.0)
+    # a lower degree than the truth's: another polynomial, left to the curve check
+    assert truth.coefficient_chi2([0.2], [0.2, -6e-3], np.diag([1e-6])) == (None, 0, None)
 
 
 def test_an_overfitted_curve_is_not_forgiven_by_its_own_band():
