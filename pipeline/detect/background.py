@@ -332,7 +332,7 @@ def local_noise_trend(sig, kept=None, size=TREND_BOXES):
     return np.where(np.isfinite(out), out, glob)
 
 
-def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
+def mesh_from_stats(stats, geometry, shape, filter_boxes=3, exclude=None):
     """Clean the box statistics into a :class:`BackgroundMesh`.
 
     A box is swamped when the clipping threw out much of it or its noise is
@@ -353,6 +353,10 @@ def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
         Image shape.
     filter_boxes : int
         Median filter size over the mesh; 1 for none.
+    exclude : ndarray of bool, optional
+        Boxes that reach beyond the exposed area (:mod:`.footprint`): their
+        statistics mix the sky with a margin or the plate's edge, so they take
+        their nearest exposed neighbour's values.
     """
     mode, sig, kept, skew = (np.array(v, dtype=np.float64) for v in stats)
     rs, bh, cs, bw = geometry
@@ -362,9 +366,12 @@ def mesh_from_stats(stats, geometry, shape, filter_boxes=3):
     # saturated core raises it in a few boxes only. Against the plate median,
     # a corner whose noise is 3x the centre's took its neighbours' lower
     # noise (spurious detections there).
-    typ_sig = local_noise_trend(sig, kept)
+    use = exclude is not None and not exclude.all()
+    typ_sig = local_noise_trend(sig, np.where(exclude, 0.0, kept) if use else kept)
     # Far below the typical noise: a blank (unscanned, filled) region.
     bad = (kept < 0.5) | (sig > 3.0 * typ_sig) | (sig < 0.2 * typ_sig) | ~np.isfinite(mode)
+    if use:
+        bad |= exclude
     n_bad = int(bad.sum())
     if bad.any() and not bad.all():
         _, (ii, jj) = ndimage.distance_transform_edt(bad, return_indices=True)

@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 from pipeline.detect import artefacts as af
 from pipeline.detect.background import mesh_from_stats, survey
 from pipeline.detect.deblend import _deblend
+from pipeline.detect.footprint import find_footprint
 from pipeline.detect.measure import _measure
 from pipeline.detect.polarity import decide as decide_from_votes
 from pipeline.detect.polarity import vote as vote_polarity
@@ -159,6 +160,7 @@ def _process_tile(ctx, tile, fwhm_px):
     meas["n_src_comp"] = n_src_comp[own]
     meas["var_major"] = comps.var_major[li]
     meas["var_minor"] = comps.var_minor[li]
+    meas["comp_area"] = comps.area[li]
     meas["gain"] = np.full(meas["row"].size, gain)
     meas = _deblend(ctx, src, own, meas, raw_win, R0, C0, gain, level_b, rms_b, fwhm_px)
     meas["tile_gain"] = np.array([gain])
@@ -192,7 +194,7 @@ def _pilot_tiles(tiles, shape, n_pilot=N_PILOT):
 def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, threshold_sigma=5.0, scale="auto",
                  fwhm_px=None, box_px=64, min_area=2, edge_margin_px=None, dip_sigma=4.0,
                  sharp_ratio=0.75, max_ellipticity=0.5, tile_px=DEFAULT_TILE_PX, workers=None,
-                 verbose=False, progress=None):
+                 exposed_area=True, verbose=False, progress=None):
     """Detect and measure the star images of a scanned plate.
 
     Parameters
@@ -245,6 +247,11 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         Side of the tile cores, pixels (a halo of 64 px is added).
     workers : int, optional
         Threads over tiles (default: 2, or 1 on a single core).
+    exposed_area : bool
+        Find the exposed format (:mod:`.footprint`: an unexposed margin, the
+        plate's edge or holder are left out): the sky mesh and the polarity
+        vote use only the exposed area, and sources outside it or within a
+        block + 3 FWHM of its boundary are flagged ``OUTSIDE | EDGE``.
     verbose : bool
         Progress on stderr.
     progress : callable, optional
@@ -311,17 +318,25 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     if n_workers > 1:
         with ThreadPoolExecutor(n_workers) as sp:
             sv = survey(raw, box_px=box_px, max_samples=512, transform=transform, map_fn=sp.map)
+            fp = find_footprint(raw, map_fn=sp.map) if exposed_area else None
     else:
         sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
+        fp = find_footprint(raw) if exposed_area else None
+    if fp is not None and fp.whole:
+        fp = None
+    excl = fp.box_outside_fraction(*sv.geometry) > 0 if fp is not None else None
+    if say and fp is not None:
+        say(f"exposed area: {100 * (1 - fp.outside_fraction()):.1f} % of the scan "
+            f"(blocks of {fp.block} px); the rest is left out")
     mode_raw, sig_raw = sv.raw[0], sv.raw[1]
     votes, confidence = None, None
     n_hi, n_lo = sv.n_bright, sv.n_dark
     if polarity == "auto":
         # Star-like images vote (one each), not tail pixels: a negative's
         # clear scratches and pinholes fill the bright tail (issue 15).
-        mesh_raw = mesh_from_stats(sv.raw, sv.geometry, (n_rows, n_cols))
+        mesh_raw = mesh_from_stats(sv.raw, sv.geometry, (n_rows, n_cols), exclude=excl)
         votes = vote_polarity(raw, mesh_raw, fwhm_px=float(fwhm_px) if fwhm_px else DEFAULT_FWHM_PX,
-                              k_sigma=float(threshold_sigma))
+                              k_sigma=float(threshold_sigma), footprint=fp)
         del mesh_raw
         if votes["n_bright"] + votes["n_dark"] > 0:
             pol, confidence = decide_from_votes(votes["n_bright"], votes["n_dark"])
@@ -348,15 +363,16 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         # Transmission -> photographic density, where fog is additive, grain
         # has one level and star images keep their shape: D = -log10(counts)
         # (the scanner's unknown full scale is a constant the sky absorbs).
-        mesh = mesh_from_stats(sv.transformed, sv.geometry, (n_rows, n_cols))
+        mesh = mesh_from_stats(sv.transformed, sv.geometry, (n_rows, n_cols), exclude=excl)
     else:
         mode, sig, kept, skew = sv.raw
-        mesh = mesh_from_stats((sign * mode, sig, kept, sign * skew), sv.geometry, (n_rows, n_cols))
+        mesh = mesh_from_stats((sign * mode, sig, kept, sign * skew), sv.geometry, (n_rows, n_cols),
+                               exclude=excl)
         lut = None
     del sv
     ctx = _Context(raw=raw, sign=sign, density=density, floor=floor, lut=lut, mesh=mesh,
                    sat_level=sat_level, threshold_sigma=float(threshold_sigma), min_area=int(min_area),
-                   dip_sigma=float(dip_sigma), fill=float(np.median(mesh.level)))
+                   dip_sigma=float(dip_sigma), fill=float(np.median(mesh.level)), footprint=fp)
     if say:
         say(f"background mesh {mesh.level.shape[0]}x{mesh.level.shape[1]} boxes of {box_px} px "
             f"({'density' if density else 'linear'} scale), sky {np.median(mesh.level):.4g}, "
@@ -422,6 +438,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         "filtered_noise_gain": gain,
         "sky_level": float(np.median(mesh.level)), "sky_noise": mesh.global_rms,
         "saturation": sat_level, "background_box_px": int(box_px),
+        "exposed_fraction": 1.0 if fp is None else round(1.0 - fp.outside_fraction(), 4),
         "tiles": len(tiles), "tile_px": int(tile_px), "workers": n_workers,
         "flag_bits": dict(af.FLAG_BITS),
         "frame": "x_mm = (col - (NAXIS1-1)/2) * PIXSIZE1/1000; y_mm = (row - (NAXIS2-1)/2) * PIXSIZE2/1000",

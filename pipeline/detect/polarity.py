@@ -142,7 +142,7 @@ def _coarse_map(mesh, r0, r1, c0, c1, which, step=16):
     return cv2.resize(g, (nc * step, nr * step), interpolation=cv2.INTER_LINEAR)[:r1 - r0, :c1 - c0]
 
 
-def vote(raw, mesh_raw, fwhm_px=3.0, k_sigma=5.0, windows=None):
+def vote(raw, mesh_raw, fwhm_px=3.0, k_sigma=5.0, windows=None, footprint=None):
     """Star-like peaks bright and dark on the sampled windows of a scan.
 
     Parameters
@@ -151,6 +151,10 @@ def vote(raw, mesh_raw, fwhm_px=3.0, k_sigma=5.0, windows=None):
         The scan (raw units).
     mesh_raw : BackgroundMesh
         Sky and noise of the raw pixels.
+    footprint : Footprint, optional
+        The exposed area (:mod:`.footprint`): beyond it and within two of its
+        blocks of its boundary nothing votes (a margin's step and its own
+        noise are not stars of either sign).
 
     Returns
     -------
@@ -167,6 +171,10 @@ def vote(raw, mesh_raw, fwhm_px=3.0, k_sigma=5.0, windows=None):
         z -= _coarse_map(mesh_raw, r0, r1, c0, c1, "level")
         z /= np.maximum(_coarse_map(mesh_raw, r0, r1, c0, c1, "rms"), 1e-30)
         z[~np.isfinite(z)] = 0.0
+        if footprint is not None and not footprint.whole:
+            rr, cc = np.arange(r0, r1), np.arange(c0, c1)
+            far = footprint.distance_at(rr[:, None], cc[None, :]) > 2 * footprint.block
+            z[~far] = 0.0
         res = star_like_peaks(z, fwhm_px, k_sigma)
         for key in ("bright", "dark"):
             out[f"n_{key}"] += res[key][0]

@@ -31,6 +31,7 @@ class _Context:
     min_area: int
     dip_sigma: float
     fill: float
+    footprint: object = None   # the exposed area (footprint.Footprint), None when it is the whole scan
 
     def work(self, win, out=None):
         """Raw values on the working scale (float32 unless ``out`` says otherwise), stars positive."""

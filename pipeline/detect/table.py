@@ -12,6 +12,7 @@ from astropy.table import Table
 from pipeline.detect import artefacts as af
 
 NOISE_SNR_FRACTION = 0.5  # fitted S/N below this fraction of the threshold: NOISE | ARTEFACT
+SPARSE_FILL = 0.1         # a long component filling less of its moment ellipse is a thread (hair, fibre)
 
 
 def _bkg_to_raw(ctx, level, b):
@@ -31,6 +32,11 @@ def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, m
     row, col = meas["row"], meas["col"]
     near = (row < margin) | (col < margin) | (row > n_rows - 1 - margin) | (col > n_cols - 1 - margin)
     flags[near | meas["edge_stamp"]] |= af.EDGE
+    fp = ctx.footprint
+    if fp is not None:
+        # The boundary found lies within about a block inside the true edge; the
+        # sky mesh and the filter are disturbed a few FWHM beyond it.
+        flags[fp.distance_at(row, col) < 0.5 * fp.block + 3.0 * fwhm_k] |= af.OUTSIDE | af.EDGE
     flags[~meas["fit_ok"]] |= af.NOFIT
     with np.errstate(all="ignore"):
         logf = np.log10(np.maximum(meas["flux"], 1e-30))
@@ -48,7 +54,16 @@ def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, m
     # A faint star's component above the threshold can be a sliver; only a
     # component longer than any star pair is a hair at any S/N.
     very_long = (elong > 4.0) & (major > 4.0 * fwhm_k)
-    linear &= (snr >= 10) | very_long
+    # A curved hair is not elongated in its second moments (a bent line of
+    # 1,000 px had 3.8), but it fills a small part of its moment ellipse,
+    # where a star, a saturated disc or a merged group fill most of theirs.
+    # Its fragments are flagged unless a source looks like a star of its own.
+    with np.errstate(all="ignore"):
+        fill = meas["comp_area"] / (4.0 * np.pi * np.sqrt(meas["var_major"] * np.maximum(meas["var_minor"], 0.25)))
+    thread = (fill < SPARSE_FILL) & (major > 4.0 * fwhm_k)
+    star_like = meas["fit_ok"] & (snr >= 10) & (meas["ell"] < 0.3)
+    linear |= thread & ~star_like
+    linear &= (snr >= 10) | very_long | thread
     flags[sharp] |= af.SHARP | af.ARTEFACT
     flags[linear] |= af.LINEAR | af.ARTEFACT
     # The fit's S/N uses the stamp's own residuals, the detection the noise
