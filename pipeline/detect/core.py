@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 from pipeline.detect import artefacts as af
 from pipeline.detect.background import mesh_from_stats, survey
 from pipeline.detect.deblend import _deblend
+from pipeline.detect.disc import DISC_DIP_FRACTION, RIM_FRACTION, disc_components, measure_discs
 from pipeline.detect.footprint import find_footprint
 from pipeline.detect.measure import _measure
 from pipeline.detect.polarity import decide as decide_from_votes
@@ -149,7 +150,11 @@ def _process_tile(ctx, tile, fwhm_px):
     prow, pcol, pval, plab = find_peaks(filtered, idx, lab, comps.keep)
     base = level_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
     noise_f = gain * rms_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
-    src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma)
+    # Discs (saturated bright stars, tens of px): one source each, not the bumps of their tops.
+    is_disc, vmax = disc_components(lab, n, np.maximum(filtered.ravel()[idx] - sky_pix, 0.0), fwhm_px)
+    dip_fraction = np.where(is_disc[plab], DISC_DIP_FRACTION, 0.05)
+    src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma,
+                      dip_fraction=dip_fraction)
     del filtered
     gr, gc = src.row + R0, src.col + C0
     own = (gr >= r0) & (gr < r1) & (gc >= c0) & (gc < c1)
@@ -162,9 +167,36 @@ def _process_tile(ctx, tile, fwhm_px):
     meas["var_minor"] = comps.var_minor[li]
     meas["comp_area"] = comps.area[li]
     meas["gain"] = np.full(meas["row"].size, gain)
+    _measure_discs(ctx, src, own, is_disc, vmax, meas, raw_win, R0, C0, level_b, rms_b, fwhm_px)
     meas = _deblend(ctx, src, own, meas, raw_win, R0, C0, gain, level_b, rms_b, fwhm_px)
     meas["tile_gain"] = np.array([gain])
     return meas
+
+
+def _measure_discs(ctx, src, own, is_disc, vmax, meas, raw_win, R0, C0, level_b, rms_b, fwhm_px):
+    """Discs' main sources: the centre from the disc's edge, the error from its scatter (:mod:`.disc`), in place."""
+    ids = np.flatnonzero(own)
+    # Sources of a disc's component above its rim: discs themselves (a
+    # bright star's disc and a fainter one merged into its wings); a source
+    # whose own half-maximum region is small keeps its Gaussian fit.
+    k = np.flatnonzero(is_disc[src.label[ids]] & (src.value[ids] > RIM_FRACTION * vmax[src.label[ids]]))
+    if k.size == 0:
+        return
+    d = measure_discs(ctx, raw_win, src.row[ids[k]], src.col[ids[k]], level_b, rms_b, fwhm_px, HALO_PX - 4)
+    ok = d["ok"]
+    k = k[ok]
+    meas["row"][k] = d["row"][ok] + R0
+    meas["col"][k] = d["col"][ok] + C0
+    meas["sx"][k], meas["sy"][k] = d["s_col"][ok], d["s_row"][ok]
+    meas["flux"][k], meas["flux_err"][k] = d["flux"][ok], d["flux_err"][ok]
+    meas["fwhm"][k] = 2.0 * d["radius"][ok]      # the disc's diameter at half its top
+    meas["ell"][k] = d["ell"][ok]
+    meas["fwhm_err"][k] = np.nan
+    meas["ell_err"][k] = np.nan
+    meas["peak"][k] = d["top"][ok]
+    meas["saturated"][k] = True
+    meas["fit_ok"][k] = True
+    meas["disc"][k] = True
 
 
 def _concat(parts):

@@ -21,7 +21,9 @@ one block to the next; a star, a hair or dust shifts a block's median little
 (they cover few of its pixels), and a saturated disc large enough to do so
 is enclosed by the sky and filled back in. The exposed area is the
 component of edge-free blocks (4-connected) that holds the scan's centre
-(the largest one if the centre is an edge block), with its holes filled.
+(the largest one if the centre is an edge block), with its holes filled;
+the edge is thickened by a block for the flood (a star on it can hide the
+step over a block or two) and the area grown back by a block after it.
 The blocks of a step are left out on both sides of it, so the boundary found
 lies within about a block inside the true edge.
 
@@ -147,14 +149,21 @@ def find_footprint(raw, map_fn=map, step_sigma=STEP_SIGMA):
                 sl = [slice(None)] * 2
                 sl[axis] = slice(k, m - lag + k)
                 edge[tuple(sl)] |= step
-    lab, n = ndimage.label(~edge)
+    # A star on the edge widens its blocks' spread and can hide the step
+    # over a block or two: the edge is thickened by a block to close such
+    # gaps before the flood, and the exposed area grown back by a block
+    # (not into edge blocks) after it.
+    thick = ndimage.binary_dilation(edge, structure=np.ones((3, 3), dtype=bool))
+    lab, n = ndimage.label(~thick)
     exposed = np.ones(q50.shape, dtype=bool)
     if n > 0:
         ci, cj = q50.shape[0] // 2, q50.shape[1] // 2
         keep = lab[ci, cj]
         if keep == 0:
             keep = int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
-        exposed = ndimage.binary_fill_holes(lab == keep)
+        core = lab == keep
+        core |= ndimage.binary_dilation(core) & ~edge
+        exposed = ndimage.binary_fill_holes(core)
         # Edge blocks that the fill did not enclose, scattered within the
         # format (noise in a few blocks), are not an outside: an outside
         # reaches the scan's border.

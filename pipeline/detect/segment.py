@@ -362,6 +362,8 @@ def split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=None, dip_sigma=
         Filtered-image noise at each peak.
     base : ndarray, optional
         Sky under each peak in the filtered image (default 0).
+    dip_fraction : float or ndarray
+        The dip's least fraction of the peak, per peak if an array (discs, :mod:`.disc`).
 
     Returns
     -------
@@ -400,7 +402,8 @@ def split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=None, dip_sigma=
         cc = np.rint(pcol[sec][:, None] + t[None, :] * (pcol[target] - pcol[sec])[:, None]).astype(np.intp)
         low = filtered[rr, cc].min(axis=1)
         dip = pval[sec] - low
-        keep[sec] = dip > np.maximum(dip_sigma * noise_f[sec], dip_fraction * (pval[sec] - base[sec]))
+        frac = np.broadcast_to(np.asarray(dip_fraction, dtype=float), (n,))[sec]
+        keep[sec] = dip > np.maximum(dip_sigma * noise_f[sec], frac * (pval[sec] - base[sec]))
     kr, kc, kv, kl = prow[keep], pcol[keep], (pval - base)[keep], plab[keep]
     counts = np.bincount(kl, minlength=plab.max() + 1)
     return Sources(kr, kc, kv, kl, counts[kl] > 1)

@@ -56,6 +56,14 @@ plates are drawn. Every key below may be omitted (the default serves) except
       grain_exponent: 0.0         # grain std ~ (sky density / fog centre)^p; 0: uniform grain
       pinholes: 0                 # clear pinholes (bright on a negative)
       scratches: 0                # clear straight scratches
+      margin_mm: 0.0              # unexposed margin scanned around the format, mm; 0: none
+      margin_density: 0.04        # its density (base + fog); margin_grain: its grain / the sky's
+      margin_grain: 0.3
+      edge_px: 1.5                # the format edge's softness (erf sigma), px
+      halo_density: 0.0           # exponential wing of each star at mag_limit (x10 per 2.5 mag); 0: off
+      halo_scale_px: 4.0          # its scale, px: the clipped disc grows 3.7 scale px per magnitude
+      read_noise_counts: 0.0      # scanner noise, counts
+      bits: 16                    # 16 or 8 (max_counts then at most 255)
     scanner: {axis: y, peak_um: 0.0, wavelength_mm: 40.0, phase_rad: 0.3}   # scanner pattern; 0: off
     plates:                       # one entry per plate; any of the overrides may be given
       - {kind: starlist}
@@ -99,7 +107,11 @@ DEFAULTS = {
     "image": {"pixel_size_um": 25.0, "polarity": "negative", "fwhm_px": [2.0, 4.0], "bright_mag": 2.0,
               "faint_density": 0.3, "fog_density": [0.35, 0.12], "density_limit": 2.2,
               "grain_density": 0.012, "max_counts": 60000.0, "dust": 12, "hairs": 1,
-              "vignetting_focal_mm": 0.0, "grain_exponent": 0.0, "pinholes": 0, "scratches": 0},
+              "vignetting_focal_mm": 0.0, "grain_exponent": 0.0, "pinholes": 0, "scratches": 0,
+              # scans of old plates (simulate/image.py): an unexposed margin around the format,
+              # photographic halos (saturated discs growing with brightness), scanner noise, 8 bits
+              "margin_mm": 0.0, "margin_density": 0.04, "margin_grain": 0.3, "edge_px": 1.5,
+              "halo_density": 0.0, "halo_scale_px": 4.0, "read_noise_counts": 0.0, "bits": 16},
     # the scanner's own pattern (issue 15): a displacement along the scan axis, a sine of the
     # coordinate across it, the same on every plate; peak 0: off
     "scanner": {"axis": "y", "peak_um": 0.0, "wavelength_mm": 40.0, "phase_rad": 0.3},
@@ -247,6 +259,11 @@ def series_from_dict(data: dict, source="<dict>") -> dict:
         raise ConfigError(source, "'image.polarity' must be negative or positive")
     if im["pixel_size_um"] <= 0 or len(im["fwhm_px"]) != 2 or len(im["fog_density"]) != 2:
         raise ConfigError(source, "'image.pixel_size_um' must be positive, 'fwhm_px' and 'fog_density' pairs")
+    im = cfg["image"]
+    if int(im["bits"]) not in (8, 16) or (int(im["bits"]) == 8 and im["max_counts"] > 255):
+        raise ConfigError(source, "'image.bits' must be 8 or 16, and 'image.max_counts' at most 255 with 8 bits")
+    if im["margin_mm"] < 0 or im["halo_density"] < 0 or im["halo_scale_px"] <= 0:
+        raise ConfigError(source, "'image.margin_mm' and 'image.halo_density' must be >= 0, 'image.halo_scale_px' > 0")
     if cfg["scanner"]["axis"] not in ("x", "y") or cfg["scanner"]["wavelength_mm"] <= 0:
         raise ConfigError(source, "'scanner.axis' must be x or y and 'scanner.wavelength_mm' positive")
     tr = cfg["trails"]

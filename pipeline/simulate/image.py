@@ -22,7 +22,22 @@ a bright background), ``max_counts * (1 - 10**(-D))`` for a positive.
   grows as ``sqrt(D)``: p = 0.5), so the noise changes wherever the sky does;
 * pinholes and scratches (``pinholes``, ``scratches``; 0 by default): holes in
   the emulsion, clear (density ~0, bright on a negative), compact discs of
-  0.5-1.5 px radius and long straight lines 1-2 px wide.
+  0.5-1.5 px radius and long straight lines 1-2 px wide;
+* an unexposed margin (``margin_mm`` > 0; off by default) scanned around the
+  format: the scan is the format plus ``margin_mm`` on every side; there the
+  density is ``margin_density`` (base + fog of unexposed emulsion) with
+  ``margin_grain`` times the grain, the format's edge a step softened over
+  ``edge_px`` (an erf); star light and sky stop at the edge, dust and hairs
+  (on the scanner's glass) do not;
+* photographic halos (``halo_density`` > 0; off by default): an exponential
+  wing ``halo_density 10**(0.4 (mag_limit - mag)) exp(-r / halo_scale_px)``
+  on each star, so the clipped (saturated) disc grows linearly with
+  brightness, ``halo_scale_px ln(10) 0.4`` px of radius per magnitude, as the
+  images of bright stars on old plates do; the wing is what the growth of
+  image size with exposure is made of, beyond the Gaussian core;
+* scanner noise (``read_noise_counts``; 0 by default) in counts, which on a
+  clipped disc is the only noise, and 8-bit output (``bits: 8``; counts
+  scaled to 0-255).
 
 Pixel frame (plate-model.md): ``x = (col - (NAXIS1-1)/2) PIXSIZE1/1000``,
 ``y = (row - (NAXIS2-1)/2) PIXSIZE2/1000``, ``img[row, col]``.
@@ -279,6 +294,45 @@ def _pinholes_and_scratches(density, shape, pixel_um, n_pin, n_scratch, rng):
     return pins, scratches
 
 
+def add_wings(density, col, row, scale_px, peak, floor=2e-3, group_px=8):
+    """Add exponential wings ``peak exp(-r / scale_px)`` (sampled at pixel centres) in place.
+
+    Each stamp reaches where the wing falls to ``floor`` (density); stars are
+    grouped by stamp size (multiples of ``group_px``) so that the faint ones
+    cost little. Returns the stamp half-size of each star, px.
+    """
+    col = np.asarray(col, float)
+    row = np.asarray(row, float)
+    peak = np.asarray(peak, float)
+    half = np.ceil(scale_px * np.log(np.maximum(peak / floor, 1.0)) / group_px).astype(int) * group_px
+    half = np.maximum(half, group_px)
+    nrow, ncol = density.shape
+    for h in np.unique(half):
+        k = np.flatnonzero(half == h)
+        for ch in np.array_split(k, max(1, int(k.size * (2 * h + 1) ** 2 // 4_000_000) + 1)):
+            offs = np.arange(-h, h + 1)
+            cc = np.rint(col[ch]).astype(np.int64)[:, None] + offs
+            rr = np.rint(row[ch]).astype(np.int64)[:, None] + offs
+            dx = cc - col[ch][:, None]
+            dy = rr - row[ch][:, None]
+            r = np.sqrt(dy[:, :, None] ** 2 + dx[:, None, :] ** 2)
+            vals = (peak[ch][:, None, None] * np.exp(-r / scale_px)).astype(density.dtype)
+            rb = np.broadcast_to(rr[:, :, None], vals.shape)
+            cb = np.broadcast_to(cc[:, None, :], vals.shape)
+            inside = (rb >= 0) & (rb < nrow) & (cb >= 0) & (cb < ncol)
+            np.add.at(density.reshape(-1), rb[inside] * ncol + cb[inside], vals[inside])
+    return half
+
+
+def exposed_fraction(shape, margin_px, edge_px):
+    """Exposure of each row and column (1 inside the format, 0 in the margin, an erf step of ``edge_px``)."""
+    def one(n):
+        x = np.arange(n, dtype=np.float64)
+        d = np.minimum(x - (margin_px - 0.5), (n - 0.5 - margin_px) - x)   # distance inside the format edge
+        return 0.5 * (1.0 + erf(d / max(edge_px, 1e-3) / np.sqrt(2.0)))
+    return one(shape[0]).astype(np.float32), one(shape[1]).astype(np.float32)
+
+
 def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     """Render the scan of one plate.
 
@@ -298,14 +352,18 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
 
     Returns
     -------
-    counts : ndarray of uint16, shape (nrow, ncol)
+    counts : ndarray of uint16 (uint8 with ``bits: 8``), shape (nrow, ncol)
+        The format plus ``margin_mm`` on every side (the plate frame's
+        origin stays at the scan's centre).
     info : dict
         ``fwhm_px``, ``peak_density``, ``saturated`` (per star), ``fog``,
         ``dust`` (list of specks), ``hairs`` (list of polylines), ``shape``;
-        ``pinholes``, ``scratches`` when there are any.
+        ``pinholes``, ``scratches`` when there are any; ``disc_px`` (clipped
+        disc diameters) with halos, ``margin_px`` with a margin.
     """
     pixel_um = cfg["pixel_size_um"]
-    shape = image_shape(size_mm, pixel_um)
+    margin_mm = float(cfg.get("margin_mm", 0.0) or 0.0)
+    shape = image_shape((size_mm[0] + 2 * margin_mm, size_mm[1] + 2 * margin_mm), pixel_um)
     nrow, ncol = shape
     density, fog = fog_and_grain(shape, cfg, rng)
 
@@ -315,11 +373,33 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     col, row = mm_to_pixel(x_mm, y_mm, shape, pixel_um)
     half = int(np.ceil(5.0 * (max(cfg["fwhm_px"]) / FWHM_PER_SIGMA)))
     central = add_gaussians(density, col, row, sigma, peak, half)
+    halo = float(cfg.get("halo_density", 0.0) or 0.0)
+    if halo > 0:
+        wing = halo * 10.0 ** (0.4 * (mag_limit - np.asarray(mag, dtype=float)))
+        add_wings(density, col, row, float(cfg["halo_scale_px"]), wing)
+        central = central + wing
+    if margin_mm > 0:
+        # The format's edge: sky and star light stop there; the margin keeps
+        # the base + fog of unexposed emulsion and its finer grain.
+        er, ec = exposed_fraction(shape, margin_mm * 1000.0 / pixel_um, float(cfg.get("edge_px", 1.5)))
+        d_m = np.float32(cfg.get("margin_density", 0.04))
+        g_m = np.float32(cfg.get("margin_grain", 0.3) * cfg["grain_density"])
+        for r0 in range(0, nrow, 512):
+            e = er[r0:r0 + 512, None] * ec[None, :]
+            blk = density[r0:r0 + 512]
+            blk -= d_m
+            blk *= e
+            blk += d_m + g_m * (1.0 - e) * rng.standard_normal(blk.shape, dtype=np.float32)
 
     # saturated: the noise-free density of the star's central pixel reaches the limit
     xn = (np.rint(col) - (ncol - 1) / 2.0) / max((ncol - 1) / 2.0, 1.0)
     yn = (np.rint(row) - (nrow - 1) / 2.0) / max((nrow - 1) / 2.0, 1.0)
     saturated = fog_at(xn, yn, fog, shape, pixel_um) + central >= cfg["density_limit"]
+    disc_px = np.zeros(col.size)
+    if halo > 0:
+        # Diameter of the clipped disc (the wing alone, the core adds little there), px.
+        over = np.maximum(wing / max(cfg["density_limit"] - fog["centre"], 1e-6), 1.0)
+        disc_px = 2.0 * float(cfg["halo_scale_px"]) * np.log(over)
 
     dc, dr, ds, dp, specks = _dust(shape, pixel_um, cfg["dust"], rng)
     add_gaussians(density, dc, dr, ds, dp, 3)
@@ -331,15 +411,24 @@ def render_plate(x_mm, y_mm, mag, size_mm, mag_limit, cfg, rng):
     pins, scratches = _pinholes_and_scratches(density, shape, pixel_um, int(cfg.get("pinholes", 0)),
                                               int(cfg.get("scratches", 0)), rng)
 
-    counts = np.empty(shape, np.uint16)
+    bits = int(cfg.get("bits", 16))
+    counts = np.empty(shape, np.uint8 if bits == 8 else np.uint16)
+    vmax = 255 if bits == 8 else 65535
     top = np.float32(cfg["max_counts"])
+    read_noise = np.float32(cfg.get("read_noise_counts", 0.0) or 0.0)
     for r0 in range(0, nrow, 512):
         block = np.clip(density[r0:r0 + 512], 0.0, cfg["density_limit"])
         trans = np.power(np.float32(10.0), -block)
         value = top * trans if cfg["polarity"] == "negative" else top * (1.0 - trans)
-        counts[r0:r0 + 512] = np.clip(np.rint(value), 0, 65535).astype(np.uint16)
+        if read_noise > 0:
+            value += read_noise * rng.standard_normal(value.shape, dtype=np.float32)
+        counts[r0:r0 + 512] = np.clip(np.rint(value), 0, vmax).astype(counts.dtype)
     info = {"fwhm_px": fwhm, "peak_density": peak, "saturated": saturated, "fog": fog,
             "dust": specks, "hairs": hairs, "shape": shape}
+    if halo > 0:
+        info["disc_px"] = disc_px
+    if margin_mm > 0:
+        info["margin_px"] = margin_mm * 1000.0 / pixel_um
     if pins or scratches:
         info.update({"pinholes": pins, "scratches": scratches})
     return counts, info
