@@ -17,10 +17,12 @@ LINEAR = 64       # elongated: hair, scratch, fibre
 NOISE = 128       # fitted S/N below half the detection threshold: a noise peak where the
                   # noise map fell short of the local noise (e.g. skewed grain at a clipped sky)
 OUTSIDE = 256     # beyond the exposed format or near its boundary (margin, plate edge, holder); set with EDGE
+DUPLICATE = 512   # a second source that converged on a disc already measured; set with ARTEFACT
 
 FLAG_BITS = {
     "saturated": SATURATED, "blended": BLENDED, "edge": EDGE, "artefact": ARTEFACT,
     "nofit": NOFIT, "sharp": SHARP, "linear": LINEAR, "noise": NOISE, "outside": OUTSIDE,
+    "duplicate": DUPLICATE,
 }
 
 

@@ -151,7 +151,7 @@ def _process_tile(ctx, tile, fwhm_px):
     base = level_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
     noise_f = gain * rms_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
     # Discs (saturated bright stars, tens of px): one source each, not the bumps of their tops.
-    is_disc, vmax = disc_components(lab, n, np.maximum(filtered.ravel()[idx] - sky_pix, 0.0), fwhm_px)
+    is_disc, vmax, r_half = disc_components(lab, n, np.maximum(filtered.ravel()[idx] - sky_pix, 0.0), fwhm_px)
     dip_fraction = np.where(is_disc[plab], DISC_DIP_FRACTION, 0.05)
     src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma,
                       dip_fraction=dip_fraction)
@@ -167,14 +167,15 @@ def _process_tile(ctx, tile, fwhm_px):
     meas["var_minor"] = comps.var_minor[li]
     meas["comp_area"] = comps.area[li]
     meas["gain"] = np.full(meas["row"].size, gain)
-    _measure_discs(ctx, src, own, is_disc, vmax, meas, raw_win, R0, C0, level_b, rms_b, fwhm_px)
+    _measure_discs(ctx, src, own, (is_disc, vmax, r_half), meas, raw_win, R0, C0, level_b, rms_b, fwhm_px)
     meas = _deblend(ctx, src, own, meas, raw_win, R0, C0, gain, level_b, rms_b, fwhm_px)
     meas["tile_gain"] = np.array([gain])
     return meas
 
 
-def _measure_discs(ctx, src, own, is_disc, vmax, meas, raw_win, R0, C0, level_b, rms_b, fwhm_px):
+def _measure_discs(ctx, src, own, discs, meas, raw_win, R0, C0, level_b, rms_b, fwhm_px):
     """Discs' main sources: the centre from the disc's edge, the error from its scatter (:mod:`.disc`), in place."""
+    is_disc, vmax, r_half = discs
     ids = np.flatnonzero(own)
     # Sources of a disc's component above its rim: discs themselves (a
     # bright star's disc and a fainter one merged into its wings); a source
@@ -182,7 +183,8 @@ def _measure_discs(ctx, src, own, is_disc, vmax, meas, raw_win, R0, C0, level_b,
     k = np.flatnonzero(is_disc[src.label[ids]] & (src.value[ids] > RIM_FRACTION * vmax[src.label[ids]]))
     if k.size == 0:
         return
-    d = measure_discs(ctx, raw_win, src.row[ids[k]], src.col[ids[k]], level_b, rms_b, fwhm_px, HALO_PX - 4)
+    d = measure_discs(ctx, raw_win, src.row[ids[k]], src.col[ids[k]], level_b, rms_b, fwhm_px, HALO_PX - 4,
+                      r_half[src.label[ids[k]]])
     ok = d["ok"]
     k = k[ok]
     meas["row"][k] = d["row"][ok] + R0
@@ -197,6 +199,21 @@ def _measure_discs(ctx, src, own, is_disc, vmax, meas, raw_win, R0, C0, level_b,
     meas["saturated"][k] = True
     meas["fit_ok"][k] = True
     meas["disc"][k] = True
+    # Two sources of one component may converge on the same disc (a second
+    # disc merged into the first's wing, or a bump that passed the dip test):
+    # the later ones are duplicates.
+    if k.size > 1:
+        pos = np.column_stack([meas["row"][k], meas["col"][k]])
+        rad = np.maximum(0.25 * d["radius"][ok], 2.0)
+        order = np.argsort(-meas["flux"][k])
+        taken = np.zeros(k.size, dtype=bool)
+        tree = cKDTree(pos)
+        for a in order:
+            if taken[a]:
+                continue
+            near = [b for b in tree.query_ball_point(pos[a], rad[a]) if b != a and not taken[b]]
+            taken[near] = True
+            meas["duplicate"][k[near]] = True
 
 
 def _concat(parts):
@@ -336,6 +353,11 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     if maybe_density:
         coarse = np.asarray(raw[::max(1, n_rows // 64), ::max(1, n_cols // 64)], dtype=np.float64)
         floor = max(1e-4 * float(np.nanmedian(coarse)), 1e-30)
+        if dtype.kind in "ui":
+            # A count of 0 on an integer scan is "below half a count", not a
+            # density of -log10(1e-4 sky): on the clipped discs of an 8-bit
+            # scan (2-3 counts) zeros were spikes of 2 in density.
+            floor = max(floor, 0.5)
         if dtype.kind in "ui" and dtype.itemsize <= 2:
             lo = int(np.iinfo(dtype).min)
             if lo == 0:

@@ -8,7 +8,10 @@ finder splits such a top into bumps and a Gaussian fit pulls towards one of
 them; the kernel FWHM measured on those bumps is then that of the noise.
 
 Here a component whose filtered image is above half its maximum over a
-radius of more than :data:`DISC_RADIUS_FWHM` kernel FWHM is a *disc*:
+region of radius more than :data:`DISC_RADIUS_FWHM` kernel FWHM (of its
+area) is a *disc*; a source of it is measured as one where the fit finds
+a contour of that radius (a hair's pieces, the fragments of its long
+component, mostly do not):
 
 * **one source**: in its component a peak is a source of its own only when
   the filtered image dips, towards the nearest higher peak, by
@@ -23,7 +26,11 @@ radius of more than :data:`DISC_RADIUS_FWHM` kernel FWHM is a *disc*:
   ``r(theta) = R + a cos + b sin + c cos 2 theta + d sin 2 theta`` is
   fitted (elliptical discs allowed), rays beyond 3 robust sigma (a
   neighbour, a hair across the edge) left out; the centre moves by
-  ``(a, b)`` and the rays are cast again (five passes);
+  ``(a, b)`` and the rays are cast again (five passes); a contour within
+  which less than :data:`MIN_FILL` of the pixels lie above the half level
+  is no star's disc (crossing hairs, a chain of fragments), nor one
+  without a flat top (:data:`MIN_FLAT`: a wide unsaturated image): the
+  source keeps its Gaussian fit;
 * **error from the scatter**: the residuals' standard deviation ``s_r``
   gives ``sigma = s_r sqrt(2 / n_eff)`` per coordinate, ``n_eff`` the rays
   that are independent (at most one per :data:`RAY_SPACING_PX` of the
@@ -37,12 +44,11 @@ radius of more than :data:`DISC_RADIUS_FWHM` kernel FWHM is a *disc*:
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 DISC_RADIUS_FWHM = 1.5   # half-maximum radius of the filtered image beyond this many kernel FWHM: a disc
 MIN_DISC_AREA = 20       # and at least this many pixels above half maximum
 RIM_FRACTION = 0.25      # sources of a disc's component above this fraction of its maximum are discs
-DISC_DIP_FRACTION = 0.5  # in a disc's component a peak is its own source only where the image dips by half
+DISC_DIP_FRACTION = 0.2  # in a disc's component a peak is its own source only where the image dips by a fifth
 N_RAYS = 72
 RAY_SPACING_PX = 2.0     # independent edge samples at most one per this length of the contour
 N_PASS = 5
@@ -52,7 +58,8 @@ LEVEL_2 = 0.25           # a second contour, at this fraction of the top: its ce
 def disc_components(lab, n, weight, fwhm_px):
     """Which components are discs, and each component's maximum (``weight``: filtered signal above the sky).
 
-    Returns ``(is_disc, vmax)`` indexed by label (0 unused).
+    Returns ``(is_disc, vmax, r_half)`` indexed by label (0 unused); ``r_half``
+    is the radius of a disc of the component's area above half maximum, px.
     """
     vmax = np.zeros(n + 1)
     np.maximum.at(vmax, lab, weight)
@@ -60,118 +67,184 @@ def disc_components(lab, n, weight, fwhm_px):
     a_half = np.bincount(lab[above], minlength=n + 1).astype(float)
     is_disc = (a_half >= MIN_DISC_AREA) & (np.sqrt(a_half / np.pi) > DISC_RADIUS_FWHM * fwhm_px)
     is_disc[0] = False
-    return is_disc, vmax
+    return is_disc, vmax, np.sqrt(a_half / np.pi)
 
 
-def _crossings(img, r0, c0, level, r_max, step=0.25):
-    """Radius where each ray from (r0, c0) last falls below ``level`` going outward (NaN if none), rays' angles."""
-    th = np.linspace(0.0, 2.0 * np.pi, N_RAYS, endpoint=False)
-    rad = np.arange(0.0, r_max, step)
-    rr = r0 + np.sin(th)[:, None] * rad[None, :]
-    cc = c0 + np.cos(th)[:, None] * rad[None, :]
-    v = ndimage.map_coordinates(img, [rr.ravel(), cc.ravel()], order=1, mode="nearest").reshape(rr.shape)
-    above = v >= level
-    # The outermost sample above the level whose next sample is below: the disc's edge (noise inside
-    # the disc and bumps beyond it do not matter, a neighbour's light reaching the edge does).
-    inside = np.flip(np.maximum.accumulate(np.flip(above, axis=1), axis=1), axis=1)
-    k = inside.sum(axis=1) - 1                      # last index still inside
-    ok = (k >= 0) & (k < rad.size - 1)
-    k = np.clip(k, 0, rad.size - 2)
-    i = np.arange(N_RAYS)
-    v0, v1 = v[i, k], v[i, k + 1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        f = np.clip((v0 - level) / (v0 - v1), 0.0, 1.0)
-    r = np.where(ok, rad[k] + f * step, np.nan)
-    return r, th
+THETA = np.linspace(0.0, 2.0 * np.pi, N_RAYS, endpoint=False)
+X_RAYS = np.column_stack([np.ones(N_RAYS), np.cos(THETA), np.sin(THETA), np.cos(2 * THETA), np.sin(2 * THETA)])
+N_SAMPLES = 160          # samples along each ray (<= 0.5 px apart for a reach of 80 px)
+MIN_FILL = 0.8           # of the pixels within a disc's contour at least this fraction above its half level
+MIN_FLAT = 0.85          # of the pixels within 0.7 of its radius at least this fraction above 0.8 of its top
+N_NEAR = 40              # samples along each ray near a known radius (0.3 px apart over +-6 px)
 
 
-def fit_disc(img, r0, c0, top, r_max, fraction=0.5):
-    """Centre (row, col), its errors, mean radius and ellipticity of a disc in a sky-subtracted stamp.
+def _bilinear(stack, rr, cc):
+    """Bilinear samples of each stamp of ``stack`` (n, s, s) at ``rr, cc`` (n, ...), edges continued."""
+    n, s, _ = stack.shape
+    rr = np.clip(rr, 0.0, s - 1.000001)
+    cc = np.clip(cc, 0.0, s - 1.000001)
+    i, j = rr.astype(np.intp), cc.astype(np.intp)
+    fr, fc = rr - i, cc - j
+    flat = stack.reshape(-1)
+    base = (np.arange(n, dtype=np.intp) * s * s).reshape((n,) + (1,) * (rr.ndim - 1)) + i * s + j
+    return ((flat[base] * (1 - fc) + flat[base + 1] * fc) * (1 - fr)
+            + (flat[base + s] * (1 - fc) + flat[base + s + 1] * fc) * fr)
 
-    ``top``: the disc's level above the sky (the half level is ``top / 2``).
-    Returns ``(row, col, s_row, s_col, radius, ell, ok)``.
+
+def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES):
+    """Radius where each ray from ``(r0, c0)`` of each stamp last falls below ``level`` going outward.
+
+    ``stack`` (n, s, s): sky-subtracted stamps; all other arguments per stamp.
+    Returns ``(n, N_RAYS)`` radii, NaN where a ray never crosses. The
+    outermost sample above the level whose next one is below is the edge
+    (noise inside the disc and bumps beyond it do not matter); the crossing
+    is interpolated linearly between samples.
     """
-    level = fraction * top
-    res = (r0, c0, np.nan, np.nan, np.nan, np.nan, False)
-    for _ in range(N_PASS):
-        r, th = _crossings(img, r0, c0, level, r_max)
-        use = np.isfinite(r)
-        if use.sum() < 12:
-            return res
-        X = np.column_stack([np.ones(N_RAYS), np.cos(th), np.sin(th), np.cos(2 * th), np.sin(2 * th)])
-        for _clip in range(3):
-            coef, *_ = np.linalg.lstsq(X[use], r[use], rcond=None)
-            e = r - X @ coef
-            s = 1.4826 * np.median(np.abs(e[use] - np.median(e[use])))
-            new = np.isfinite(r) & (np.abs(e) <= max(3.0 * s, 0.05))
-            if new.sum() < 12 or (new == use).all():
-                use = new if new.sum() >= 12 else use
-                break
-            use = new
-        coef, *_ = np.linalg.lstsq(X[use], r[use], rcond=None)
-        c0, r0 = c0 + coef[1], r0 + coef[2]
-        radius = coef[0]
-        e = (r - X @ coef)[use]
-        dof = max(use.sum() - 5, 1)
-        s_r = np.sqrt(np.sum(e ** 2) / dof)
-        n_eff = min(float(use.sum()), 2.0 * np.pi * max(radius, 1.0) / RAY_SPACING_PX)
+    t = np.linspace(0.0, 1.0, n_samples)
+    rad = r_lo[:, None] + (r_hi - r_lo)[:, None] * t[None, :]                     # (n, m)
+    rr = r0[:, None, None] + np.sin(THETA)[None, :, None] * rad[:, None, :]        # (n, rays, m)
+    cc = c0[:, None, None] + np.cos(THETA)[None, :, None] * rad[:, None, :]
+    v = _bilinear(stack, rr, cc)
+    above = v >= level[:, None, None]
+    inside = np.flip(np.maximum.accumulate(np.flip(above, axis=2), axis=2), axis=2)
+    k = inside.sum(axis=2) - 1                                                    # last sample inside
+    ok = (k >= 0) & (k < n_samples - 1)
+    k = np.clip(k, 0, n_samples - 2)
+    v0 = np.take_along_axis(v, k[:, :, None], axis=2)[:, :, 0]
+    v1 = np.take_along_axis(v, k[:, :, None] + 1, axis=2)[:, :, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = np.clip((v0 - level[:, None]) / (v0 - v1), 0.0, 1.0)
+    step = (r_hi - r_lo) / (n_samples - 1)
+    rk = np.take_along_axis(rad, k, axis=1)
+    return np.where(ok, rk + f * step[:, None], np.nan)
+
+
+def _fit_rays(r):
+    """``r(theta) = R + a cos + b sin + c cos 2 + d sin 2`` per stamp, rays beyond 3 robust sigma left out.
+
+    Returns ``(coef (n, 5), s_r (n,), n_used (n,))``.
+    """
+    n = r.shape[0]
+    use = np.isfinite(r)
+    rz = np.where(use, r, 0.0)
+    coef = np.full((n, 5), np.nan)
+    for _ in range(4):
+        w = use.astype(float)
+        A = np.einsum("nk,ki,kj->nij", w, X_RAYS, X_RAYS)
+        b = np.einsum("nk,ki,nk->ni", w, X_RAYS, rz)
+        good = use.sum(axis=1) >= 12
+        A[~good] = np.eye(5)
+        coef = np.linalg.solve(A, b[:, :, None])[:, :, 0]
+        coef[~good] = np.nan
+        e = rz - coef @ X_RAYS.T
+        em = np.where(use, e, np.nan)
+        with np.errstate(all="ignore"):
+            import warnings
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(em, axis=1)
+                mad = 1.4826 * np.nanmedian(np.abs(em - med[:, None]), axis=1)
+        new = np.isfinite(r) & (np.abs(e) <= np.maximum(3.0 * mad, 0.05)[:, None])
+        new &= (new.sum(axis=1) >= 12)[:, None] | ~good[:, None]
+        if (new == use).all():
+            break
+        use = new
+    e = np.where(use, rz - coef @ X_RAYS.T, 0.0)
+    n_used = use.sum(axis=1)
+    s_r = np.sqrt((e ** 2).sum(axis=1) / np.maximum(n_used - 5, 1))
+    return coef, s_r, n_used
+
+
+def fit_discs(stack, r0, c0, top, r_max, fraction=0.5, radius0=None, n_pass=N_PASS, width_px=6.0):
+    """Centres (row, col in stamp pixels), errors, radii, ellipticities of discs in sky-subtracted stamps.
+
+    ``top``: each disc's level above the sky (the contour is at ``fraction`` of it).
+    Once a radius is known (``radius0`` or a first pass from 0 to ``r_max``)
+    the rays are sampled only within ``width_px`` of it (N_NEAR samples).
+    Returns a dict of arrays: ``row, col, sigma, radius, ell, ok``.
+    """
+    n = r0.size
+    r0, c0 = np.array(r0, float), np.array(c0, float)
+    level = fraction * np.asarray(top, float)
+    r_top = np.broadcast_to(np.asarray(r_max, float), (n,))
+    radius = None if radius0 is None else np.asarray(radius0, float)
+    ok = np.ones(n, dtype=bool)
+    sig = ell = amp2 = np.full(n, np.nan)
+    for _ in range(n_pass):
+        if radius is None:
+            r = _crossings(stack, r0, c0, level, np.zeros(n), r_top)
+        else:
+            rad = np.where(np.isfinite(radius), radius, 0.5 * r_top)
+            r = _crossings(stack, r0, c0, level, np.maximum(rad - width_px, 0.0),
+                           np.minimum(rad + width_px, r_top), N_NEAR)
+        coef, s_r, n_used = _fit_rays(r)
+        fine = np.isfinite(coef).all(axis=1)
+        ok &= fine
+        coef = np.where(fine[:, None], coef, 0.0)
+        c0, r0 = c0 + coef[:, 1], r0 + coef[:, 2]
+        radius = coef[:, 0]
+        n_eff = np.minimum(n_used, 2.0 * np.pi * np.maximum(radius, 1.0) / RAY_SPACING_PX)
         # sigma of the cos/sin coefficient with n_eff independent rays: s_r sqrt(2 / n_eff);
         # an exact circle on a grid still has sub-pixel sampling error, kept as a floor.
-        sig = np.sqrt(s_r ** 2 + 0.02 ** 2) * np.sqrt(2.0 / n_eff)
-        amp2 = np.hypot(coef[3], coef[4])
-        ell = float(np.clip(2.0 * amp2 / max(radius + amp2, 1e-6), 0.0, 1.0))
-        res = (r0, c0, sig, sig, radius, ell, np.isfinite(radius) and radius > 0)
-    return res
+        sig = np.sqrt(s_r ** 2 + 0.02 ** 2) * np.sqrt(2.0 / np.maximum(n_eff, 1.0))
+        amp2 = np.hypot(coef[:, 3], coef[:, 4])
+        ell = np.clip(2.0 * amp2 / np.maximum(radius + amp2, 1e-6), 0.0, 1.0)
+        if np.all(np.hypot(coef[:, 1], coef[:, 2])[ok] < 0.003):
+            break
+    ok &= np.isfinite(radius) & (radius > 0)
+    return {"row": r0, "col": c0, "sigma": sig, "radius": radius, "ell": ell, "amp2": amp2, "ok": ok}
 
 
-def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px):
-    """Edge fits of discs at window pixels ``rows, cols``; a dict of arrays (window coordinates)."""
+def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r_est):
+    """Edge fits of discs at window pixels ``rows, cols`` (``r_est``: a radius each reaches at most, px).
+
+    Returns a dict of arrays in window coordinates.
+    """
     from pipeline.detect.scan import BLOCK, _sky_plane
+    from pipeline.detect.stamps import extract_stamps
     n = rows.size
-    out = {k: np.full(n, np.nan) for k in ("row", "col", "s_row", "s_col", "radius", "ell", "top", "flux",
-                                           "flux_err", "bkg")}
-    out["ok"] = np.zeros(n, dtype=bool)
-    nr, nc = raw_win.shape
-    for i in range(n):
-        r, c = int(rows[i]), int(cols[i])
-        h = int(r_max_px)
-        a0, a1, b0, b1 = max(r - h, 0), min(r + h + 1, nr), max(c - h, 0), min(c + h + 1, nc)
-        st = ctx.work(raw_win[a0:a1, b0:b1]).astype(np.float64)
-        lv, g_r, g_c = _sky_plane(level_b, np.array([r]), np.array([c]))
-        yy = np.arange(a0, a1)[:, None] - r
-        xx = np.arange(b0, b1)[None, :] - c
-        st -= lv[0] + g_r[0] * yy + g_c[0] * xx
-        # The top: the median of the pixels near the peak (a clipped top's
-        # scanner noise is symmetric there; a maximum would be its highest bump).
-        core = st[max(r - a0 - 2, 0):r - a0 + 3, max(c - b0 - 2, 0):c - b0 + 3]
-        top = float(np.median(core))
-        if not top > 0:
-            continue
-        mask = st > 0.5 * top
-        lab, _ = ndimage.label(mask)
-        own = lab == lab[r - a0, c - b0] if mask[r - a0, c - b0] else mask
-        if np.sqrt(own.sum() / np.pi) <= DISC_RADIUS_FWHM * fwhm_px:
-            continue
-        yc, xc = ndimage.center_of_mass(own)
-        reach = min(h, 2.0 * np.sqrt(own.sum() / np.pi) + 3 * fwhm_px)
-        rr, cc, sr, sc, radius, ell, ok = fit_disc(st, yc, xc, top, r_max=reach)
-        if not ok:
-            continue
-        # The contour at another level: what moves the centre coherently (a
-        # neighbour's wing, an asymmetric halo, the sky's slope) leaves no
-        # scatter about one contour but shifts the contours apart.
-        r2, c2, _, _, _, _, ok2 = fit_disc(st, rr, cc, top, r_max=reach, fraction=LEVEL_2)
-        if ok2:
-            sr, sc = np.hypot(sr, (r2 - rr) / np.sqrt(2.0)), np.hypot(sc, (c2 - cc) / np.sqrt(2.0))
-        # Flux: the sky-subtracted sum within the disc's radius plus 3 kernel FWHM.
-        d2 = (np.arange(a0, a1)[:, None] - (rr + a0)) ** 2 + (np.arange(b0, b1)[None, :] - (cc + b0)) ** 2
-        ap = d2 <= (radius + 3.0 * fwhm_px) ** 2
-        noise = float(rms_b[r // BLOCK, c // BLOCK])
-        out["row"][i], out["col"][i] = rr + a0, cc + b0
-        out["s_row"][i], out["s_col"][i] = sr, sc
-        out["radius"][i], out["ell"][i], out["top"][i] = radius, ell, top
-        out["flux"][i] = float(st[ap].sum())
-        out["flux_err"][i] = noise * np.sqrt(ap.sum())
-        out["bkg"][i] = 0.0
-        out["ok"][i] = True
-    return out
+    h = int(r_max_px)
+    rows, cols = np.asarray(rows, int), np.asarray(cols, int)
+    st, inside = extract_stamps(raw_win, rows, cols, h)
+    st = ctx.work(st)
+    lv, g_r, g_c = _sky_plane(level_b, rows, cols)
+    d = np.arange(-h, h + 1, dtype=float)
+    st -= lv[:, None, None] + g_r[:, None, None] * d[None, :, None] + g_c[:, None, None] * d[None, None, :]
+    st[~inside] = 0.0
+    # The top: the median of the 5 x 5 pixels at the peak (a clipped top's
+    # scanner noise is symmetric there; a maximum would be its highest bump).
+    top = np.median(st[:, h - 2:h + 3, h - 2:h + 3].reshape(n, -1), axis=1)
+    reach = np.minimum(float(h), 1.6 * np.asarray(r_est, float) + 3.0 * fwhm_px)
+    f = fit_discs(st, np.full(n, float(h)), np.full(n, float(h)), top, reach, width_px=3.0 + fwhm_px)
+    ok = f["ok"] & (top > 0) & (f["radius"] > DISC_RADIUS_FWHM * fwhm_px)
+    # The contour at another level: what moves the centre coherently (a
+    # neighbour's wing, an asymmetric halo, the sky's slope) leaves no
+    # scatter about one contour but shifts the contours apart.
+    g = fit_discs(st, f["row"], f["col"], top, np.minimum(float(h), reach + 2.0 * fwhm_px), fraction=LEVEL_2,
+                  radius0=f["radius"], n_pass=2, width_px=3.0 + 2.0 * fwhm_px)
+    shift = np.where(g["ok"], np.hypot(g["row"] - f["row"], g["col"] - f["col"]) / 2.0, 0.0)
+    # A star's disc is round: a contour far from a circle (two discs merged,
+    # a star on the rim) has no one centre, its position is uncertain by
+    # about the departure (the 2 theta amplitude, px).
+    sigma = np.sqrt(f["sigma"] ** 2 + shift ** 2 + f["amp2"] ** 2)
+    # Flux: the sky-subtracted sum within the disc's radius plus 3 kernel FWHM.
+    d2 = (d[None, :, None] - f["row"][:, None, None] + h) ** 2 + (d[None, None, :] - f["col"][:, None, None] + h) ** 2
+    ap = inside & (d2 <= (f["radius"] + 3.0 * fwhm_px)[:, None, None] ** 2)
+    # A star's disc is filled above the half level within its contour; the
+    # contour fitted to crossing hairs or a chain of fragments is not.
+    within = inside & (d2 <= np.maximum(f["radius"] - 1.0, 0.5)[:, None, None] ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fill = (within & (st > 0.5 * top[:, None, None])).sum(axis=(1, 2)) / np.maximum(within.sum(axis=(1, 2)), 1)
+    ok &= fill >= MIN_FILL
+    # And flat-topped: saturated, not a wide unsaturated image (a Gaussian
+    # has 66 % of the pixels within 0.7 of its half-maximum radius above 0.8
+    # of its peak, a clipped disc nearly all); those keep their Gaussian fit,
+    # and their widths set the kernel.
+    core_px = inside & (d2 <= (0.7 * f["radius"])[:, None, None] ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        flat = (core_px & (st > 0.8 * top[:, None, None])).sum(axis=(1, 2)) / np.maximum(core_px.sum(axis=(1, 2)), 1)
+    ok &= flat >= MIN_FLAT
+    noise = rms_b[rows // BLOCK, cols // BLOCK].astype(np.float64)
+    return {"row": f["row"] - h + rows, "col": f["col"] - h + cols, "s_row": sigma, "s_col": sigma,
+            "radius": f["radius"], "ell": f["ell"], "top": top, "flux": np.where(ap, st, 0.0).sum(axis=(1, 2)),
+            "flux_err": noise * np.sqrt(ap.sum(axis=(1, 2))), "ok": ok}

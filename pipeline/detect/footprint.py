@@ -20,10 +20,9 @@ smooth sky, a vignetted corner or a fog gradient changes by far less from
 one block to the next; a star, a hair or dust shifts a block's median little
 (they cover few of its pixels), and a saturated disc large enough to do so
 is enclosed by the sky and filled back in. The exposed area is the
-component of edge-free blocks (4-connected) that holds the scan's centre
-(the largest one if the centre is an edge block), with its holes filled;
-the edge is thickened by a block for the flood (a star on it can hide the
-step over a block or two) and the area grown back by a block after it.
+scan less the regions that reach the scan's border and are cut off from
+the rest by edges, with a step in level against the exposed blocks next
+to them (:func:`outside_blocks`).
 The blocks of a step are left out on both sides of it, so the boundary found
 lies within about a block inside the true edge.
 
@@ -124,6 +123,52 @@ def block_quartiles(raw, block, map_fn=map):
     return q, (-(-block // step)) ** 2 if block >= 8 else block * block
 
 
+def outside_blocks(q50, err2, edge, step_sigma=STEP_SIGMA):
+    """Blocks beyond the exposed area: regions reaching the scan's border, cut off from the rest by an edge.
+
+    The flood runs from the border, not from the centre: a plate crowded
+    with large images has steps around every one of them, which split the
+    sky into pockets, but none of them opens a way into a margin. The edge
+    is thickened by a block first (a star on it widens its blocks' spread
+    and can hide the step over a block or two). A region so found is an
+    outside only if its level differs from the exposed blocks next to it by
+    a step (``step_sigma`` errors of the difference): a border pocket of
+    sky between bright stars, or the whole sky of a scan without a margin,
+    does not. The edge's own blocks (which straddle the step) and the first
+    block inside go with the outside.
+    """
+    thick = ndimage.binary_dilation(edge, structure=np.ones((3, 3), dtype=bool))
+    lab, n = ndimage.label(~thick)
+    out = np.zeros(q50.shape, dtype=bool)
+    if n == 0:
+        return out
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    border = border[border > 0]
+    ci, cj = q50.shape[0] // 2, q50.shape[1] // 2
+    centre = lab[ci, cj]
+    # The sky's blocks: every edge-free block (crowded plates split it into pockets).
+    inner = ~thick
+    for k in border:
+        if k == centre:
+            continue
+        reg = lab == k
+        near_in = ndimage.binary_dilation(reg, iterations=8) & inner & ~reg
+        near_reg = ndimage.binary_dilation(near_in, iterations=8) & reg
+        if not near_in.any() or not near_reg.any():
+            continue
+        diff = abs(float(np.median(q50[near_reg])) - float(np.median(q50[near_in])))
+        err = np.sqrt(float(np.median(err2[near_reg])) + float(np.median(err2[near_in])))
+        if diff > step_sigma * err:
+            out |= reg
+    if out.any():
+        # The thickened band between an outside and the exposed area: its
+        # edge blocks and one block beyond them.
+        band = ndimage.binary_dilation(out, iterations=3) & ~out
+        out |= band & (edge | ndimage.binary_dilation(edge & band))
+        out |= ndimage.binary_dilation(out) & thick & ~inner
+    return out
+
+
 def find_footprint(raw, map_fn=map, step_sigma=STEP_SIGMA):
     """The exposed area of a scan (:class:`Footprint`), from the steps between its blocks' medians."""
     block = block_px(raw.shape)
@@ -149,32 +194,9 @@ def find_footprint(raw, map_fn=map, step_sigma=STEP_SIGMA):
                 sl = [slice(None)] * 2
                 sl[axis] = slice(k, m - lag + k)
                 edge[tuple(sl)] |= step
-    # A star on the edge widens its blocks' spread and can hide the step
-    # over a block or two: the edge is thickened by a block to close such
-    # gaps before the flood, and the exposed area grown back by a block
-    # (not into edge blocks) after it.
-    thick = ndimage.binary_dilation(edge, structure=np.ones((3, 3), dtype=bool))
-    lab, n = ndimage.label(~thick)
-    exposed = np.ones(q50.shape, dtype=bool)
-    if n > 0:
-        ci, cj = q50.shape[0] // 2, q50.shape[1] // 2
-        keep = lab[ci, cj]
-        if keep == 0:
-            keep = int(np.argmax(np.bincount(lab.ravel())[1:])) + 1
-        core = lab == keep
-        core |= ndimage.binary_dilation(core) & ~edge
-        exposed = ndimage.binary_fill_holes(core)
-        # Edge blocks that the fill did not enclose, scattered within the
-        # format (noise in a few blocks), are not an outside: an outside
-        # reaches the scan's border.
-        outside = ~exposed
-        lab_o, n_o = ndimage.label(outside)
-        if n_o:
-            border = np.unique(np.concatenate([lab_o[0], lab_o[-1], lab_o[:, 0], lab_o[:, -1]]))
-            reaches = np.isin(lab_o, border[border > 0])
-            exposed = ~reaches
-        if (~exposed).mean() < MIN_OUTSIDE_FRACTION:
-            exposed[:] = True
+    exposed = ~outside_blocks(q50, err2, edge, step_sigma)
+    if (~exposed).mean() < MIN_OUTSIDE_FRACTION:
+        exposed[:] = True
     if exposed.all():
         dist = np.full(q50.shape, np.inf, dtype=np.float32)
     else:

@@ -98,6 +98,7 @@ def _measure(ctx, src, comps, own, raw_win, R0, C0, fwhm_px, gain, level_b, rms_
     out["edge_stamp"] = np.zeros(n, dtype=bool)
     out["saturated"] = saturated
     out["disc"] = np.zeros(n, dtype=bool)    # set by core._measure_discs
+    out["duplicate"] = np.zeros(n, dtype=bool)    # a second source on a disc already measured
     g_row, g_col = src.row[ids] + R0, src.col[ids] + C0
     noise_all = rms_b[src.row // BLOCK, src.col // BLOCK].astype(np.float64)
     noise = noise_all[ids]

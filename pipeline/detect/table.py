@@ -38,6 +38,7 @@ def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, m
         # sky mesh and the filter are disturbed a few FWHM beyond it.
         flags[fp.distance_at(row, col) < 0.5 * fp.block + 3.0 * fwhm_k] |= af.OUTSIDE | af.EDGE
     flags[~meas["fit_ok"]] |= af.NOFIT
+    flags[meas["duplicate"]] |= af.DUPLICATE | af.ARTEFACT
     with np.errstate(all="ignore"):
         logf = np.log10(np.maximum(meas["flux"], 1e-30))
         snr = meas["flux"] / meas["flux_err"]
@@ -61,9 +62,12 @@ def _build_table(meas, fwhm_k, ctx, px_um, shape, edge_margin_px, sharp_ratio, m
     with np.errstate(all="ignore"):
         fill = meas["comp_area"] / (4.0 * np.pi * np.sqrt(meas["var_major"] * np.maximum(meas["var_minor"], 0.25)))
     thread = (fill < SPARSE_FILL) & (major > 4.0 * fwhm_k)
-    star_like = meas["fit_ok"] & (snr >= 10) & (meas["ell"] < 0.3)
+    # A disc of a bright star that a hair crosses is still one (its contour is a star's),
+    # whatever the component it shares with the hair.
+    big_disc = meas["disc"] & (meas["fwhm"] > 4.0 * fwhm_k) & (meas["ell"] < 0.2)
+    star_like = (meas["fit_ok"] & (snr >= 10) & (meas["ell"] < 0.3)) | big_disc
     linear |= thread & ~star_like
-    linear &= (snr >= 10) | very_long | thread
+    linear &= ((snr >= 10) | very_long | thread) & ~big_disc
     flags[sharp] |= af.SHARP | af.ARTEFACT
     flags[linear] |= af.LINEAR | af.ARTEFACT
     # The fit's S/N uses the stamp's own residuals, the detection the noise
