@@ -5,6 +5,9 @@
     python bench/detect.py --size 20000         # 20,000^2: peak RSS of the memory-mapped run
     python bench/detect.py --size 4000 --no-precision --no-sep
     python bench/detect.py --opencv-only        # our filter and labels against OpenCV's, one tile
+    python bench/detect.py --margin 9200        # a 9,200^2 negative with a 2 mm unexposed margin:
+                                                # kept detections that are no star (docs/detect.md)
+    python bench/detect.py --margin 9200 --pipeline DIR   # the same with the pipeline package of DIR
 
 Scans are written once as FITS (16-bit, BZERO = 32768, as scanners write
 them) under ``bench/out/`` (gitignored) and reused; each is generated strip
@@ -320,6 +323,68 @@ def compare_opencv(side=2176, seed=1, repeat=5):
     return {"filter": (t_own, t_cv, rel), "label": (t_lab, t_lcv, t_st, same)}
 
 
+def margin_scan(size, seed=11):
+    """A ``size``^2 negative of 20 um with a 2 mm unexposed margin, vignetted (f = 77 mm at 9,200 px),
+    1,486 stars per 85 Mpx of mag 7-13.5 (limit 12), 12 dust specks and a hair; cached in bench/out/."""
+    path = OUT / f"margin_{size}_{seed}.npz"
+    if path.exists():
+        return path
+    import copy
+    from pipeline.simulate import image
+    from pipeline.simulate.config import DEFAULTS
+    cfg = copy.deepcopy(DEFAULTS["image"])
+    cfg.update(pixel_size_um=20.0, fog_density=[0.7, 0.05], vignetting_focal_mm=76.7 * size / 9200,
+               grain_exponent=-1.0, dust=12, hairs=1, margin_mm=2.0)
+    rng = np.random.default_rng(seed)
+    side_mm = size * 0.02 - 4.0
+    n = int(round(1486 * (size / 9200) ** 2))
+    x = rng.uniform(-side_mm / 2, side_mm / 2, n)
+    y = rng.uniform(-side_mm / 2, side_mm / 2, n)
+    mag = rng.uniform(7.0, 13.5, n)
+    t0 = time.perf_counter()
+    counts, info = image.render_plate(x, y, mag, (side_mm, side_mm), 12.0, cfg, rng)
+    col, row = image.mm_to_pixel(x, y, counts.shape, 20.0)
+    OUT.mkdir(parents=True, exist_ok=True)
+    np.savez(path, counts=counts, col=col, row=row, mag=mag)
+    print(f"rendered {counts.shape[0]}^2 with a 2 mm margin in {time.perf_counter() - t0:.1f} s")
+    return path
+
+
+_MARGIN_JOB = """
+import sys, time
+import numpy as np
+from scipy.spatial import cKDTree
+sys.path.insert(0, sys.argv[1])
+from pipeline.detect import detect_stars
+import pipeline.detect
+d = np.load(sys.argv[2])
+counts, col, row, mag = d["counts"], d["col"], d["row"], d["mag"]
+t0 = time.perf_counter()
+tab = detect_stars(counts, pixsize_um=20.0, polarity="auto")
+dt = time.perf_counter() - t0
+kept = ~np.asarray(tab["artefact"]) & ~np.asarray(tab["edge"])
+dist, _ = cKDTree(np.column_stack([col, row])).query(np.column_stack([tab["col"], tab["row"]]))
+bad = kept & (dist >= 3.0)
+n = counts.shape[0]
+c, r = np.asarray(tab["col"]), np.asarray(tab["row"])
+e_mm = np.minimum.reduce([c, r, n - 1 - c, n - 1 - r]) * 0.02
+dd, _ = cKDTree(np.column_stack([c[kept], r[kept]])).query(np.column_stack([col, row]))
+ec = np.minimum.reduce([col, row, n - 1 - col, n - 1 - row]) * 0.02
+inner = (ec > 3.0) & (mag < 11.0)
+print(f"pipeline {pipeline.detect.__file__}: polarity {tab.meta['polarity']}, {dt:.1f} s; kept {kept.sum()}, "
+      f"no star {bad.sum()} ({100 * bad.sum() / max(kept.sum(), 1):.1f} %), of them within 2.5 mm of the scan's "
+      f"edge {(bad & (e_mm < 2.5)).sum()} (median snr {np.median(np.asarray(tab['snr'])[bad]) if bad.any() else float('nan'):.1f}); "
+      f"found of mag < 11 at least 1 mm inside the format {np.mean(dd[inner] < 3):.4f}")
+"""
+
+
+def run_margin(size, pipeline_dir=None):
+    """Detect on the margin scan in a fresh process with the pipeline package of ``pipeline_dir``."""
+    import subprocess
+    path = margin_scan(size)
+    subprocess.run([sys.executable, "-c", _MARGIN_JOB, str(pipeline_dir or ROOT), str(path)], check=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, nargs="+", default=[4000],
@@ -330,7 +395,13 @@ def main(argv=None):
     ap.add_argument("--no-precision", action="store_true", help="skip the 4000^2 precision scan")
     ap.add_argument("--opencv-only", action="store_true",
                     help="only the comparison of our filter and labelling with OpenCV's")
+    ap.add_argument("--margin", type=int, default=None, metavar="SIZE",
+                    help="only the margin scan of SIZE^2 pixels (spurious detections)")
+    ap.add_argument("--pipeline", default=None, help="with --margin: the folder whose pipeline package to run")
     args = ap.parse_args(argv)
+    if args.margin:
+        run_margin(args.margin, args.pipeline)
+        return 0
     compare_opencv()
     if args.opencv_only:
         return 0

@@ -332,6 +332,9 @@ def local_noise_trend(sig, kept=None, size=TREND_BOXES):
     return np.where(np.isfinite(out), out, glob)
 
 
+MAX_NOISE_RATIO = 20.0   # a box noisier than this times the plate's median noise is no sky
+
+
 def mesh_from_stats(stats, geometry, shape, filter_boxes=3, exclude=None):
     """Clean the box statistics into a :class:`BackgroundMesh`.
 
@@ -370,6 +373,13 @@ def mesh_from_stats(stats, geometry, shape, filter_boxes=3, exclude=None):
     typ_sig = local_noise_trend(sig, np.where(exclude, 0.0, kept) if use else kept)
     # Far below the typical noise: a blank (unscanned, filled) region.
     bad = (kept < 0.5) | (sig > 3.0 * typ_sig) | (sig < 0.2 * typ_sig) | ~np.isfinite(mode)
+    # Where large saturated discs crowd (an old plate's bright stars, their
+    # tops at a few counts of an 8-bit scan: a density noise of ~1), the
+    # local trend is itself theirs; no sky is noisier than MAX_NOISE_RATIO
+    # times the plate's typical noise (vignetted corners reach ~9).
+    good_sig = sig[np.isfinite(sig) & (kept >= 0.5)]
+    if good_sig.size:
+        bad |= sig > MAX_NOISE_RATIO * float(np.median(good_sig))
     if use:
         bad |= exclude
     n_bad = int(bad.sum())

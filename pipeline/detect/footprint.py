@@ -37,6 +37,9 @@ import numpy as np
 from scipy import ndimage
 
 STEP_SIGMA = 8.0       # a block-to-block step beyond this many sigma of the medians' difference is an edge
+LEVEL_SIGMA = 3.0       # an outside's level differs from the sky's by this many pixel sigma ...
+NOISE_RATIO = 3.0       # ... or its noise by this factor
+TEXTURE_RATIO = 5.0     # a region whose noise differs by this factor from the sky beside it is no sky
 MIN_OUTSIDE_FRACTION = 0.002   # smaller non-exposed areas (a few blocks at a corner) are kept exposed
 
 
@@ -123,49 +126,114 @@ def block_quartiles(raw, block, map_fn=map):
     return q, (-(-block // step)) ** 2 if block >= 8 else block * block
 
 
-def outside_blocks(q50, err2, edge, step_sigma=STEP_SIGMA):
-    """Blocks beyond the exposed area: regions reaching the scan's border, cut off from the rest by an edge.
+def _unlike(m1, s1, m2, s2):
+    """Two areas unlike by a margin's measure, not a fog gradient's: levels apart by LEVEL_SIGMA pixel
+    sigma (an unexposed margin on a negative: 26 sigma on the corpus scan), or noise apart by NOISE_RATIO
+    (no grain: 12x finer beside a grainy vignetted sky)."""
+    return abs(m1 - m2) > LEVEL_SIGMA * max(s1, s2) or max(s1, s2) > NOISE_RATIO * max(min(s1, s2), 1e-30)
 
-    The flood runs from the border, not from the centre: a plate crowded
-    with large images has steps around every one of them, which split the
-    sky into pockets, but none of them opens a way into a margin. The edge
-    is thickened by a block first (a star on it widens its blocks' spread
-    and can hide the step over a block or two). A region so found is an
-    outside only if its level differs from the exposed blocks next to it by
-    a step (``step_sigma`` errors of the difference): a border pocket of
-    sky between bright stars, or the whole sky of a scan without a margin,
-    does not. The edge's own blocks (which straddle the step) and the first
-    block inside go with the outside.
+
+def _ring_groups(lab, ring, q50, sig, err2, step_sigma, max_groups=4):
+    """The scan's outermost blocks grouped by what they show: per component of ``lab``, groups of like blocks.
+
+    A side may show a margin and another the sky (a scan cut through the
+    format), or a holder: each group (level within ``step_sigma`` errors,
+    noise within a factor 2 of the group's median block) floods on its own.
+    Yields ``(component mask, seed mask, level, noise, error^2)``.
+    """
+    for k in np.unique(lab[ring]):
+        comp = lab == k
+        left = comp & ring
+        for _ in range(max_groups):
+            if left.sum() < 3:
+                break
+            vals = q50[left]
+            i = np.flatnonzero(left.ravel())[np.argsort(vals)[vals.size // 2]]
+            m, sg, e = q50.ravel()[i], sig.ravel()[i], err2.ravel()[i]
+            grp = left & (np.abs(q50 - m) <= step_sigma * np.sqrt(err2 + e)) & (sig <= 2 * sg) & (sig >= 0.5 * sg)
+            if grp.sum() < 3:
+                break
+            yield comp, grp, float(np.median(q50[grp])), float(np.median(sig[grp])), float(np.median(err2[grp]))
+            left &= ~grp
+
+
+def outside_blocks(q50, sig, err2, edge, step_sigma=STEP_SIGMA):
+    """Blocks beyond the exposed area: regions reaching the scan's border, like it and unlike the sky within.
+
+    The flood runs from the scan's outermost ring of blocks, not from the
+    centre: a plate crowded with large images has steps around every one of
+    them, which split the sky into pockets, but none opens a way into a
+    margin. The edge is thickened by a block first (a star on it widens its
+    blocks' spread and can hide the step over a block or two). From the
+    ring, the flood enters only blocks like the ring's (level within
+    ``step_sigma`` errors, noise within a factor 2): a vignetted corner,
+    where the thinned sky comes down to the margin's level, is far noisier
+    than an unexposed margin and stops it. A region so found is an outside
+    only if its seeds are unlike the sky at the scan's centre
+    (:func:`_unlike`) and it differs from the free blocks beside it by a
+    step (``step_sigma`` errors of single blocks' medians) or by a texture
+    :data:`TEXTURE_RATIO` times finer or coarser: a border pocket of sky
+    between bright stars, the whole sky of a scan without a margin, or a
+    vignetted corner (whose sky changes gradually) are not. The edge's own blocks (which straddle the step) and the first block
+    inside go with the outside; the exposed area is then the part of the
+    rest that holds the scan's centre.
     """
     thick = ndimage.binary_dilation(edge, structure=np.ones((3, 3), dtype=bool))
-    lab, n = ndimage.label(~thick)
+    free = ~thick
+    lab, n = ndimage.label(free)
     out = np.zeros(q50.shape, dtype=bool)
     if n == 0:
         return out
-    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
-    border = border[border > 0]
+    ring = np.zeros(q50.shape, dtype=bool)
+    ring[0], ring[-1], ring[:, 0], ring[:, -1] = True, True, True, True
     ci, cj = q50.shape[0] // 2, q50.shape[1] // 2
-    centre = lab[ci, cj]
-    # The sky's blocks: every edge-free block (crowded plates split it into pockets).
-    inner = ~thick
-    for k in border:
-        if k == centre:
+    # The sky at the centre (free blocks of the middle half): a ring group
+    # like it is sky, whatever region it floods.
+    mid = np.zeros(q50.shape, dtype=bool)
+    mid[q50.shape[0] // 4:3 * q50.shape[0] // 4, q50.shape[1] // 4:3 * q50.shape[1] // 4] = True
+    mid &= free
+    if not mid.any():
+        return out
+    m_c, s_c = float(np.median(q50[mid])), float(np.median(sig[mid]))
+    for comp, seed, m_ref, s_ref, e_ref in _ring_groups(lab, ring & free, q50, sig, err2, step_sigma):
+        if not _unlike(m_ref, s_ref, m_c, s_c):
             continue
-        reg = lab == k
-        near_in = ndimage.binary_dilation(reg, iterations=8) & inner & ~reg
+        like = comp & (np.abs(q50 - m_ref) <= step_sigma * np.sqrt(err2 + e_ref))
+        like &= (sig <= 2.0 * s_ref) & (sig >= 0.5 * s_ref)
+        like = ndimage.binary_closing(like, iterations=2, border_value=1) & comp
+        lab2, _ = ndimage.label(like)
+        touch = np.unique(lab2[seed & like])
+        reg = np.isin(lab2, touch[touch > 0])
+        if not reg.any() or reg[ci, cj]:
+            continue
+        near_in = ndimage.binary_dilation(reg, iterations=8) & free & ~reg
         near_reg = ndimage.binary_dilation(near_in, iterations=8) & reg
         if not near_in.any() or not near_reg.any():
             continue
+        # A step between the region and the free blocks beside it, against
+        # single blocks' errors; or, where the sky is too grainy for that, a
+        # texture many times finer or coarser (an unexposed margin beside a
+        # grainy vignetted sky: 12x finer).
         diff = abs(float(np.median(q50[near_reg])) - float(np.median(q50[near_in])))
         err = np.sqrt(float(np.median(err2[near_reg])) + float(np.median(err2[near_in])))
-        if diff > step_sigma * err:
+        s_reg, s_in = float(np.median(sig[near_reg])), float(np.median(sig[near_in]))
+        if diff > step_sigma * err or max(s_reg, s_in) > TEXTURE_RATIO * max(min(s_reg, s_in), 1e-30):
             out |= reg
     if out.any():
         # The thickened band between an outside and the exposed area: its
         # edge blocks and one block beyond them.
         band = ndimage.binary_dilation(out, iterations=3) & ~out
         out |= band & (edge | ndimage.binary_dilation(edge & band))
-        out |= ndimage.binary_dilation(out) & thick & ~inner
+        out |= ndimage.binary_dilation(out) & thick
+        # Where the step was too noisy for single blocks (a grainy sky), no
+        # edge blocks mark it: the block that straddles it goes outside.
+        out = ndimage.binary_dilation(out)
+        # Islands cut off by the outside (a margin's blocks that failed the
+        # likeness, a corner beyond a plate's rounded edge) are outside too.
+        lab3, n3 = ndimage.label(~out)
+        if n3 > 1:
+            keep = lab3[ci, cj] or int(np.argmax(np.bincount(lab3.ravel())[1:])) + 1
+            out = lab3 != keep
     return out
 
 
@@ -194,7 +262,7 @@ def find_footprint(raw, map_fn=map, step_sigma=STEP_SIGMA):
                 sl = [slice(None)] * 2
                 sl[axis] = slice(k, m - lag + k)
                 edge[tuple(sl)] |= step
-    exposed = ~outside_blocks(q50, err2, edge, step_sigma)
+    exposed = ~outside_blocks(q50, sig, err2, edge, step_sigma)
     if (~exposed).mean() < MIN_OUTSIDE_FRACTION:
         exposed[:] = True
     if exposed.all():
