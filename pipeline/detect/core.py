@@ -43,6 +43,8 @@ from scipy.spatial import cKDTree
 from pipeline.detect import artefacts as af
 from pipeline.detect.background import mesh_from_stats, survey
 from pipeline.detect.deblend import _deblend
+from pipeline.detect.disc import DISC_DIP_FRACTION, RIM_FRACTION, disc_components, measure_discs
+from pipeline.detect.footprint import find_footprint
 from pipeline.detect.measure import _measure
 from pipeline.detect.polarity import decide as decide_from_votes
 from pipeline.detect.polarity import vote as vote_polarity
@@ -148,7 +150,11 @@ def _process_tile(ctx, tile, fwhm_px):
     prow, pcol, pval, plab = find_peaks(filtered, idx, lab, comps.keep)
     base = level_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
     noise_f = gain * rms_b[prow // BLOCK, pcol // BLOCK].astype(np.float64)
-    src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma)
+    # Discs (saturated bright stars, tens of px): one source each, not the bumps of their tops.
+    is_disc, vmax, r_half = disc_components(lab, n, np.maximum(filtered.ravel()[idx] - sky_pix, 0.0), fwhm_px)
+    dip_fraction = np.where(is_disc[plab], DISC_DIP_FRACTION, 0.05)
+    src = split_peaks(filtered, prow, pcol, pval, plab, noise_f, base=base, dip_sigma=ctx.dip_sigma,
+                      dip_fraction=dip_fraction)
     del filtered
     gr, gc = src.row + R0, src.col + C0
     own = (gr >= r0) & (gr < r1) & (gc >= c0) & (gc < c1)
@@ -159,10 +165,55 @@ def _process_tile(ctx, tile, fwhm_px):
     meas["n_src_comp"] = n_src_comp[own]
     meas["var_major"] = comps.var_major[li]
     meas["var_minor"] = comps.var_minor[li]
+    meas["comp_area"] = comps.area[li]
     meas["gain"] = np.full(meas["row"].size, gain)
+    _measure_discs(ctx, src, own, (is_disc, vmax, r_half), meas, raw_win, R0, C0, level_b, rms_b, fwhm_px)
     meas = _deblend(ctx, src, own, meas, raw_win, R0, C0, gain, level_b, rms_b, fwhm_px)
     meas["tile_gain"] = np.array([gain])
     return meas
+
+
+def _measure_discs(ctx, src, own, discs, meas, raw_win, R0, C0, level_b, rms_b, fwhm_px):
+    """Discs' main sources: the centre from the disc's edge, the error from its scatter (:mod:`.disc`), in place."""
+    is_disc, vmax, r_half = discs
+    ids = np.flatnonzero(own)
+    # Sources of a disc's component above its rim: discs themselves (a
+    # bright star's disc and a fainter one merged into its wings); a source
+    # whose own half-maximum region is small keeps its Gaussian fit.
+    k = np.flatnonzero(is_disc[src.label[ids]] & (src.value[ids] > RIM_FRACTION * vmax[src.label[ids]]))
+    if k.size == 0:
+        return
+    d = measure_discs(ctx, raw_win, src.row[ids[k]], src.col[ids[k]], level_b, rms_b, fwhm_px, HALO_PX - 4,
+                      r_half[src.label[ids[k]]])
+    ok = d["ok"]
+    k = k[ok]
+    meas["row"][k] = d["row"][ok] + R0
+    meas["col"][k] = d["col"][ok] + C0
+    meas["sx"][k], meas["sy"][k] = d["s_col"][ok], d["s_row"][ok]
+    meas["flux"][k], meas["flux_err"][k] = d["flux"][ok], d["flux_err"][ok]
+    meas["fwhm"][k] = 2.0 * d["radius"][ok]      # the disc's diameter at half its top
+    meas["ell"][k] = d["ell"][ok]
+    meas["fwhm_err"][k] = np.nan
+    meas["ell_err"][k] = np.nan
+    meas["peak"][k] = d["top"][ok]
+    meas["saturated"][k] = True
+    meas["fit_ok"][k] = True
+    meas["disc"][k] = True
+    # Two sources of one component may converge on the same disc (a second
+    # disc merged into the first's wing, or a bump that passed the dip test):
+    # the later ones are duplicates.
+    if k.size > 1:
+        pos = np.column_stack([meas["row"][k], meas["col"][k]])
+        rad = np.maximum(0.25 * d["radius"][ok], 2.0)
+        order = np.argsort(-meas["flux"][k])
+        taken = np.zeros(k.size, dtype=bool)
+        tree = cKDTree(pos)
+        for a in order:
+            if taken[a]:
+                continue
+            near = [b for b in tree.query_ball_point(pos[a], rad[a]) if b != a and not taken[b]]
+            taken[near] = True
+            meas["duplicate"][k[near]] = True
 
 
 def _concat(parts):
@@ -192,7 +243,7 @@ def _pilot_tiles(tiles, shape, n_pilot=N_PILOT):
 def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, threshold_sigma=5.0, scale="auto",
                  fwhm_px=None, box_px=64, min_area=2, edge_margin_px=None, dip_sigma=4.0,
                  sharp_ratio=0.75, max_ellipticity=0.5, tile_px=DEFAULT_TILE_PX, workers=None,
-                 verbose=False, progress=None):
+                 exposed_area=True, verbose=False, progress=None):
     """Detect and measure the star images of a scanned plate.
 
     Parameters
@@ -245,6 +296,11 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         Side of the tile cores, pixels (a halo of 64 px is added).
     workers : int, optional
         Threads over tiles (default: 2, or 1 on a single core).
+    exposed_area : bool
+        Find the exposed format (:mod:`.footprint`: an unexposed margin, the
+        plate's edge or holder are left out): the sky mesh and the polarity
+        vote use only the exposed area, and sources outside it or within a
+        block + 3 FWHM of its boundary are flagged ``OUTSIDE | EDGE``.
     verbose : bool
         Progress on stderr.
     progress : callable, optional
@@ -297,6 +353,11 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     if maybe_density:
         coarse = np.asarray(raw[::max(1, n_rows // 64), ::max(1, n_cols // 64)], dtype=np.float64)
         floor = max(1e-4 * float(np.nanmedian(coarse)), 1e-30)
+        if dtype.kind in "ui":
+            # A count of 0 on an integer scan is "below half a count", not a
+            # density of -log10(1e-4 sky): on the clipped discs of an 8-bit
+            # scan (2-3 counts) zeros were spikes of 2 in density.
+            floor = max(floor, 0.5)
         if dtype.kind in "ui" and dtype.itemsize <= 2:
             lo = int(np.iinfo(dtype).min)
             if lo == 0:
@@ -311,17 +372,25 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
     if n_workers > 1:
         with ThreadPoolExecutor(n_workers) as sp:
             sv = survey(raw, box_px=box_px, max_samples=512, transform=transform, map_fn=sp.map)
+            fp = find_footprint(raw, map_fn=sp.map) if exposed_area else None
     else:
         sv = survey(raw, box_px=box_px, max_samples=512, transform=transform)
+        fp = find_footprint(raw) if exposed_area else None
+    if fp is not None and fp.whole:
+        fp = None
+    excl = fp.box_outside_fraction(*sv.geometry) > 0 if fp is not None else None
+    if say and fp is not None:
+        say(f"exposed area: {100 * (1 - fp.outside_fraction()):.1f} % of the scan "
+            f"(blocks of {fp.block} px); the rest is left out")
     mode_raw, sig_raw = sv.raw[0], sv.raw[1]
     votes, confidence = None, None
     n_hi, n_lo = sv.n_bright, sv.n_dark
     if polarity == "auto":
         # Star-like images vote (one each), not tail pixels: a negative's
         # clear scratches and pinholes fill the bright tail (issue 15).
-        mesh_raw = mesh_from_stats(sv.raw, sv.geometry, (n_rows, n_cols))
+        mesh_raw = mesh_from_stats(sv.raw, sv.geometry, (n_rows, n_cols), exclude=excl)
         votes = vote_polarity(raw, mesh_raw, fwhm_px=float(fwhm_px) if fwhm_px else DEFAULT_FWHM_PX,
-                              k_sigma=float(threshold_sigma))
+                              k_sigma=float(threshold_sigma), footprint=fp)
         del mesh_raw
         if votes["n_bright"] + votes["n_dark"] > 0:
             pol, confidence = decide_from_votes(votes["n_bright"], votes["n_dark"])
@@ -348,15 +417,16 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         # Transmission -> photographic density, where fog is additive, grain
         # has one level and star images keep their shape: D = -log10(counts)
         # (the scanner's unknown full scale is a constant the sky absorbs).
-        mesh = mesh_from_stats(sv.transformed, sv.geometry, (n_rows, n_cols))
+        mesh = mesh_from_stats(sv.transformed, sv.geometry, (n_rows, n_cols), exclude=excl)
     else:
         mode, sig, kept, skew = sv.raw
-        mesh = mesh_from_stats((sign * mode, sig, kept, sign * skew), sv.geometry, (n_rows, n_cols))
+        mesh = mesh_from_stats((sign * mode, sig, kept, sign * skew), sv.geometry, (n_rows, n_cols),
+                               exclude=excl)
         lut = None
     del sv
     ctx = _Context(raw=raw, sign=sign, density=density, floor=floor, lut=lut, mesh=mesh,
                    sat_level=sat_level, threshold_sigma=float(threshold_sigma), min_area=int(min_area),
-                   dip_sigma=float(dip_sigma), fill=float(np.median(mesh.level)))
+                   dip_sigma=float(dip_sigma), fill=float(np.median(mesh.level)), footprint=fp)
     if say:
         say(f"background mesh {mesh.level.shape[0]}x{mesh.level.shape[1]} boxes of {box_px} px "
             f"({'density' if density else 'linear'} scale), sky {np.median(mesh.level):.4g}, "
@@ -422,6 +492,7 @@ def detect_stars(image, *, pixsize_um, polarity="auto", saturation=None, thresho
         "filtered_noise_gain": gain,
         "sky_level": float(np.median(mesh.level)), "sky_noise": mesh.global_rms,
         "saturation": sat_level, "background_box_px": int(box_px),
+        "exposed_fraction": 1.0 if fp is None else round(1.0 - fp.outside_fraction(), 4),
         "tiles": len(tiles), "tile_px": int(tile_px), "workers": n_workers,
         "flag_bits": dict(af.FLAG_BITS),
         "frame": "x_mm = (col - (NAXIS1-1)/2) * PIXSIZE1/1000; y_mm = (row - (NAXIS2-1)/2) * PIXSIZE2/1000",
