@@ -41,9 +41,15 @@ def test_margin_scan_keeps_almost_only_stars(margin_scan):
     d, _ = cKDTree(np.c_[true["stars"]["col"], true["stars"]["row"]]).query(np.c_[kept["col"], kept["row"]])
     spurious = float(np.mean(d > MATCH_PX))
     assert spurious <= MAX_SPURIOUS, (spurious, len(kept))
-    # and the brightest, where identification starts, are stars
+    # and the brightest, where identification starts, are stars, or dust the truth lists (a speck as dark as
+    # a star and as round: no detector tells it from one by its image)
     bright = np.argsort(-np.asarray(kept["flux"], float))[:50]
-    assert np.sum(d[bright] > MATCH_PX) <= 1, np.sort(d[bright])[-5:]
+    art = true["image"]["artefacts"]
+    dust = np.array([[a["col"], a["row"], a["size_um"] / true["image"]["pixsize_um"]] for a in art
+                     if a["kind"] == "dust"])
+    for k in bright[d[bright] > MATCH_PX]:
+        gap = np.hypot(dust[:, 0] - kept["col"][k], dust[:, 1] - kept["row"][k]) - dust[:, 2]
+        assert gap.min() <= MATCH_PX, (kept["col"][k], kept["row"][k])
 
 
 def test_margin_scan_sky_errors_honest(margin_scan):
@@ -55,3 +61,10 @@ def test_margin_scan_sky_errors_honest(margin_scan):
     z = np.r_[dra * 3600 / t["sigma_ra_cosdec"], (t["dec_deg"] - t["cat_dec_deg"]) * 3600 / t["sigma_dec"]]
     rms = float(np.sqrt(np.mean(z**2)))
     assert 0.8 <= rms <= 1.25, rms
+
+
+def test_margin_scan_table_described(margin_scan):
+    folder, _, _ = margin_scan
+    t = Table.read(folder / "stars.ecsv")
+    assert [c for c in t.colnames if not t[c].description] == []
+    assert t.meta["PLATE"] == "P001" and t.meta["CAMERA"] == "CORPUS-B"
