@@ -25,6 +25,7 @@ def scan_dashes(plate, camera):
     from pipeline.errors import PlateError
     from pipeline.trails.assign import (assign_openings, flux_outliers, group_dashes, local_length,
                                         renumber_trails)
+    from pipeline.trails import rows
     from pipeline.trails.dashes import detect_dashes
 
     meta = plate.meta
@@ -33,13 +34,19 @@ def scan_dashes(plate, camera):
                                       "or a SHUTTER binary-table HDU)")
     if len(meta.shutter_s) < 3:
         raise PlateError(meta.source, "a fixed camera's scan needs at least 3 shutter openings")
-    t = detect_dashes(plate.image, pixsize_um=meta.pixsize_um, polarity=camera.polarity)
+    sh = meta.shutter_s
+    t_mid = sh.mean(axis=1)
+    period = float(np.min(np.diff(t_mid)))
+    open_s = float(np.median(sh[:, 1] - sh[:, 0]))
+    dash_px, trail_px, rate_px_s = rows.limits_px(camera.c_mm, np.asarray(camera.plate_size_mm) / 2,
+                                                  float(np.max(sh[:, 1] - sh[:, 0])), float(sh[-1, 1] - sh[0, 0]),
+                                                  float(meta.pixsize_um[0]))
+    t = detect_dashes(plate.image, pixsize_um=meta.pixsize_um, polarity=camera.polarity,
+                      rows={"t_mid_s": t_mid, "dash_max_px": dash_px, "trail_max_px": trail_px,
+                            "rate_max_px_s": rate_px_s, "open_s": open_s, "period_s": period})
     if len(t) == 0:
         raise PlateError(meta.source, "no dashes detected on the scan")
-    sh = meta.shutter_s
     good = ~(np.asarray(t["artefact"]) | np.asarray(t["edge"]))
-    period = float(np.min(np.diff(sh.mean(axis=1))))
-    open_s = float(np.median(sh[:, 1] - sh[:, 0]))
     trail = np.full(len(t), -1)
     length = np.full(len(t), np.nan)
     length[good] = local_length(t["x_mm"][good], t["y_mm"][good], np.asarray(t["length_um"])[good] / 1000.0)

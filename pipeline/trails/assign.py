@@ -232,7 +232,13 @@ def _alignments(s, t_mid, length, open_s, *, time_tolerance, length_tolerance, s
                     si = sl[order[m]]
                     t_pred = (si - a) / b
                     kn = _nearest(tm, t_pred)
-                    if abs(t_pred - tm[kn]) > tol_s or kn in ks:
+                    # the tolerance widened by the prediction's own error (the dash's and the line's so far,
+                    # 4 sigma, in time): dashes a few per cent of a step apart in precision (closely spaced
+                    # openings) would otherwise fail on the first pair's rough speed
+                    tp = t_pred - tm[k0]
+                    sxx = stt - st * st / n_
+                    grow = 4.0 * sigma_mm * np.sqrt(1.0 + 1.0 / n_ + (tp - st / n_) ** 2 / sxx) / abs(b)
+                    if abs(t_pred - tm[kn]) > tol_s + grow or kn in ks:
                         good = False
                         break
                     ks.append(kn)

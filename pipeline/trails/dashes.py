@@ -54,6 +54,52 @@ def _background(a: np.ndarray, box: int) -> np.ndarray:
     return out
 
 
+def exposed_window(a, min_step_sigma=20.0, guard_px=4):
+    """The exposed format inside an unexposed margin: ((row0, row1), (col0, col1)), the whole scan without one.
+
+    The scan's median profiles along rows and columns (over its central half) are flat over the format; a
+    margin is a plateau at an end that differs from the centre's level by more than ``min_step_sigma``
+    times the profile's scatter. Its border is where the profile crosses half the step, moved ``guard_px``
+    inwards past the blurred edge.
+    """
+    nr, nc = a.shape
+    out = []
+    for axis, n in ((1, nr), (0, nc)):   # the row profile (a median over columns), then the column profile
+        if n < 32:
+            out.append((0, n))
+            continue
+        other = a.shape[1 - axis]
+        mid = slice(other // 4, max(3 * other // 4, other // 4 + 1), max(other // 512, 1))
+        band = a[:, mid] if axis == 1 else a[mid, :]
+        prof = np.nanmedian(band, axis=axis)
+        centre = prof[n // 4: 3 * n // 4]
+        level = np.nanmedian(centre)
+        spread = 1.4826 * np.nanmedian(np.abs(centre - level)) + 1e-12 * max(abs(level), 1.0)
+        lo, hi = 0, n
+        for end in (0, 1):
+            p = prof if end == 0 else prof[::-1]
+            step = np.nanmedian(p[:5]) - level
+            if not abs(step) > min_step_sigma * spread:
+                continue
+            inside = np.flatnonzero(np.abs(p[: n // 4] - level) < abs(step) / 2)
+            if len(inside) == 0:
+                continue
+            cut = min(int(inside[0]) + guard_px, n // 4)
+            lo, hi = (cut, hi) if end == 0 else (lo, n - cut)
+        out.append((lo, hi))
+    return tuple(out)
+
+
+def fill_non_finite(a):
+    """(``a`` with its non-finite pixels set to the median of the others, their mask or None)."""
+    bad = ~np.isfinite(a)
+    if not bad.any():
+        return a, None
+    a = a.copy()
+    a[bad] = np.median(a[~bad]) if (~bad).any() else 0.0
+    return a, bad
+
+
 def _linear_weights(u, n):
     """Linear interpolation at coordinates ``u`` in a grid of ``n`` nodes, clamped to the end nodes (scipy's
     mode 'nearest'): the lower node (int) and the upper node's weight."""
@@ -69,7 +115,7 @@ def _polarity(a: np.ndarray) -> str:
 
 
 def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, min_pixels=5, box=64, grow_px=2,
-                  sigma_floor_um=0.3, min_width_px=0.7, max_length_px=60.0) -> Table:
+                  sigma_floor_um=0.3, min_width_px=0.7, max_length_px=60.0, rows=None) -> Table:
     """Dashes (elongated star images) on a fixed camera's scan.
 
     Parameters
@@ -84,6 +130,11 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     sigma_floor_um : added in quadrature to the centroid errors, um
     min_width_px : narrower images (sigma across, px) are dust: flagged ``artefact``
     max_length_px : longer ones are hairs or scratches: flagged ``artefact``
+    rows : dict, optional
+        ``t_mid_s`` (the openings' middles), ``dash_max_px``, ``trail_max_px``, ``rate_max_px_s``
+        (:func:`pipeline.trails.rows.limits_px`), ``open_s``, ``period_s``: an image longer than a dash
+        can be and no longer than a trail is a row of overlapping dashes, split into its dashes
+        (``pipeline/trails/rows.py``; their rows carry ``row_id``, the image they came from, else -1)
 
     Returns
     -------
@@ -96,6 +147,14 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     a = np.asarray(image, dtype=np.float32)
     if a.ndim != 2:
         raise ValueError(f"expected a 2-D scan, got shape {a.shape}")
+    full_shape = a.shape
+    # the exposed format only: an unexposed margin's level would pull the background near its border, and
+    # decide the polarity by its brightness
+    (r0, r1), (c0, c1) = exposed_window(a)
+    a = a[r0:r1, c0:c1]
+    # a non-finite pixel (a scanner's dropout) would spread through every median and filter: the median
+    # level there, and the images it touches are artefacts
+    a, bad = fill_non_finite(a)
     if polarity == "auto":
         polarity = _polarity(a)
     if polarity not in ("negative", "positive"):
@@ -126,8 +185,9 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     thr = threshold_sigma * noise_sm
     cx, cy, F, mxx, myy, mxy, gxx, gyy, gxy, npix = (np.zeros(m) for _ in range(10))
     edge = np.zeros(m, bool)
+    slices = ndimage.find_objects(lab)
     # one image at a time over its bounding box: memory of the scan's size only for the label image
-    for k, sl in enumerate(ndimage.find_objects(lab)):
+    for k, sl in enumerate(slices):
         if sl is None:
             continue
         own = lab[sl] == k + 1
@@ -147,6 +207,8 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
         npix[k] = own.sum()
         edge[k] = sl[0].start == 0 or sl[1].start == 0 or sl[0].stop == nr or sl[1].stop == nc
     ok = F > 0
+    nonfinite = (ndimage.maximum(bad, lab, np.arange(1, m + 1)).astype(bool) if bad is not None
+                 else np.zeros(m, bool))
     # principal axes
     tr, dt = mxx + myy, np.sqrt(np.maximum((mxx - myy) ** 2 / 4 + mxy**2, 0.0))
     l1, l2 = tr / 2 + dt, np.maximum(tr / 2 - dt, 0.0)
@@ -171,14 +233,87 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     t["width_px"], t["angle_deg"] = width_px, angle
     t["npix"] = npix.astype(np.int64)
     t["edge"] = edge
-    t["artefact"] = (width_px < min_width_px) | (length_px > max_length_px)
-    t = t[ok]
+    t["artefact"] = (width_px < min_width_px) | (length_px > max_length_px) | nonfinite
+    t["row_id"] = np.full(len(t), -1)
+    if rows is not None:
+        t = _split_rows(t, ok, ~nonfinite, sig, lab, slices, noise, rows, px, py, sigma_floor_um, min_width_px,
+                        (nr, nc))
+    else:
+        t = t[ok]
+    # back to the whole scan's pixels and plate frame
+    t["col"] += c0
+    t["row"] += r0
+    t["x_mm"] = (t["col"] - (full_shape[1] - 1) / 2.0) * px / 1000.0
+    t["y_mm"] = (t["row"] - (full_shape[0] - 1) / 2.0) * py / 1000.0
     for col, unit in (("x_mm", "mm"), ("y_mm", "mm"), ("sigma_x_um", "um"), ("sigma_y_um", "um"),
                       ("length_um", "um"), ("width_px", "pix"), ("angle_deg", "deg")):
         t[col].unit = unit
     t.meta["polarity"] = polarity
     t.meta["noise_per_pixel"] = float(noise)
     return t
+
+
+def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min_width_px, shape):
+    """The table with every row of overlapping dashes replaced by its dashes (``rows.py``)."""
+    from pipeline.trails import rows as R
+
+    length_px = np.asarray(t["length_um"]) / np.hypot(px * np.cos(np.radians(t["angle_deg"])),
+                                                      py * np.sin(np.radians(t["angle_deg"])))
+    # longer than one dash can be (with the noise of its moments), no longer than a whole trail
+    is_row = (ok & may & (length_px > 1.5 * rows["dash_max_px"] + 1.0) & (length_px < 1.1 * rows["trail_max_px"] + 3.0)
+              & (np.asarray(t["width_px"]) >= min_width_px))
+    t["artefact"] |= length_px >= 1.1 * rows["trail_max_px"] + 3.0   # longer than any trail: a hair, a scratch
+    t["artefact"] &= ~is_row
+    out = [t[ok & ~is_row]]
+    nr, nc = shape
+    dash_len_um = lambda speed_px_s, th: (speed_px_s * rows["open_s"]  # noqa: E731
+                                          * np.hypot(px * np.cos(th), py * np.sin(th)))
+    geom, fits = [], []
+    for k in np.flatnonzero(is_row):   # step 1 for every row: the runs of openings that fit its light
+        sl = slices[k]
+        box = tuple(slice(max(s.start - 1, 0), min(s.stop + 1, n)) for s, n in zip(sl, (nr, nc)))
+        own = lab[box] == k + 1
+        r, c = np.nonzero(own)
+        th = np.radians(float(t["angle_deg"][k]))
+        x0, y0 = float(t["col"][k]) - box[1].start, float(t["row"][k]) - box[0].start
+        s_px = (c - x0) * np.cos(th) + (r - y0) * np.sin(th)
+        geom.append((k, box, own, th, x0, y0))
+        fits.append(R.run_fits(s_px, np.clip(sig[box], 0.0, None)[r, c], float(t["width_px"][k]),
+                               rows["t_mid_s"], rows["rate_max_px_s"]))
+    pick = R.choose_runs(fits, np.c_[np.asarray(t["col"])[is_row], np.asarray(t["row"])[is_row]])
+    for (k, box, own, th, x0, y0), f, j in zip(geom, fits, pick):
+        fit = None
+        if j >= 0:
+            places = f[0][j][np.isfinite(f[0][j])]
+            fit = R.fit_row(sig[box], own, np.c_[x0 + places * np.cos(th), y0 + places * np.sin(th)],
+                            float(t["width_px"][k]), noise)
+        if fit is None:   # no run of dashes fits: one image, left out as an artefact
+            one = t[k:k + 1]
+            one["artefact"] = True
+            out.append(one)
+            continue
+        p, amp, wd, C = fit
+        n = len(p)
+        d = Table()
+        d["col"], d["row"] = p[:, 0] + box[1].start, p[:, 1] + box[0].start
+        d["x_mm"] = (d["col"] - (nc - 1) / 2.0) * px / 1000.0
+        d["y_mm"] = (d["row"] - (nr - 1) / 2.0) * py / 1000.0
+        d["flux"] = amp * 2 * np.pi * wd**2
+        vx, vy = C[:, 0, 0] * px**2 + floor_um**2, C[:, 1, 1] * py**2 + floor_um**2
+        d["sigma_x_um"], d["sigma_y_um"] = np.sqrt(vx), np.sqrt(vy)
+        d["corr_xy"] = C[:, 0, 1] * px * py / np.sqrt(vx * vy)
+        # a dash's length: the motion over one opening at the row's speed (from the spacing of its dashes)
+        sp = np.median(np.hypot(*np.diff(p, axis=0).T)) if n > 1 else 0.0
+        d["length_um"] = np.full(n, float(dash_len_um(sp / rows["period_s"], th)))
+        d["width_px"] = np.full(n, wd)
+        d["angle_deg"] = np.full(n, float(t["angle_deg"][k]))
+        d["npix"] = np.full(n, int(own.sum() // n), np.int64)
+        d["edge"] = np.full(n, bool(t["edge"][k]))
+        d["artefact"] = np.zeros(n, bool)
+        d["row_id"] = np.full(n, int(k))
+        out.append(d)
+    from astropy.table import vstack
+    return vstack(out, metadata_conflicts="silent")
 
 
 def _empty() -> Table:
@@ -188,4 +323,5 @@ def _empty() -> Table:
     t["npix"] = np.zeros(0, np.int64)
     t["edge"] = np.zeros(0, bool)
     t["artefact"] = np.zeros(0, bool)
+    t["row_id"] = np.zeros(0, np.int64)
     return t
