@@ -18,7 +18,10 @@ doubt. This pass
 A dash is matched when its nearest prediction lies within ``k_sigma`` of its
 error (the dash's centroid error and the plate's residual scatter in
 quadrature) and the second nearest is more than ``separation`` times that
-tolerance away; one dash per prediction (mutual nearest). Two stars whose
+tolerance away (1.5: 7.5 sigma, a distance no dash strays from its own
+prediction; openings closer than a few tolerances, 36 um apart on a 100 mm
+camera's plate chopped every 5 s, must still be told apart); one dash per
+prediction (mutual nearest). Two stars whose
 predictions coincide leave their dash out: it is a blend.
 """
 from __future__ import annotations
@@ -62,13 +65,20 @@ def predict_dashes(fit, field, epoch, t_mid_s, site, weather, half_mm, min_alt_d
     return Predicted(np.concatenate(star), np.concatenate(opening), np.concatenate(xy))
 
 
-def match_dashes(xy_mm, tol_mm, pred: Predicted, *, separation=4.0):
-    """Each dash's (star, opening) from the predictions, or (-1, -1).
+DISPUTED = -2   # match_dashes' star of a dash the model does not place though it lies among its predictions
+
+
+def match_dashes(xy_mm, tol_mm, pred: Predicted, *, separation=1.5, dispute=3.0):
+    """Each dash's (star, opening) from the predictions, or (-1, -1); (``DISPUTED``, -1) for a dash within
+    ``dispute`` tolerances of a prediction that is matched to none: it lies on an identified star's trail
+    where the model puts no dash of it (a misplaced dash of a blended row, a dust speck on the trail), so
+    the geometry's opening for it is not to be trusted either.
 
     Parameters
     ----------
     xy_mm : (N, 2) dashes;  tol_mm : (N,) or scalar, the largest distance to a prediction, mm
     pred : the predictions;  separation : the second nearest prediction must lie this many tolerances away
+    dispute : nearer than this many tolerances to a prediction and not matched: disputed
 
     Returns
     -------
@@ -92,26 +102,34 @@ def match_dashes(xy_mm, tol_mm, pred: Predicted, *, separation=4.0):
     sel = np.flatnonzero(ok)[mine]
     star[sel] = pred.star[j[sel, 0]]
     opening[sel] = pred.opening[j[sel, 0]]
+    star[(star < 0) & (dist <= dispute * tol)] = DISPUTED
     return star, opening, dist
 
 
 def reconcile(geo_opening, geo_status, star, opening):
     """The final opening and status of every dash, and the counts of what the model changed.
 
-    A model match decides (its opening replaces the geometry's); without one, the geometric assignment
-    stands. Returns opening (N,), status (N,) and counts {"confirmed", "corrected", "recovered"}.
+    A model match decides (its opening replaces the geometry's); a dash the model disputes (``DISPUTED``)
+    is left out (status "disputed", opening -1); elsewhere (no prediction near: a star the catalogue lacks)
+    the geometric assignment stands. Returns opening (N,), status (N,) and counts {"confirmed", "corrected",
+    "recovered", "disputed"} (disputed: of the geometry's assigned dashes).
     """
     geo = np.asarray(geo_opening)
+    star = np.asarray(star)
     status = np.array(geo_status, dtype=object)
     out = geo.copy()
     m = star >= 0
     confirmed = m & (geo >= 0) & (geo == opening)
     corrected = m & (geo >= 0) & (geo != opening)
     recovered = m & (geo < 0)
+    disputed = star == DISPUTED
     out[m] = opening[m]
     status[m] = "assigned"
+    out[disputed] = -1
+    status[disputed] = "disputed"
     return out, status.astype(str), {"confirmed": int(confirmed.sum()), "corrected": int(corrected.sum()),
-                                     "recovered": int(recovered.sum())}
+                                     "recovered": int(recovered.sum()),
+                                     "disputed": int((disputed & (geo >= 0)).sum())}
 
 
 def trails_by_star(trail, star):

@@ -287,7 +287,9 @@ def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min
             places = f[0][j][np.isfinite(f[0][j])]
             fit = R.fit_row(sig[box], own, np.c_[x0 + places * np.cos(th), y0 + places * np.sin(th)],
                             float(t["width_px"][k]), noise)
-        if fit is None:   # no run of dashes fits: one image, left out as an artefact
+        # no run of dashes fits, or its dashes are narrower than a star's image (dust, a scratch): one
+        # image, left out as an artefact
+        if fit is None or fit[2] < min_width_px:
             one = t[k:k + 1]
             one["artefact"] = True
             out.append(one)
