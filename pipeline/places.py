@@ -31,6 +31,7 @@ import numpy as np
 from astropy.time import Time
 
 import pipeline  # noqa: F401  (its IERS settings: no downloads)
+from pipeline.errors import PipelineError
 from astropy.utils import iers
 
 _MAS2RAD = np.pi / (180.0 * 3600.0 * 1000.0)
@@ -180,10 +181,24 @@ def enu_to_azalt(enu) -> tuple[np.ndarray, np.ndarray]:
     return az, alt
 
 
+class EpochError(PipelineError):
+    """A non-finite epoch (a NaN ``t_s``): no place can be computed at it (ERFA would return year -4713)."""
+
+
+def check_epochs(t: Time, what: str = "row") -> None:
+    """Raise EpochError naming the first ``what`` (row, image, dash) whose epoch is not a finite time."""
+    jd = np.atleast_1d(np.asarray(t.jd1, float) + np.asarray(t.jd2, float))
+    bad = np.flatnonzero(~np.isfinite(jd))
+    if len(bad):
+        raise EpochError(f"{len(bad)} of {len(jd)} epochs are not finite times (the first: {what} {int(bad[0])}): "
+                         f"no observed place can be computed at them")
+
+
 def _as_time(epoch_utc) -> Time:
     t = epoch_utc if isinstance(epoch_utc, Time) else Time(epoch_utc, scale="utc")
     if not t.isscalar:
         raise ValueError("epoch_utc must be a single time")
+    check_epochs(t, "epoch")
     return t
 
 
@@ -378,6 +393,7 @@ def observed_places_at(cat, star_index, epochs_utc, site: Site, weather: Weather
         t = Time(np.full(len(idx), t.jd1), np.full(len(idx), t.jd2), format="jd", scale="utc")
     if t.shape != idx.shape:
         raise ValueError(f"{len(idx)} star indices but epochs of shape {t.shape}")
+    check_epochs(t, "row")
     sub = cat.subset(idx)
     if len(idx) == 0:
         z = np.zeros(0)

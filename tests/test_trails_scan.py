@@ -161,16 +161,17 @@ def test_the_adjusted_plate_places_each_dash_on_one_star_and_opening(rng=np.rand
     dashes = np.r_[xy0[1:] + rng.normal(0, 0.002, (4, 2)), xy1[:3] + rng.normal(0, 0.002, (3, 2)),
                    [[0.0015, 0.0]], [[3.0, 3.0]]]
     star, opening, dist = match_dashes(dashes, 0.012, pred)
-    assert star.tolist() == [0, 0, 0, 0, 1, 1, 1, -1, -1]
+    # the blend lies among the predictions and is placed on none: disputed (-2); the far dash: no star (-1)
+    assert star.tolist() == [0, 0, 0, 0, 1, 1, 1, -2, -1]
     assert opening.tolist() == [1, 2, 3, 4, 0, 1, 2, -1, -1]
     assert np.isfinite(dist[:8]).all() and dist[7] < 0.002
-    # the geometry had star 0's trail one opening late, and star 1's dashes left out
-    geo = np.array([2, 3, 4, -1, -1, -1, -1, -1, 5])
-    out, status, counts = reconcile(geo, np.array(["assigned"] * 3 + ["ambiguous"] * 5 + ["assigned"]), star,
+    # the geometry had star 0's trail one opening late, star 1's dashes left out and the blend at opening 3
+    geo = np.array([2, 3, 4, -1, -1, -1, -1, 3, 5])
+    out, status, counts = reconcile(geo, np.array(["assigned"] * 3 + ["ambiguous"] * 4 + ["assigned"] * 2), star,
                                     opening)
     assert out.tolist() == [1, 2, 3, 4, 0, 1, 2, -1, 5]
-    assert counts == {"confirmed": 0, "corrected": 3, "recovered": 4}
-    assert status.tolist() == ["assigned"] * 7 + ["ambiguous", "assigned"]
+    assert counts == {"confirmed": 0, "corrected": 3, "recovered": 4, "disputed": 1}
+    assert status.tolist() == ["assigned"] * 7 + ["disputed", "assigned"]
     assert trails_by_star(np.array([7, 7, 7, -1, -1, -1, 3, -1, 9]), star).tolist() == [7, 7, 7, 7, 3, 3, 3, -1, 9]
     # the geometry chained both stars' dashes into trail 7: star 0 (4 dashes) keeps it, star 1 gets a new one
     assert trails_by_star(np.array([7, 7, 7, 7, 7, 7, 7, 7, 9]), star).tolist() == [7, 7, 7, 7, 10, 10, 10, 7, 9]
@@ -320,5 +321,6 @@ def test_every_dash_says_what_gave_its_opening(scan):
     stars = Table.read(scan / "out" / "tts-001" / "stars.ecsv")
     by = stars["opening_by"]
     assert not np.any(getattr(by, "mask", False))
-    assert set(np.asarray(by).tolist()) == {"model", "trail", "none"}
+    # (no "trail" here: every star of this scan is in the catalogue, so the model places or disputes every dash)
+    assert {"model", "none"} <= set(np.asarray(by).tolist()) <= {"model", "trail", "none"}
     assert np.all((np.asarray(by) == "none") == (np.asarray(stars["opening"]) < 0))

@@ -14,6 +14,9 @@ any plate; only each image's observed direction is computed at its own epoch
 """
 
 
+MIN_TRAILS = 6   # fewer trails with their openings told than an identification needs points
+
+
 def scan_dashes(plate, camera):
     """The dashes of a fixed camera's scan as a star table with ``t_s``, ``trail``, ``opening``.
 
@@ -23,6 +26,7 @@ def scan_dashes(plate, camera):
     import numpy as np
 
     from pipeline.errors import PlateError
+    from pipeline.guards import check_scan_values
     from pipeline.trails.assign import (assign_openings, flux_outliers, group_dashes, local_length,
                                         renumber_trails)
     from pipeline.trails import rows
@@ -41,6 +45,7 @@ def scan_dashes(plate, camera):
     dash_px, trail_px, rate_px_s = rows.limits_px(camera.c_mm, np.asarray(camera.plate_size_mm) / 2,
                                                   float(np.max(sh[:, 1] - sh[:, 0])), float(sh[-1, 1] - sh[0, 0]),
                                                   float(meta.pixsize_um[0]))
+    check_scan_values(plate.image, meta.source)
     t = detect_dashes(plate.image, pixsize_um=meta.pixsize_um, polarity=camera.polarity,
                       rows={"t_mid_s": t_mid, "dash_max_px": dash_px, "trail_max_px": trail_px,
                             "rate_max_px_s": rate_px_s, "open_s": open_s, "period_s": period})
@@ -72,4 +77,13 @@ def scan_dashes(plate, camera):
     t["t_s"] = a.t_s
     t["assignment"] = a.status
     t["left_out"] = a.status != "assigned"
+    n_trails = len(np.unique(a.trail[a.status == "assigned"]))
+    if n_trails < MIN_TRAILS:
+        # too little to identify: say why here, not as an epoch of NaN (or an identification of nothing) later
+        counts = ", ".join(f"{v} {k}" for k, v in sorted(a.counts().items()))
+        n_art = int(np.sum(np.asarray(t["artefact"])))
+        raise PlateError(meta.source, f"{'no dash' if n_trails == 0 else f'the dashes of only {n_trails} trails'} "
+                                      f"could be given their shutter openings ({len(t)} images, {n_art} of them "
+                                      f"artefacts; dashes: {counts}): does the shutter list match the scan? it "
+                                      f"gives openings of {open_s:g} s every {period:g} s")
     return t

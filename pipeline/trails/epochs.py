@@ -96,6 +96,18 @@ def opening_index(t_s, shutter_s=None) -> np.ndarray:
     return np.argmin(np.abs(t[:, None] - mid[None, :]), axis=1).astype(np.int64)
 
 
+def check_image_epochs(t_s) -> None:
+    """Raise IdentificationError when there is no image, or an image's epoch is not finite: before any place
+    is computed (a NaN epoch is ERFA's year -4713, and every place at it NaN)."""
+    t_s = np.asarray(t_s, float)
+    if len(t_s) == 0:
+        raise identify.IdentificationError("no image with an epoch (t_s) to identify: every image was left out")
+    bad = np.flatnonzero(~np.isfinite(t_s))
+    if len(bad):
+        raise identify.IdentificationError(f"{len(bad)} of {len(t_s)} usable images have no finite epoch t_s "
+                                           f"(the first: image {int(bad[0])}, t_s = {t_s[bad[0]]})")
+
+
 def reference_points(xy_mm, t_s, trail, flux):
     """The points identified at one epoch (see the module docstring).
 
@@ -106,6 +118,7 @@ def reference_points(xy_mm, t_s, trail, flux):
     """
     t_s = np.asarray(t_s, float)
     xy = np.asarray(xy_mm, float)
+    check_image_epochs(t_s)
     if trail is not None:
         t_ref = reference_epoch_s(t_s)
         _, pts, pflux, _ = trail_points(xy[:, 0], xy[:, 1], t_s, trail, t_ref, flux)
