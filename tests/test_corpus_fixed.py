@@ -132,13 +132,18 @@ def _crop(a, rows=slice(700, 1300), cols=slice(700, 1300)):
     return np.asarray(a, np.float32)[rows, cols]
 
 
-def test_a_shutter_that_disagrees_with_the_dashes_is_one_line_naming_the_file(tmp_path):
+@pytest.mark.parametrize("period_s, message", [
+    # every 2.5 s: the dashes, 1.8 px apart, would move faster than any star can
+    (2.5, r"(no dash|the dashes of only [0-9]+ trails) could be given their shutter openings .* openings of 0.5 s "
+          r"every 2.5 s"),
+    # every 10 s: slower than any star of this field (the axis at declination 20 deg)
+    (10.0, r"the trails move 3.4. um/s on the plate .* stars 4.7. to 9.4. um/s .* every 10 s\) does not match")])
+def test_a_shutter_that_disagrees_with_the_dashes_is_one_line_naming_the_file(tmp_path, period_s, message):
     from pipeline.trails import scan_dashes
-    # openings every 2.5 s: the dashes, 1.8 px apart, would move faster than any star can
-    sh = np.c_[np.arange(19) * 2.5, np.arange(19) * 2.5 + 0.5]
+    k = np.r_[np.arange(7), np.arange(8, 20)]         # the corpus's sequence, its eighth opening skipped
+    sh = np.c_[k * period_s, k * period_s + 0.5]
     path = _plain_fits(tmp_path / "P001.fits", image=_crop, shutter=sh)
-    with pytest.raises(PlateError, match=r"P001.fits: (no dash|the dashes of only [0-9]+ trails) could be given "
-                                         r"their shutter openings .* openings of 0.5 s every 2.5 s") as err:
+    with pytest.raises(PlateError, match="P001.fits: " + message) as err:
         scan_dashes(read_plate(path), load_camera(str(CAMERA_B)))
     assert "\n" not in str(err.value)
 

@@ -86,4 +86,53 @@ def scan_dashes(plate, camera):
                                       f"could be given their shutter openings ({len(t)} images, {n_art} of them "
                                       f"artefacts; dashes: {counts}): does the shutter list match the scan? it "
                                       f"gives openings of {open_s:g} s every {period:g} s")
+    _check_speed(meta, camera, a, open_s, period)
     return t
+
+
+def _check_speed(meta, camera, a, open_s, period_s):
+    """PlateError when the trails' speed on the plate (from the shutter's times) is not the diurnal motion's
+    anywhere in the field of the approximate axis: the shutter list's times do not match the scan.
+
+    A star at declination ``d`` moves at ``c Omega cos d`` (times the projection's scale, 1 to
+    ``1 + r^2/c^2``); over the format the declination spans the axis' +- the half-diagonal's angle. The
+    trails' median speed must lie inside that span (with a 20 % allowance); a shutter list whose times are
+    off by a factor (its period not the scan's) puts it outside.
+    """
+    import numpy as np
+
+    from pipeline.errors import PlateError
+    from pipeline.trails.rows import OMEGA_RAD_S
+
+    dec = _axis_declination_deg(meta)
+    v = np.hypot(a.velocity_mm_s[:, 0], a.velocity_mm_s[:, 1])
+    v = v[np.isfinite(v)]
+    if dec is None or len(v) == 0:
+        return
+    half = np.asarray(camera.plate_size_mm, float) / 2
+    r2 = float(np.sum(half**2))
+    reach = np.degrees(np.arctan(np.sqrt(r2) / camera.c_mm))
+    lo_dec, hi_dec = abs(dec) - reach, abs(dec) + reach
+    cos_max = 1.0 if lo_dec <= 0 else np.cos(np.radians(lo_dec))
+    cos_min = max(np.cos(np.radians(min(hi_dec, 90.0))), 0.0)
+    rate = camera.c_mm * OMEGA_RAD_S     # mm/s at the equator, on the axis
+    slow, fast = rate * cos_min * 0.8, rate * cos_max * (1 + r2 / camera.c_mm**2) * 1.2
+    got = float(np.median(v))
+    if not slow <= got <= fast:
+        raise PlateError(meta.source, f"the trails move {got * 1000:.2f} um/s on the plate by the shutter's times, "
+                                      f"where the sky's turning moves stars {slow * 1000:.2f} to {fast * 1000:.2f} "
+                                      f"um/s in this field (axis at declination {dec:.1f} deg): the shutter list "
+                                      f"(openings of {open_s:g} s every {period_s:g} s) does not match the scan")
+
+
+def _axis_declination_deg(meta):
+    """The approximate axis' declination, deg (from RA/DEC, or OBJCTAZ/OBJCTALT and the site's latitude,
+    refraction neglected), or None."""
+    import numpy as np
+
+    if getattr(meta, "dec_deg", None) is not None:
+        return float(meta.dec_deg)
+    if getattr(meta, "axis_az_deg", None) is None or getattr(meta, "lat_deg", None) is None:
+        return None
+    lat, az, alt = np.radians([meta.lat_deg, meta.axis_az_deg, meta.axis_alt_deg])
+    return float(np.degrees(np.arcsin(np.sin(lat) * np.sin(alt) + np.cos(lat) * np.cos(alt) * np.cos(az))))
