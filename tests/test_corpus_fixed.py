@@ -76,7 +76,7 @@ def reduced(tmp_path_factory):
 def test_every_assigned_dash_has_its_true_opening_and_star(reduced):
     truth = _truth()
     s = truth["stars"]
-    t = reduced.table
+    t = reduced.stars
     assigned = np.asarray(t["assignment"]) == "assigned"
     d, k = cKDTree(np.c_[s["col"], s["row"]]).query(np.c_[np.asarray(t["col"], float), np.asarray(t["row"], float)])
     d, k = d[assigned], k[assigned]
