@@ -161,9 +161,10 @@ def test_the_adjusted_plate_places_each_dash_on_one_star_and_opening(rng=np.rand
     dashes = np.r_[xy0[1:] + rng.normal(0, 0.002, (4, 2)), xy1[:3] + rng.normal(0, 0.002, (3, 2)),
                    [[0.0015, 0.0]], [[3.0, 3.0]]]
     star, opening, dist = match_dashes(dashes, 0.012, pred)
-    # the blend lies among the predictions and is placed on none: disputed (-2); the far dash: no star (-1)
+    # the blend lies among the predictions and is placed on none: disputed (-2, with the nearest one's opening:
+    # star 0's opening 0 or star 1's opening 4, 1.5 um either way); the far dash: no star (-1)
     assert star.tolist() == [0, 0, 0, 0, 1, 1, 1, -2, -1]
-    assert opening.tolist() == [1, 2, 3, 4, 0, 1, 2, -1, -1]
+    assert opening.tolist()[:7] + opening.tolist()[8:] == [1, 2, 3, 4, 0, 1, 2, -1] and opening[7] in (0, 4)
     assert np.isfinite(dist[:8]).all() and dist[7] < 0.002
     # the geometry had star 0's trail one opening late, star 1's dashes left out and the blend at opening 3
     geo = np.array([2, 3, 4, -1, -1, -1, -1, 3, 5])
@@ -172,6 +173,11 @@ def test_the_adjusted_plate_places_each_dash_on_one_star_and_opening(rng=np.rand
     assert out.tolist() == [1, 2, 3, 4, 0, 1, 2, -1, 5]
     assert counts == {"confirmed": 0, "corrected": 3, "recovered": 4, "disputed": 1}
     assert status.tolist() == ["assigned"] * 7 + ["disputed", "assigned"]
+    # had the geometry given the blend the nearest prediction's opening, it would keep it
+    geo[7] = opening[7]
+    out, status, counts = reconcile(geo, np.array(["assigned"] * 3 + ["ambiguous"] * 4 + ["assigned"] * 2), star,
+                                    opening)
+    assert out[7] == opening[7] and status[7] == "assigned" and counts["disputed"] == 0
     assert trails_by_star(np.array([7, 7, 7, -1, -1, -1, 3, -1, 9]), star).tolist() == [7, 7, 7, 7, 3, 3, 3, -1, 9]
     # the geometry chained both stars' dashes into trail 7: star 0 (4 dashes) keeps it, star 1 gets a new one
     assert trails_by_star(np.array([7, 7, 7, 7, 7, 7, 7, 7, 9]), star).tolist() == [7, 7, 7, 7, 10, 10, 10, 7, 9]

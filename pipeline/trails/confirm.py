@@ -69,10 +69,11 @@ DISPUTED = -2   # match_dashes' star of a dash the model does not place though i
 
 
 def match_dashes(xy_mm, tol_mm, pred: Predicted, *, separation=1.5, dispute=3.0):
-    """Each dash's (star, opening) from the predictions, or (-1, -1); (``DISPUTED``, -1) for a dash within
-    ``dispute`` tolerances of a prediction that is matched to none: it lies on an identified star's trail
-    where the model puts no dash of it (a misplaced dash of a blended row, a dust speck on the trail), so
-    the geometry's opening for it is not to be trusted either.
+    """Each dash's (star, opening) from the predictions, or (-1, -1); (``DISPUTED``, the nearest prediction's
+    opening) for a dash within ``dispute`` tolerances of a prediction that is matched to none: it lies on an
+    identified star's trail where the model does not place it for sure (a misplaced dash of a blended row,
+    a dust speck on the trail, a wide error), so a geometric opening other than that one is not to be
+    trusted.
 
     Parameters
     ----------
@@ -102,17 +103,20 @@ def match_dashes(xy_mm, tol_mm, pred: Predicted, *, separation=1.5, dispute=3.0)
     sel = np.flatnonzero(ok)[mine]
     star[sel] = pred.star[j[sel, 0]]
     opening[sel] = pred.opening[j[sel, 0]]
-    star[(star < 0) & (dist <= dispute * tol)] = DISPUTED
+    near = (star < 0) & (dist <= dispute * tol)
+    star[near] = DISPUTED
+    opening[near] = pred.opening[j[near, 0]]
     return star, opening, dist
 
 
 def reconcile(geo_opening, geo_status, star, opening):
     """The final opening and status of every dash, and the counts of what the model changed.
 
-    A model match decides (its opening replaces the geometry's); a dash the model disputes (``DISPUTED``)
-    is left out (status "disputed", opening -1); elsewhere (no prediction near: a star the catalogue lacks)
-    the geometric assignment stands. Returns opening (N,), status (N,) and counts {"confirmed", "corrected",
-    "recovered", "disputed"} (disputed: of the geometry's assigned dashes).
+    A model match decides (its opening replaces the geometry's); a dash the model disputes (``DISPUTED``:
+    near a prediction, matched to none) keeps a geometric opening that is the nearest prediction's, and is
+    left out otherwise (status "disputed", opening -1); elsewhere (no prediction near: a star the catalogue
+    lacks) the geometric assignment stands. Returns opening (N,), status (N,) and counts {"confirmed",
+    "corrected", "recovered", "disputed"} (disputed: of the geometry's assigned dashes).
     """
     geo = np.asarray(geo_opening)
     star = np.asarray(star)
@@ -122,7 +126,7 @@ def reconcile(geo_opening, geo_status, star, opening):
     confirmed = m & (geo >= 0) & (geo == opening)
     corrected = m & (geo >= 0) & (geo != opening)
     recovered = m & (geo < 0)
-    disputed = star == DISPUTED
+    disputed = (star == DISPUTED) & (geo != opening)
     out[m] = opening[m]
     status[m] = "assigned"
     out[disputed] = -1
