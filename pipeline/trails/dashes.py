@@ -237,7 +237,7 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     t["row_id"] = np.full(len(t), -1)
     if rows is not None:
         t = _split_rows(t, ok, ~nonfinite, sig, lab, slices, noise, rows, px, py, sigma_floor_um, min_width_px,
-                        (nr, nc))
+                        max_length_px, (nr, nc))
     else:
         t = t[ok]
     # back to the whole scan's pixels and plate frame
@@ -253,17 +253,22 @@ def detect_dashes(image, *, pixsize_um, polarity="auto", threshold_sigma=5.0, mi
     return t
 
 
-def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min_width_px, shape):
+def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min_width_px, max_length_px, shape):
     """The table with every row of overlapping dashes replaced by its dashes (``rows.py``)."""
     from pipeline.trails import rows as R
 
     length_px = np.asarray(t["length_um"]) / np.hypot(px * np.cos(np.radians(t["angle_deg"])),
                                                       py * np.sin(np.radians(t["angle_deg"])))
-    # longer than one dash can be (with the noise of its moments), no longer than a whole trail
-    is_row = (ok & may & (length_px > 1.5 * rows["dash_max_px"] + 1.0) & (length_px < 1.1 * rows["trail_max_px"] + 3.0)
+    # longer than one dash can be (with the noise of its moments), no longer than a whole trail (nor than
+    # any image kept: a hair's piece is not split into dashes)
+    longest = min(1.1 * rows["trail_max_px"] + 3.0, max_length_px)
+    is_row = (ok & may & (length_px > 1.5 * rows["dash_max_px"] + 1.0) & (length_px <= longest)
               & (np.asarray(t["width_px"]) >= min_width_px))
-    t["artefact"] |= length_px >= 1.1 * rows["trail_max_px"] + 3.0   # longer than any trail: a hair, a scratch
-    t["artefact"] &= ~is_row
+    t["artefact"] |= length_px > longest   # longer than any trail: a hair, a scratch
+    # a plate whose images are mostly single dashes is not one of rows: its few long images are blends of
+    # two dashes (assign's blend rule takes them out), which a row of many close dashes would also fit
+    if is_row.sum() < 0.5 * np.sum(ok & ~np.asarray(t["artefact"])):
+        is_row[:] = False
     out = [t[ok & ~is_row]]
     nr, nc = shape
     dash_len_um = lambda speed_px_s, th: (speed_px_s * rows["open_s"]  # noqa: E731
@@ -278,8 +283,11 @@ def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min
         x0, y0 = float(t["col"][k]) - box[1].start, float(t["row"][k]) - box[0].start
         s_px = (c - x0) * np.cos(th) + (r - y0) * np.sin(th)
         geom.append((k, box, own, th, x0, y0))
-        fits.append(R.run_fits(s_px, np.clip(sig[box], 0.0, None)[r, c], float(t["width_px"][k]),
-                               rows["t_mid_s"], rows["rate_max_px_s"]))
+        # dashes merge into one image only when they lie within a few image widths (at most 8 sigma + 2 px
+        # apart, the brightest's): a faster run would have left separate dashes
+        w_px = float(t["width_px"][k])
+        rate = min(rows["rate_max_px_s"], (8.0 * w_px + 2.0) / rows["period_s"])
+        fits.append(R.run_fits(s_px, np.clip(sig[box], 0.0, None)[r, c], w_px, rows["t_mid_s"], rate))
     pick = R.choose_runs(fits, np.c_[np.asarray(t["col"])[is_row], np.asarray(t["row"])[is_row]])
     for (k, box, own, th, x0, y0), f, j in zip(geom, fits, pick):
         fit = None
@@ -303,7 +311,9 @@ def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min
         d["flux"] = amp * 2 * np.pi * wd**2
         vx, vy = C[:, 0, 0] * px**2 + floor_um**2, C[:, 1, 1] * py**2 + floor_um**2
         d["sigma_x_um"], d["sigma_y_um"] = np.sqrt(vx), np.sqrt(vy)
-        d["corr_xy"] = C[:, 0, 1] * px * py / np.sqrt(vx * vy)
+        with np.errstate(over="ignore", invalid="ignore"):   # an undetermined dash's (an artefact below)
+            corr = C[:, 0, 1] * px * py / np.sqrt(vx * vy)
+        d["corr_xy"] = np.where(np.isfinite(corr), corr, 0.0)
         # a dash's length: the motion over one opening at the row's speed (from the spacing of its dashes)
         sp = np.median(np.hypot(*np.diff(p, axis=0).T)) if n > 1 else 0.0
         d["length_um"] = np.full(n, float(dash_len_um(sp / rows["period_s"], th)))
@@ -311,7 +321,8 @@ def _split_rows(t, ok, may, sig, lab, slices, noise, rows, px, py, floor_um, min
         d["angle_deg"] = np.full(n, float(t["angle_deg"][k]))
         d["npix"] = np.full(n, int(own.sum() // n), np.int64)
         d["edge"] = np.full(n, bool(t["edge"][k]))
-        d["artefact"] = np.zeros(n, bool)
+        # a dash the fit leaves undetermined (a pixel's error or more: two dashes on one place) is no measurement
+        d["artefact"] = (C[:, 0, 0] > 1.0) | (C[:, 1, 1] > 1.0)
         d["row_id"] = np.full(n, int(k))
         out.append(d)
     from astropy.table import vstack
