@@ -171,3 +171,26 @@ def test_one_nan_pixel_loses_only_the_dashes_it_touches(tmp_path):
     kept = cKDTree(np.c_[got["col"], got["row"]]).query(np.c_[ok["col"], ok["row"]])[0] < 0.01
     assert set(np.asarray(ok["trail"])[~kept].tolist()) == {int(ok["trail"][len(ok) // 2])}
     assert np.sum(~kept) <= 19 and len(got) == np.sum(kept)
+
+
+@needs_catalog
+def test_targets_within_their_errors(reduced, tmp_path, capsys):
+    """The satellite's images and the stars left out (P001.targets.csv, col/row with t_s): their ICRS
+    directions against the truth's, RMS of the standardised errors within 0.8-1.25 (the corpus README)."""
+    import sys
+
+    from astropy.table import Table
+
+    from pipeline.cli import main
+    from pipeline.reduce import write_reduction
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import _corpus as corpus_files
+
+    folder = write_reduction(reduced, tmp_path / "red")
+    assert main(["measure", str(folder), str(_corpus() / "P001.targets.csv"), "--out", str(tmp_path / "d.ecsv")]) == 0
+    d = Table.read(tmp_path / "d.ecsv")
+    z = corpus_files.standardised_targets(d, _truth())
+    rms = float(np.sqrt(np.mean(z**2)))
+    assert 0.8 <= rms <= 1.25, rms
+    assert not d["outside_exposure"].any()
