@@ -31,7 +31,8 @@ P_GLOBAL_SUSPECT = 1e-3
 MAX_DEGREE_REASON = "distortion degree selection stopped at the camera's max_degree"
 LOW_POLARITY_CONFIDENCE = "automatic polarity of low confidence"
 ERRORS_TOO_LARGE = "global test: chi2 far below its degrees of freedom"
-NOT_REASONS = (LOW_POLARITY_CONFIDENCE, ERRORS_TOO_LARGE)   # how the warnings that are no reason begin
+EPOCHS_UNTESTED = "epochs: the images' t_s are the list's own and untested"
+NOT_REASONS = (LOW_POLARITY_CONFIDENCE, ERRORS_TOO_LARGE, EPOCHS_UNTESTED)   # warnings that are no reason
 
 
 def series_reasons(status: dict) -> list[str]:

@@ -81,6 +81,10 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     site = places.Site(meta.lat_deg, meta.lon_deg, meta.height_m)
     weather = weather_for(meta, cam)
 
+    if plate.kind == "starlist" and "t_s" in stars.colnames:
+        notes_epochs = _list_epochs_against_shutter(meta, stars)
+    else:
+        notes_epochs = []
     usable = np.flatnonzero(_usable(stars))
     xy = np.c_[np.asarray(stars["x_mm"])[usable], np.asarray(stars["y_mm"])[usable]]
     flux = np.asarray(stars["flux"])[usable] if "flux" in stars.colnames else None
@@ -145,7 +149,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         return result, obs, emodel
 
     (fit, trials, selection), obs, emodel = adjust_all(obs, det)
-    notes = []  # warnings of this glue, for solution.json
+    notes = list(notes_epochs)  # warnings of this glue, for solution.json
     if "assignment" in stars.colnames and field_cat is not None:
         # a fixed camera's scan: the adjusted plate tells each dash's star and opening (pipeline/trails/confirm.py),
         # and the plate is adjusted again on every dash so placed
@@ -287,6 +291,30 @@ def _confirm_openings(meta, stars, field, fit, ident, site, weather, half, k_sig
     ident = dataclasses.replace(ident, det_index=det, cat_index=np.arange(len(det)),
                                 method=f"{ident.method}; every dash placed by the adjusted plate")
     return t, det, field.subset(star[det]), img_places, ident
+
+
+def _list_epochs_against_shutter(meta, stars) -> list:
+    """A star list's image epochs against the shutter its sidecar gives: most outside every opening is a clock
+    error (refused: a common error of the times turns the camera in azimuth, 15 arcsec a second, and no
+    residual shows it); a few are warned of. Without a shutter nothing can test them: a note says so."""
+    from pipeline.trails.epochs import SHUTTER_SLACK_S, outside_openings
+
+    t_s = np.asarray(stars["t_s"], float)
+    if meta.shutter_s is None:
+        return [f"{status.EPOCHS_UNTESTED} (no shutter given): a common error of them would be an error of the "
+                f"orientation (15 arcsec of azimuth a second at the horizon) that no residual shows"] \
+            if meta.tracking == "fixed" else []
+    out = outside_openings(t_s, meta.shutter_s)
+    if out.mean() > 0.5:
+        mid = np.asarray(meta.shutter_s, float).mean(axis=1)
+        off = float(np.median(t_s - mid[np.argmin(np.abs(t_s[:, None] - mid[None, :]), axis=1)]))
+        raise PlateError(meta.source, f"{int(out.sum())} of {len(t_s)} images' t_s fall in no shutter opening "
+                                      f"(median {off:+.3f} s from the nearest opening's middle): the list's times "
+                                      f"and its shutter disagree")
+    if out.any():
+        return [f"epochs: {int(out.sum())} of {len(t_s)} images' t_s fall in no shutter opening (more than "
+                f"{SHUTTER_SLACK_S} s outside)"]
+    return []
 
 
 def _epoch_images(stars, usable):

@@ -96,6 +96,18 @@ def opening_index(t_s, shutter_s=None) -> np.ndarray:
     return np.argmin(np.abs(t[:, None] - mid[None, :]), axis=1).astype(np.int64)
 
 
+SHUTTER_SLACK_S = 0.05   # an image's epoch may lie this far outside its opening (the timing of a list's t_s)
+
+
+def outside_openings(t_s, shutter_s) -> np.ndarray:
+    """Which images' epochs (s after DATE-OBS) fall in no shutter opening [open, close] (a slack of
+    ``SHUTTER_SLACK_S``): times that disagree with the shutter, as a common error of the clock would."""
+    t = np.asarray(t_s, float)[:, None]
+    sh = np.asarray(shutter_s, float)
+    inside = (t >= sh[None, :, 0] - SHUTTER_SLACK_S) & (t <= sh[None, :, 1] + SHUTTER_SLACK_S)
+    return ~inside.any(axis=1)
+
+
 def check_image_epochs(t_s) -> None:
     """Raise IdentificationError when there is no image, or an image's epoch is not finite: before any place
     is computed (a NaN epoch is ERFA's year -4713, and every place at it NaN)."""
