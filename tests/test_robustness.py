@@ -46,6 +46,17 @@ CLASSES = [
     ("random bytes or mutations of FITS, TIFF, CSV, YAML inputs", "a result or one line (tests/test_fuzz_readers.py)"),
 ]
 CLASSES += HOSTILE_CLASSES  # db, batch, measure, wcs, detect under hostile use (tests/test_hostile.py)
+CLASSES += [   # silent wrong answers, each a test of its own
+    ("a fixed camera's star list with every t_s 17 s off its shutter",
+     "refused, exit 1 (tests/test_list_epochs_shutter.py)"),
+    ("a fixed camera's star list without a shutter", "reduced, its times said untested in a warning"),
+    ("measure: a target with t_s a day or more away, an empty cell, --at nan, inf or ','",
+     "one line, exit 2 (tests/test_measure_guards.py)"),
+    ("measure: a target at an epoch outside the exposure", "measured, flagged outside_exposure"),
+    ("measure: a fixed camera's target without t_s", "one line, exit 2"),
+    ("measure: more than 1,000 targets", "the covariance in factors (cov-parts.npz), the matrix with --full-cov"),
+    ("a camera's max_degree of 31", "the trials after the stop end where the stars end (tests/test_degree_after_stop.py)"),
+]
 
 
 def _one_line(err):
