@@ -186,6 +186,48 @@ def cov_path(out) -> Path:
     return out.with_name(out.name[: -len(out.suffix)] + ".cov.npy" if out.suffix else out.name + ".cov.npy")
 
 
+_PART_WORDS = {"": "total (the target's own and the plate's orientation part)", "_meas": "the target's own "
+               "measurement part", "_orient": "the plate's orientation and calibration part, common to its targets"}
+DIRECTION_COLUMNS = {
+    "id": ("", "the target's id (its row number from 1 where the list gives none)"),
+    "x_mm": ("mm", "measured plate coordinate x"), "y_mm": ("mm", "measured plate coordinate y"),
+    "t_s": ("s", "the target's epoch, seconds after DATE-OBS"),
+    "utc": ("", "the target's epoch, UTC (ISO 8601)"),
+    "az_deg": ("deg", "observed azimuth (north through east, refraction included)"),
+    "alt_deg": ("deg", "observed altitude (refraction included)"),
+    "ra_deg": ("deg", "ICRS right ascension: the catalogue place a star imaged there at that epoch would have"),
+    "dec_deg": ("deg", "ICRS declination, in the same sense"),
+    "outside_format": ("", "true where the target lies beyond the plate format"),
+    "extrapolated": ("", "true where the target lies beyond the radius that carried stars"),
+    "outside_exposure": ("", "true where the target's epoch lies outside the plate's exposure"),
+}
+for _part, _words in _PART_WORDS.items():
+    for _a, _b, _c, _what in (("sigma_ra_cosdec", "sigma_dec", "corr_ra_dec", "ra cos(dec), dec"),
+                              ("sigma_az_cosalt", "sigma_alt", "corr_az_alt", "az cos(alt), alt")):
+        _x, _y = _what.split(", ")
+        DIRECTION_COLUMNS[_a + _part] = ("arcsec", f"standard error of {_x}, {_words}")
+        DIRECTION_COLUMNS[_b + _part] = ("arcsec", f"standard error of {_y}, {_words}")
+        DIRECTION_COLUMNS[_c + _part] = ("", f"correlation of the {_what} errors, {_words}")
+
+
+def describe_directions(table: Table, sol: dict) -> None:
+    """A unit and words on every column, each epoch in UTC, the plate and its epoch in the meta (in place)."""
+    from astropy.time import Time, TimeDelta
+
+    epoch = Time(sol["epoch_utc"], scale="utc")
+    if "t_s" in table.colnames and "utc" not in table.colnames:
+        table.add_column((epoch + TimeDelta(np.asarray(table["t_s"], float), format="sec")).isot, name="utc",
+                         index=table.colnames.index("t_s") + 1)
+    for name in table.colnames:
+        unit, text = DIRECTION_COLUMNS.get(name, (None, None))
+        if unit and table[name].unit is None:
+            table[name].unit = unit
+        if text:
+            table[name].description = text
+    table.meta.update({"PLATE": sol["plate"], "CAMERA": sol["camera"], "DATE-OBS": epoch.isot,
+                       "MJD-OBS": float(epoch.mjd), "REDUCTION_STATUS": (sol.get("status") or {}).get("value")})
+
+
 def cov_parts_path(out) -> Path:
     return cov_path(out).with_name(cov_path(out).name.replace(".cov.npy", ".cov-parts.npz"))
 
@@ -194,7 +236,8 @@ def run(args) -> int:
     oriented, sol = load_reduction(args.reduction)
     from pipeline.paths import check_outputs, plate_source
     out = Path(args.out)  # the table, its covariance and its report: none onto an input or a reduction's file
-    check_outputs([out, cov_path(out), out.with_suffix(".html")], [args.targets, plate_source(sol, args.reduction)])
+    check_outputs([out, cov_path(out), cov_parts_path(out), out.with_suffix(".html")],
+                  [args.targets, plate_source(sol, args.reduction)])
     targets = read_targets(args.targets, oriented)
     fit_pass = getattr(args, "fit_pass", False)
     table, cov = directions_table(oriented, targets, full_cov=getattr(args, "full_cov", False) or fit_pass)
@@ -202,6 +245,11 @@ def run(args) -> int:
         table, cov = _fit_pass(args, table, cov)
     elif getattr(args, "at", None):
         raise PipelineError("--at is for --fit-pass")
+    describe_directions(table, sol)
+    st = sol.get("status") or {}
+    if st.get("value") == "suspect":   # the directions are only as good as the plate they were measured on
+        import sys
+        print(f"warning: {args.reduction} is suspect: {'; '.join(st.get('reasons', []))}", file=sys.stderr)
     if out.is_dir():
         raise PipelineError(f"{out}: --out names a folder; give the table's file name")
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -74,3 +74,14 @@ def test_many_targets_get_the_covariance_factored(reduced, tmp_path, capsys, mon
         for j in range(2):
             rebuilt[2 * np.arange(12) + i, 2 * np.arange(12) + j] += p["meas_radec_arcsec2"][:, i, j]
     np.testing.assert_allclose(rebuilt, full, rtol=1e-10, atol=1e-14)
+
+
+def test_directions_table_described(reduced, tmp_path, capsys):
+    t = _targets(tmp_path / "t.csv", "x_mm,y_mm,t_s\n1.0,2.0,0.5\n")
+    assert run_cli(capsys, "measure", reduced, t, "--out", tmp_path / "d.ecsv")[0] == 0
+    d = Table.read(tmp_path / "d.ecsv")
+    assert [c for c in d.colnames if not d[c].description] == []
+    assert d.meta["PLATE"] == "ts-002" and d.meta["MJD-OBS"] > 40000
+    from astropy.time import Time
+    dt = (Time(d["utc"][0]) - Time(d.meta["DATE-OBS"])).sec
+    assert abs(dt - 0.5) < 1e-3
