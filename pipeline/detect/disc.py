@@ -137,9 +137,9 @@ def _fit_rays(r):
         coef = np.linalg.solve(A, b[:, :, None])[:, :, 0]
         coef[~good] = np.nan
         e = rz - coef @ X_RAYS.T
-        # Rows of stamps without a usable ray take zeros (their fit is NaN already).
+        # Rows of stamps without a usable ray, or without a fit, take zeros (their fit is NaN already).
         em = np.where(use, e, np.nan)
-        em[~use.any(axis=1)] = 0.0
+        em[~use.any(axis=1) | ~good] = 0.0
         med = np.nanmedian(em, axis=1)
         mad = 1.4826 * np.nanmedian(np.abs(em - med[:, None]), axis=1)
         new = np.isfinite(r) & (np.abs(e) <= np.maximum(3.0 * mad, 0.05)[:, None])
