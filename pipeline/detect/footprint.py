@@ -41,6 +41,7 @@ LEVEL_SIGMA = 3.0       # an outside's level differs from the sky's by this many
 NOISE_RATIO = 3.0       # ... or its noise by this factor
 TEXTURE_RATIO = 5.0     # a region whose noise differs by this factor from the sky beside it is no sky
 MIN_OUTSIDE_FRACTION = 0.002   # smaller non-exposed areas (a few blocks at a corner) are kept exposed
+MIN_WALLED_FRACTION = 0.5       # of an outside's rim (the blocks around it) on an edge, where a step makes it one
 
 
 def block_px(shape):
@@ -217,7 +218,12 @@ def outside_blocks(q50, sig, err2, edge, step_sigma=STEP_SIGMA):
         diff = abs(float(np.median(q50[near_reg])) - float(np.median(q50[near_in])))
         err = np.sqrt(float(np.median(err2[near_reg])) + float(np.median(err2[near_in])))
         s_reg, s_in = float(np.median(sig[near_reg])), float(np.median(sig[near_in]))
-        if diff > step_sigma * err or max(s_reg, s_in) > TEXTURE_RATIO * max(min(s_reg, s_in), 1e-30):
+        # A step is a margin's only where the region is walled by edges: a fog gradient cut by the flood's own
+        # level window differs from the blocks beyond it as much, but no block-to-block step bounds it
+        rim = ndimage.binary_dilation(reg) & ~reg
+        walled = float(thick[rim].mean()) >= MIN_WALLED_FRACTION if rim.any() else False
+        if (diff > step_sigma * err and walled) or \
+                max(s_reg, s_in) > TEXTURE_RATIO * max(min(s_reg, s_in), 1e-30):
             out |= reg
     if out.any():
         # The thickened band between an outside and the exposed area: its
