@@ -214,18 +214,14 @@ def describe_directions(table: Table, sol: dict) -> None:
     """A unit and words on every column, each epoch in UTC, the plate and its epoch in the meta (in place)."""
     from astropy.time import Time, TimeDelta
 
+    from pipeline.star_columns import describe
+
     epoch = Time(sol["epoch_utc"], scale="utc")
     if "t_s" in table.colnames and "utc" not in table.colnames:
         table.add_column((epoch + TimeDelta(np.asarray(table["t_s"], float), format="sec")).isot, name="utc",
                          index=table.colnames.index("t_s") + 1)
-    for name in table.colnames:
-        unit, text = DIRECTION_COLUMNS.get(name, (None, None))
-        if unit and table[name].unit is None:
-            table[name].unit = unit
-        if text:
-            table[name].description = text
-    table.meta.update({"PLATE": sol["plate"], "CAMERA": sol["camera"], "DATE-OBS": epoch.isot,
-                       "MJD-OBS": float(epoch.mjd), "REDUCTION_STATUS": (sol.get("status") or {}).get("value")})
+    describe(table, sol, DIRECTION_COLUMNS)
+    table.meta["REDUCTION_STATUS"] = (sol.get("status") or {}).get("value")
 
 
 def cov_parts_path(out) -> Path:

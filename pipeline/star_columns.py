@@ -75,12 +75,13 @@ COLUMNS = {
 META_KEYS = ("PLATE", "CAMERA", "DATE-OBS", "MJD-OBS")
 
 
-def describe(table, solution: dict) -> None:
-    """Units, descriptions and the plate's identity into a star table, in place."""
+def describe(table, solution: dict, columns: dict = COLUMNS) -> None:
+    """Units, descriptions (``columns``: name -> (unit, words)) and the plate's identity into a table of a
+    reduction (its stars, or the directions measured on it), in place."""
     from astropy.time import Time
 
     for name in table.colnames:
-        spec = COLUMNS.get(name)
+        spec = columns.get(name)
         if spec is None:
             continue
         unit, text = spec
