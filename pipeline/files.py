@@ -138,6 +138,9 @@ def clean_leftovers(final) -> list[Path]:
 # files
 # --------------------------------------------------------------------------------------------
 
+WRITE_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG)   # the file system refused a write
+
+
 def _cannot_write(path, exc: OSError):
     from pipeline.errors import PipelineError
 
@@ -165,16 +168,12 @@ def write_file(path, content, *, mode: int = FILE_MODE) -> Path:
     (permissions, a missing or read-only folder, a full disk) is a
     PipelineError naming the file.
     """
+    if not callable(content):
+        return write_files({path: content}, mode=mode)[0]
     path = _ready_beside(path)
     tmp = _hidden(path, "tmp", "".join(path.suffixes[-1:]))
     try:
-        if callable(content):
-            content(tmp)
-        else:
-            data = content.encode() if isinstance(content, str) else bytes(content)
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
+        content(tmp)
         os.chmod(tmp, mode & ~_umask())
         os.replace(tmp, path)
     except OSError as exc:
@@ -184,6 +183,34 @@ def write_file(path, content, *, mode: int = FILE_MODE) -> Path:
         _unlink_quietly(tmp)
         raise
     return path
+
+
+def write_files(contents: dict, *, mode: int = FILE_MODE) -> list[Path]:
+    """Write several files as one: ``{path: text | bytes}``, each through a hidden temporary name, and only
+    when every one is written are they renamed into place. A failure (a full disk at the third file) leaves
+    every final path as it was: never a new table beside an old covariance."""
+    staged = []
+    try:
+        for path, content in contents.items():
+            path = _ready_beside(path)
+            tmp = _hidden(path, "tmp", "".join(path.suffixes[-1:]))
+            staged.append((tmp, path))
+            data = content.encode() if isinstance(content, str) else bytes(content)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.chmod(tmp, mode & ~_umask())
+    except OSError as exc:
+        for tmp, _ in staged:
+            _unlink_quietly(tmp)
+        raise _cannot_write(staged[-1][1] if staged else next(iter(contents)), exc) from None
+    except BaseException:
+        for tmp, _ in staged:
+            _unlink_quietly(tmp)
+        raise
+    for tmp, path in staged:
+        os.replace(tmp, path)
+    return [path for _, path in staged]
 
 
 def _unlink_quietly(path: Path) -> None:
@@ -324,6 +351,11 @@ def atomic_folder(final, *, replaceable=None):
         yield tmp
         os.chmod(tmp, DIR_MODE & ~_umask())
         install_folder(tmp, final)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if exc.errno in WRITE_ERRNOS:   # a full disk, a quota, a read-only file system: one line, final as it was
+            raise _cannot_write(final, exc) from None
+        raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -256,12 +256,13 @@ def run(args) -> int:
         np.savez(buf, **cov)
     else:
         np.save(buf, cov)
-    # both through the one atomic writer: a reader never sees half of either
-    from pipeline.files import write_file
-    write_file(out, text.getvalue())
-    write_file(cov_parts_path(out) if isinstance(cov, dict) else cov_path(out), buf.getvalue())
+    from pipeline.files import write_files
     from pipeline.report import targets_report
-    write_file(out.with_suffix(".html"), targets_report(args.reduction, table))  # the plate's report + targets
+    # the table, its covariance and its report (the plate's, with the targets) as one: a reader never sees half
+    # of any, and a full disk leaves all three as they were
+    cov_file = cov_parts_path(out) if isinstance(cov, dict) else cov_path(out)
+    write_files({out: text.getvalue(), cov_file: buf.getvalue(),
+                 out.with_suffix(".html"): targets_report(args.reduction, table)})
     if "pass_fit" in table.meta:
         pf = table.meta["pass_fit"]
         print(f"{out}: a pass of {len(targets)} images, degree {pf['degree']}, {len(table)} directions at the "

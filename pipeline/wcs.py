@@ -402,7 +402,7 @@ def run(args) -> int:
     if args.order is not None and not (1 <= args.order <= (MAX_TPV_ORDER if kind == "TPV" else 9)):
         raise PipelineError(f"--order {args.order} outside 1..{MAX_TPV_ORDER if kind == 'TPV' else 9} for {kind}")
     _, header, info = fit_wcs(oriented, kind=kind, order=args.order)
-    from pipeline.files import write_file
+    from pipeline.files import write_files
     from pipeline.paths import check_outputs, plate_source
 
     folder = Path(args.reduction)
@@ -418,8 +418,7 @@ def run(args) -> int:
     own = [folder / n for n in ("plate.wcs", "plate-sip.wcs", f"{plate_stem(source)}.wcs.hdr",
                                 f"{plate_stem(source)}-sip.wcs.hdr")]
     check_outputs(list(outputs), [source], own=own)
-    for path, data in outputs.items():
-        write_file(path, data)
+    write_files(outputs)   # the WCS and its merged header as one
     unit = info["unit"]
     print(f"{out}: {kind} order {info['order']}, largest deviation {info['max_deviation_' + unit]:.2e} {unit}"
           f"{'' if info['ok'] else ' (over the tolerance)'}")

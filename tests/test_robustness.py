@@ -56,6 +56,7 @@ CLASSES += [   # silent wrong answers, each a test of its own
     ("measure: a fixed camera's target without t_s", "one line, exit 2"),
     ("measure: more than 1,000 targets", "the covariance in factors (cov-parts.npz), the matrix with --full-cov"),
     ("a camera's max_degree of 31", "the trials after the stop end where the stars end (tests/test_degree_after_stop.py)"),
+    ("a full disk under measure or a re-reduction", "one line, exit 2 or 1, every old file as it was (tests/test_full_disk.py)"),
 ]
 
 
