@@ -145,8 +145,7 @@ def test_cone_finds_the_reduced_stars(runs):
     root, plates, bad, rc = runs
     url = db.resolve_url(str(root / "dask"))
     t = Table.read(root / "dask" / PLATES[0] / "stars.ecsv")
-    if "ra_deg" not in t.colnames:
-        pytest.skip("stars.ecsv without ra_deg (issue 11 not merged)")
+    assert "ra_deg" in t.colnames, "stars.ecsv lost its ICRS places"
     i = int(np.flatnonzero(np.asarray(t["used"]))[0])
     got = db.cone(url, float(t["ra_deg"][i]), float(t["dec_deg"][i]), 1.0 / 3600)
     k = [j for j, p in enumerate(got["plate"]) if p == PLATES[0]]

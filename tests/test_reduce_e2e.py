@@ -8,9 +8,7 @@ import pytest
 import yaml
 from astropy.table import Table
 
-from pipeline import model
 from pipeline.cli import main
-from pipeline.propagate import distortion_band_um
 from pipeline.simulate import simulate_series, true_distortion_um
 
 SOLUTION_KEYS = {"plate", "camera", "epoch_utc", "n_detected", "n_matched", "n_used", "rms_um", "sigma0_um",
@@ -45,13 +43,12 @@ def test_plate_recovers_truth(reduced, plate):
     # orientation: swing to a few arcseconds, axis to better than 1e-3 deg
     dk = (sol["axis"]["swing_deg"] - truth["swing_deg"] + 180) % 360 - 180
     assert abs(dk) < 4 * sol["axis"]["std_swing_deg"] + 1e-4
-    # the distortion curve within 4 of its own standard errors at every radius that carries stars
-    d = sol["distortion"]
-    rho = np.linspace(d["rho_min_cm"], d["rho_max_cm"], 60)
-    trial = next(t for t in d["trials"] if t["degree"] == d["degree"])
-    err = model.radial_distortion_um(rho, d["R_cm"], d["A"]) - true_distortion_um(rho, truth["R_cm"], truth["A"])
-    band = distortion_band_um(rho, d["R_cm"], trial["A_cov"])
-    assert np.all(np.abs(err) < 4 * band + 0.02)
+    # the distortion as the truth check judges it: the curve within 0.5 um, or 3 bands of the true degree's fit
+    # where that is wider, and the coefficients in their own covariance (chi-square at p >= 0.001)
+    from pipeline.truth import compare_plate
+    row = compare_plate(reduced / "out" / plate, reduced / "data" / "truth")
+    assert row["curve_ok"], (row["curve_err_um"], row["curve_err_sigma"])
+    assert row["A_p"] is None or row["A_p"] >= 1e-3, row["A_p"]
     # residual RMS at the simulated noise
     if truth["kind"] == "starlist":
         assert sol["rms_um"] == pytest.approx(truth["noise_um"], rel=0.15)
@@ -87,7 +84,11 @@ def test_series_outputs_and_pooled_curve(reduced):
     rho = np.asarray(p["curve"]["r_cm"])
     A_true = truth.get("A") or truth["distortion"]["A"]
     err = np.asarray(p["curve"]["dr_um"]) - true_distortion_um(rho, p["R_cm"], A_true)
-    assert np.all(np.abs(err) <= 4 * np.asarray(p["curve"]["band_um"]) + 0.05)
+    # within Palman's 0.5 um everywhere, and the pooled coefficients in their pooled covariance
+    from pipeline.truth import P_TRUTH, coefficient_chi2
+    assert np.all(np.abs(err) <= 0.5), np.abs(err).max()
+    chi2, dof, pv = coefficient_chi2(p["A"], A_true, p["A_cov"])
+    assert pv is None or pv >= P_TRUTH, (chi2, dof)
     assert {c["name"] for c in s["coefficients"]} == {f"A{2 * j + 1}" for j in range(len(p["A"]))}
     rows = (reduced / "series" / "series.csv").read_text().splitlines()
     assert len(rows) == 5 and rows[0].startswith("plate,")
