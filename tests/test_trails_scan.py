@@ -187,10 +187,8 @@ def test_the_adjusted_plate_places_each_dash_on_one_star_and_opening(rng=np.rand
 def scan(tmp_path_factory):
     root = tmp_path_factory.mktemp("trailscan")
     simulate_series(SERIES_DIR / "test-trail-scan.yaml", root / "data")
-    # the plate's true distortion has degree 5: fixed here so that the check is of the trails, not of the
-    # degree rule (which on ~2000 images tries up to the camera's maximum)
-    assert main(["reduce", str(root / "data" / "plates" / "tts-001.fits"), "--degree", "5",
-                 "--out", str(root / "out")]) == 0
+    # the degree rule on the dashes too: the plate's true distortion has degree 5
+    assert main(["reduce", str(root / "data" / "plates" / "tts-001.fits"), "--out", str(root / "out")]) == 0
     return root
 
 
@@ -230,7 +228,7 @@ def test_scan_without_axis_identified_blind(scan, tmp_path):
     with fits.open(scan / "data" / "plates" / "tts-001.fits") as h:
         del h[0].header["OBJCTAZ"], h[0].header["OBJCTALT"]
         h.writeto(tmp_path / "tts-001.fits")
-    assert main(["reduce", str(tmp_path / "tts-001.fits"), "--degree", "5", "--out", str(tmp_path / "out")]) == 0
+    assert main(["reduce", str(tmp_path / "tts-001.fits"), "--out", str(tmp_path / "out")]) == 0
     row = compare_plate(tmp_path / "out" / "tts-001", scan / "data" / "truth")
     assert row["ok"] and row["wrong_identifications"] == 0
     sol, with_axis = (json.loads((d / "tts-001" / "solution.json").read_text()) for d in (tmp_path / "out",
