@@ -165,11 +165,14 @@ def test_satellite_pass_measured_and_interpolated_within_its_errors(reduced):
     e, n = _basis(p1)
     arc = np.pi / 180 / 3600
     de, dn = np.sum((p2 - p1) * e, axis=1) / arc, np.sum((p2 - p1) * n, axis=1) / arc
-    z = np.concatenate([np.linalg.solve(np.linalg.cholesky(cov[2 * i:2 * i + 2, 2 * i:2 * i + 2]), [de[i], dn[i]])
-                        for i in range(len(o))])
-    # one plate: the epochs share the orientation's error, so this is one draw, not a Monte Carlo
-    # (tests/test_passfit.py is); it must still be of the order of one
-    assert 0.4 < np.sqrt(np.mean(z**2)) < 2.0
+    # the epochs share the orientation's and the polynomial's errors: judged jointly, in the whole covariance,
+    # the errors are a chi-square of its rank (the pass's own degrees of freedom), not one per epoch
+    d = np.ravel(np.c_[de, dn])
+    w, V = np.linalg.eigh(cov)
+    keep = w > 1e-9 * w.max()
+    chi2 = float(np.sum((V[:, keep].T @ d) ** 2 / w[keep]))
+    from scipy import stats
+    assert stats.chi2.sf(chi2, keep.sum()) > 1e-3 and stats.chi2.cdf(chi2, keep.sum()) > 1e-3, (chi2, keep.sum())
     assert np.sqrt(np.mean(de**2 + dn**2) / 2) < 3.0 * np.median(o["sigma_dec"])
     assert 1 <= o.meta["pass_fit"]["degree"] <= 8
     # without --at it says so in one line
