@@ -199,3 +199,18 @@ def test_an_error_model_that_did_not_converge_makes_the_plate_suspect(tmp_path, 
     assert red.solution["error_model"]["converged"] is False
     assert any("error model: the variance components did not converge" in w for w in red.solution["warnings"])
     assert red.solution["status"]["value"] == "suspect"
+
+
+def test_pool_honest_by_monte_carlo():
+    """300 series of 5 plates whose components scatter by their own standard errors about the camera's: the
+    pooled components off the truth in their pooled standard errors, RMS within 0.8-1.25."""
+    rng = np.random.default_rng(12)
+    z = []
+    for _ in range(300):
+        sf_std, k_std = rng.uniform(0.02, 0.2, 5), rng.uniform(0.02, 0.2, 5)
+        m = [{"source": "plate", "s_floor_um": 0.3 + rng.normal(0, a), "s_floor_std_um": a,
+              "k": 1.4 + rng.normal(0, b), "k_std": b} for a, b in zip(sf_std, k_std)]
+        p = errormodel.pool(m)
+        z += [(p["s_floor_um"] - 0.3) / p["s_floor_std_um"], (p["k"] - 1.4) / p["k_std"]]
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    assert 0.8 <= rms <= 1.25, rms
