@@ -111,3 +111,13 @@ def test_star_table_sky_errors_honest(nosigma):
         z.append(np.r_[dra * 3600 / t["sigma_ra_cosdec"], (t["dec_deg"] - t["cat_dec_deg"]) * 3600 / t["sigma_dec"]])
     rms = float(np.sqrt(np.mean(np.concatenate(z) ** 2)))
     assert 0.8 <= rms <= 1.25, rms
+
+
+def test_series_parquet_described(nosigma):
+    import pyarrow.parquet as pq
+
+    root, _, _, _ = nosigma
+    schema = pq.read_schema(root / "series" / "series.parquet")
+    assert schema.metadata[b"camera"] == b"CORPUS-A"
+    assert [f.name for f in schema if not (f.metadata or {}).get(b"description")] == []
+    assert schema.field("rms_um").metadata[b"unit"] == b"um"

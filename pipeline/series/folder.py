@@ -18,6 +18,41 @@ SERIES_CSV_COLUMNS = ("plate", "epoch_utc", "used", "reason", "degree_selected",
                       "temperature_c", "mahalanobis2")
 
 
+SERIES_COLUMN_WORDS = {
+    "plate": ("", "plate identifier"), "epoch_utc": ("", "the plate's epoch, UTC (ISO 8601)"),
+    "used": ("", "true where the pooling used the plate"), "reason": ("", "why the plate was left out"),
+    "degree_selected": ("", "the degree the plate's own reduction selected"),
+    "n_used": ("", "stars used in the plate's adjustment"), "rms_um": ("um", "residual RMS per coordinate"),
+    "sigma0_um": ("um", "the plate's a-posteriori unit-weight error"),
+    "camera_constant_mm": ("mm", "camera constant c"), "camera_constant_std_mm": ("mm", "standard error of c"),
+    "x0_mm": ("mm", "principal point x0"), "y0_mm": ("mm", "principal point y0"),
+    "std_x0_mm": ("mm", "standard error of x0"), "std_y0_mm": ("mm", "standard error of y0"),
+    "temperature_c": ("deg_C", "air temperature at the exposure"),
+    "mahalanobis2": ("", "the plate's coefficients' squared Mahalanobis distance from the pooled mean"),
+}
+
+
+def _series_schema(rows, result):
+    """The Parquet schema of series rows: each column's unit and words in its field metadata, the series' camera,
+    degree and R in the table's."""
+    import pyarrow as pa
+
+    t = pa.Table.from_pylist(rows)
+    fields = []
+    for f in t.schema:
+        if f.name in SERIES_COLUMN_WORDS:
+            unit, words = SERIES_COLUMN_WORDS[f.name]
+        else:   # A1, A1_std, A3, ...
+            k = int(f.name[1:].split("_")[0])
+            unit = model.parameter_unit(f"A{k}")
+            words = f"distortion coefficient A{k} of the plate" + (", its standard error" if "_std" in f.name else "")
+        fields.append(f.with_metadata({k: v for k, v in (("unit", unit), ("description", words)) if v}))
+    p = result["pooled"]
+    meta = {"camera": str(result["camera"]), "degree": str(p["degree"]), "R_cm": str(p["R_cm"]),
+            "description": "one row per plate of the series (series.json has the pooled distortion)"}
+    return t.cast(pa.schema(fields, metadata=meta))
+
+
 def series_rows(result, solutions) -> list[dict]:
     """One row per plate for series.csv / series.parquet."""
     by_plate = {s["plate"]: s for s in solutions}
@@ -68,7 +103,6 @@ def distortion_yaml(result) -> str:
 
 def write_series(result, solutions, out_dir) -> Path:
     """series.json, series.csv, series.parquet, distortion.yaml, report.html into ``out_dir``, all or nothing."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     from pipeline.report import series_report
@@ -81,7 +115,7 @@ def write_series(result, solutions, out_dir) -> Path:
     with atomic_folder(out_dir) as tmp:
         (tmp / "series.json").write_text(dump_json(result))
         (tmp / "series.csv").write_text(_csv_text(rows))
-        pq.write_table(pa.Table.from_pylist(rows), tmp / "series.parquet")
+        pq.write_table(_series_schema(rows, result), tmp / "series.parquet")
         (tmp / "distortion.yaml").write_text(distortion_yaml(result))
         (tmp / "report.html").write_text(series_report(result, solutions))
     return Path(out_dir)
