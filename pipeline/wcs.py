@@ -286,7 +286,8 @@ def ds9_regions(stars, oriented: directions.OrientedPlate, radius_px: float = 6.
     rejected = np.asarray(stars["rejected"], bool) if "rejected" in stars.colnames else np.zeros(len(stars), bool)
     cls = np.where(~matched, "unmatched", np.where(rejected, "rejected", "identified"))
     lines = ["# Region file format: DS9 version 4.1",
-             "# green: identified and used; red: identified, rejected by data snooping; yellow: not identified",
+             # no ';' in a comment: DS9's and the regions package's parsers take it for the end of a region
+             "# green: identified and used, red: identified and rejected by data snooping, yellow: not identified",
              'global font="helvetica 9 normal" width=1']
     ids = np.asarray(stars["id"]) if "id" in stars.colnames else np.arange(len(stars))
     cid = np.asarray(stars["catalog_id"]) if "catalog_id" in stars.colnames else np.full(len(stars), -1)

@@ -160,3 +160,11 @@ def test_reduce_wcs_options_sip_and_scan_header(scan):
     assert s["wcs"]["ctype"] == "SIP" and s["wcs"]["ok"]
     assert hashlib.sha256(src.read_bytes()).hexdigest() == before
     assert fits.Header.fromstring(files["ts-004.wcs.hdr"][:28800].decode())["CTYPE1"] == "RA---TAN-SIP"
+
+
+def test_region_file_comments_hold_no_separator(scan):
+    """A ';' in a region file's comment line ends a region for DS9's and the regions package's parsers."""
+    _, folder, _, _ = scan
+    for line in (folder / "stars.reg").read_text().splitlines():
+        if line.startswith("#"):
+            assert ";" not in line, line
