@@ -63,6 +63,7 @@ class ErrorModel:
     k: float
     s_floor_std_um: float = float("nan")
     k_std: float = float("nan")
+    corr_floor_k: float = float("nan")   # correlation of the two components' errors (the information matrix's)
     n_obs: int = 0
     redundancy: float = 0.0
     iterations: int = 0
@@ -84,6 +85,7 @@ class ErrorModel:
     def to_dict(self) -> dict:
         return {"model": MODEL, "source": self.source, "s_floor_um": self.s_floor_um,
                 "s_floor_std_um": self.s_floor_std_um, "k": self.k, "k_std": self.k_std,
+                "corr_floor_k": self.corr_floor_k,
                 "n_obs": self.n_obs, "redundancy": self.redundancy, "iterations": self.iterations,
                 "converged": self.converged, "notes": list(self.notes)}
 
@@ -254,7 +256,10 @@ def _components(theta, S, two, notes, n, redundancy, it, converged) -> ErrorMode
     k_std = sk2 / (2 * k) if k > 0 else float("nan")
     if two and s_floor < 2.0 * (s_floor_std if np.isfinite(s_floor_std) else 0.0):
         notes.append("floor not significant (< 2 std)")
-    return ErrorModel(s_floor_um=s_floor, k=k, s_floor_std_um=float(s_floor_std), k_std=float(k_std), n_obs=n,
+    # the square roots' errors are the squares' scaled one by one (delta method): their correlation is the squares'
+    corr = float(cov[0, 1] / (std[0] * std[1])) if two and std[0] > 0 and std[1] > 0 else float("nan")
+    return ErrorModel(s_floor_um=s_floor, k=k, s_floor_std_um=float(s_floor_std), k_std=float(k_std),
+                      corr_floor_k=corr, n_obs=n,
                       redundancy=redundancy, iterations=it, converged=converged, source="plate", notes=notes)
 
 
@@ -400,8 +405,9 @@ def _rms_std(fit) -> float:
 def pool(models: list[dict]) -> dict:
     """Pool per-plate models of one camera (the ``error_model`` blocks of its plates) into one.
 
-    Each component is averaged with weights from its standard error (plates
-    without one get the median weight); the spread between plates is
+    The two components are averaged together, each plate weighted by the
+    inverse of their 2x2 covariance (standard errors and ``corr_floor_k``;
+    plates without a standard error get the median one); the spread between plates is
     reported beside the pooled standard error: a spread much larger than the
     standard errors says the camera's error model changes from night to
     night (seeing, focus) and a pooled model should not be applied.
@@ -410,14 +416,24 @@ def pool(models: list[dict]) -> dict:
     if not rows:
         return {}
     out = {"model": MODEL, "source": "pooled", "n_plates": len(rows)}
-    for key, skey in (("s_floor_um", "s_floor_std_um"), ("k", "k_std")):
-        val = np.array([r[key] for r in rows], float)
-        std = np.array([r.get(skey, np.nan) for r in rows], float)
-        ok = np.isfinite(std) & (std > 0)
-        w = np.where(ok, 1.0 / np.where(ok, std, 1.0) ** 2, np.nan)
-        w = np.where(np.isfinite(w), w, np.nanmedian(w) if ok.any() else 1.0)
-        mean = float(np.sum(w * val) / np.sum(w))
-        out[key] = mean
-        out[skey] = float(1.0 / math.sqrt(np.sum(w))) if ok.any() else float("nan")
-        out[key + "_spread"] = float(np.std(val, ddof=1)) if len(val) > 1 else float("nan")
+    val = np.array([[r["s_floor_um"], r["k"]] for r in rows], float)
+    std = np.array([[r.get("s_floor_std_um", np.nan), r.get("k_std", np.nan)] for r in rows], float)
+    ok = np.isfinite(std) & (std > 0)
+    # a plate without a standard error weighs as the median plate
+    for j in range(2):
+        std[~ok[:, j], j] = np.median(std[ok[:, j], j]) if ok[:, j].any() else 1.0
+    corr = np.array([r.get("corr_floor_k", np.nan) for r in rows], float)
+    corr = np.where(np.isfinite(corr) & (np.abs(corr) < 1), corr, 0.0)   # unknown: the components taken apart
+    C = np.zeros((len(rows), 2, 2))
+    C[:, 0, 0], C[:, 1, 1] = std[:, 0] ** 2, std[:, 1] ** 2
+    C[:, 0, 1] = C[:, 1, 0] = corr * std[:, 0] * std[:, 1]
+    # the full-covariance weighted mean: the two components of a plate are estimated together, and correlated
+    W = np.linalg.inv(C)
+    cov = np.linalg.inv(W.sum(axis=0))
+    mean = cov @ np.einsum("nij,nj->i", W, val)
+    for j, (key, skey) in enumerate((("s_floor_um", "s_floor_std_um"), ("k", "k_std"))):
+        out[key] = float(mean[j])
+        out[skey] = float(math.sqrt(cov[j, j])) if ok[:, j].any() else float("nan")
+        out[key + "_spread"] = float(np.std(val[:, j], ddof=1)) if len(val) > 1 else float("nan")
+    out["corr_floor_k"] = float(cov[0, 1] / math.sqrt(cov[0, 0] * cov[1, 1]))
     return out

@@ -214,3 +214,24 @@ def test_pool_honest_by_monte_carlo():
         z += [(p["s_floor_um"] - 0.3) / p["s_floor_std_um"], (p["k"] - 1.4) / p["k_std"]]
     rms = float(np.sqrt(np.mean(np.square(z))))
     assert 0.8 <= rms <= 1.25, rms
+
+
+def test_pool_uses_the_components_correlation():
+    """Plates whose floor and k errors are correlated (-0.8, as a floor and a scale traded against each other):
+    the pooled pair off the truth, whitened by its reported covariance, RMS within 0.8-1.25 over 300 series."""
+    rng = np.random.default_rng(5)
+    z = []
+    for _ in range(300):
+        m = []
+        for _ in range(5):
+            a, b = rng.uniform(0.02, 0.2, 2)
+            C = np.array([[a * a, -0.8 * a * b], [-0.8 * a * b, b * b]])
+            sf, k = np.array([0.3, 1.4]) + rng.multivariate_normal([0, 0], C)
+            m.append({"source": "plate", "s_floor_um": sf, "s_floor_std_um": a, "k": k, "k_std": b,
+                      "corr_floor_k": -0.8})
+        p = errormodel.pool(m)
+        sa, sb, r = p["s_floor_std_um"], p["k_std"], p["corr_floor_k"]
+        L = np.linalg.cholesky(np.array([[sa * sa, r * sa * sb], [r * sa * sb, sb * sb]]))
+        z.append(np.linalg.solve(L, [p["s_floor_um"] - 0.3, p["k"] - 1.4]))
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    assert 0.8 <= rms <= 1.25, rms
