@@ -24,6 +24,8 @@ FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fit.fz", ".fts.fz")  # .
 IMAGE_SUFFIXES = FITS_SUFFIXES + (".tif", ".tiff")
 LIST_SUFFIXES = (".csv", ".ecsv")
 PLATE_SUFFIXES = IMAGE_SUFFIXES + LIST_SUFFIXES
+MAX_T_S = 86400.0   # an image or target more than a day from DATE-OBS is no second of this plate
+
 KEYWORDS = ("DATE-OBS", "SITELAT", "SITELONG", "SITEELEV", "PIXSIZE1", "PIXSIZE2", "SCANRES1", "SCANRES2",
             "PLATENUM", "TELESCOP", "OBJCTAZ", "OBJCTALT", "RA", "DEC", "PRESSURE", "TEMPERAT", "HUMIDITY",
             "EXPTIME", "TRACKING")
@@ -724,7 +726,7 @@ def validate_star_list(table: Table, source) -> Table:
             raise PlateError(source, "column t_s is not numeric") from None
         if not np.all(np.isfinite(t_s)) or np.any(np.ma.getmaskarray(table["t_s"])):
             raise PlateError(source, "column t_s has missing or non-finite values")
-        if np.any(np.abs(t_s) > 86400.0):
+        if np.any(np.abs(t_s) > MAX_T_S):
             raise PlateError(source, "column t_s has epochs more than a day from DATE-OBS (seconds expected)")
         table["t_s"] = t_s
     if "trail" in table.colnames:

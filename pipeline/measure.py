@@ -16,9 +16,9 @@ from astropy.table import Table
 
 from pipeline import directions
 from pipeline.errors import PipelineError, PlateError
+from pipeline.io import MAX_T_S
 
 
-MAX_T_S = 86400.0            # a target's epoch more than a day from DATE-OBS is no second of this plate
 EXPOSURE_SLACK_S = 1.0       # a target's epoch may lie this far outside the exposure (timing of the log book)
 FULL_COV_MAX_TARGETS = 1000  # above it the full covariance (2N x 2N: 32 MB at 1,000) only when asked
 

@@ -94,7 +94,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     axis = _approximate_axis(meta, site, weather)
     axis_from_blind = None
     if axis is None and "t_s" in stars.colnames:  # per-image epochs: the axis of a blind solution at one epoch
-        axis, axis_from_blind = _blind_axis(meta, cam, cat, index, stars, usable, site, weather)
+        axis, axis_from_blind = _blind_axis(meta, cam, cat, index, stars, usable, site, weather, sigma)
     if axis is None:
         sub, obs_places, ident = _identify_blind(meta, cam, cat, index, xy, flux, site, weather, sigma)
     else:
@@ -106,7 +106,7 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
         sub = field_stars(index, ra0, dec0, radius, cam, epoch_jyear=meta.epoch.jyear, n_detections=len(xy))
     field_cat = sub if axis is not None else None
     if axis is not None and "t_s" in stars.colnames:
-        sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis)
+        sub, obs_places, ident = _identify_epochs(meta, cam, stars, usable, sub, site, weather, half, axis, sigma)
     elif axis is not None:
         obs_places = places.observed_places(sub, meta.epoch, site, weather)
         keep = obs_places.alt_deg >= MIN_ALTITUDE_DEG
@@ -223,11 +223,9 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
 
 def _error_model(block: dict):
     """The centroid error model the adjustment applied (solution.json ``error_model``), or None."""
-    from pipeline.errormodel import ErrorModel
+    from pipeline.errormodel import from_config
 
-    if not block or block.get("source") in (None, "none") or "k" not in block:
-        return None
-    return ErrorModel(s_floor_um=float(block["s_floor_um"]), k=float(block["k"]), source=block["source"])
+    return from_config(block) if block and "k" in block else None
 
 
 def _observations(stars, det, enu, source) -> adjust.Observations:
@@ -297,7 +295,7 @@ def _list_epochs_against_shutter(meta, stars) -> list:
     """A star list's image epochs against the shutter its sidecar gives: most outside every opening is a clock
     error (refused: a common error of the times turns the camera in azimuth, 15 arcsec a second, and no
     residual shows it); a few are warned of. Without a shutter nothing can test them: a note says so."""
-    from pipeline.trails.epochs import SHUTTER_SLACK_S, outside_openings
+    from pipeline.trails.epochs import SHUTTER_SLACK_S, opening_index, outside_openings
 
     t_s = np.asarray(stars["t_s"], float)
     if meta.shutter_s is None:
@@ -307,7 +305,7 @@ def _list_epochs_against_shutter(meta, stars) -> list:
     out = outside_openings(t_s, meta.shutter_s)
     if out.mean() > 0.5:
         mid = np.asarray(meta.shutter_s, float).mean(axis=1)
-        off = float(np.median(t_s - mid[np.argmin(np.abs(t_s[:, None] - mid[None, :]), axis=1)]))
+        off = float(np.median(t_s - mid[opening_index(t_s, meta.shutter_s)]))
         raise PlateError(meta.source, f"{int(out.sum())} of {len(t_s)} images' t_s fall in no shutter opening "
                                       f"(median {off:+.3f} s from the nearest opening's middle): the list's times "
                                       f"and its shutter disagree")
@@ -330,28 +328,28 @@ def _sigma_mm(stars, usable) -> float:
     return identify.position_sigma_mm(*(np.asarray(stars[c], float)[usable] for c in ("sigma_x_um", "sigma_y_um")))
 
 
-def _blind_axis(meta, cam, cat, index, stars, usable, site, weather):
+def _blind_axis(meta, cam, cat, index, stars, usable, site, weather, sigma_mm):
     """Per-image epochs, no axis: (az, alt, ra, dec) deg from a blind solution at one epoch, and its block."""
     from pipeline.trails import epochs
 
     try:
         az, alt, info = epochs.blind_axis(*_epoch_images(stars, usable), catalog=cat, cone_index=index,
                                           epoch=meta.epoch, site=site, weather=weather, camera=cam,
-                                          sigma_mm=_sigma_mm(stars, usable))
+                                          sigma_mm=sigma_mm)
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"blind identification failed: {exc}") from None
     ra, dec = places.observed_to_icrs(az, alt, meta.epoch, site, weather)
     return (az, alt, float(np.squeeze(ra)), float(np.squeeze(dec))), info
 
 
-def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis):
+def _identify_epochs(meta, cam, stars, usable, field, site, weather, half, axis, sigma_mm):
     """Per-image epochs (a fixed camera): identification on the trails, each image at its own t_s."""
     from pipeline.trails import epochs
 
     try:
         m = epochs.identify_images(*_epoch_images(stars, usable), field=field, epoch=meta.epoch, site=site,
                                    weather=weather, camera=cam, half_mm=half, axis=axis[:2],
-                                   min_alt_deg=MIN_ALTITUDE_DEG, sigma_mm=_sigma_mm(stars, usable))
+                                   min_alt_deg=MIN_ALTITUDE_DEG, sigma_mm=sigma_mm)
     except identify.IdentificationError as exc:
         raise PlateError(meta.source, f"identification failed: {exc}") from None
     return m.catalog, m.places, m.ident
