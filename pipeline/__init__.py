@@ -37,11 +37,46 @@ if _sys.argv[:1] == ["-m"] and _signal.getsignal(_signal.SIGINT) is _signal.defa
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
-from astropy.utils import iers as _iers  # noqa: E402
 
-# Nothing is fetched at run time: the tables of astropy-iers-data serve.
-_iers.conf.auto_download = False
-_iers.conf.auto_max_age = None
-_iers.conf.iers_degraded_accuracy = "warn"
+
+def _offline(iers):
+    """Nothing is fetched at run time: the tables of astropy-iers-data serve."""
+    iers.conf.auto_download = False
+    iers.conf.auto_max_age = None
+    iers.conf.iers_degraded_accuracy = "warn"
+
+
+class _OfflineIers:
+    """Applies :func:`_offline` to ``astropy.utils.iers`` as its import ends, whoever imports it.
+
+    Not imported here: astropy with its IERS module is half a second, and a
+    command that needs neither (``batch``'s driver before it starts its workers'
+    fork server, ``--help``) should not wait for it. Every use of the tables
+    goes through that module, and its settings are read when a table is
+    fetched, never at import: set as the import ends, they hold for all of them.
+    """
+
+    NAME = "astropy.utils.iers"
+
+    def find_spec(self, name, path=None, target=None):
+        if name != self.NAME:
+            return None
+        import importlib.util
+
+        _sys.meta_path.remove(self)          # once, and not asked again for the search below
+        spec = importlib.util.find_spec(name)
+        run = spec.loader.exec_module
+
+        def exec_module(module):
+            run(module)
+            _offline(module)
+        spec.loader.exec_module = exec_module
+        return spec
+
+
+if _OfflineIers.NAME in _sys.modules:
+    _offline(_sys.modules[_OfflineIers.NAME])
+else:
+    _sys.meta_path.insert(0, _OfflineIers())
 
 __version__ = "0.1.0"

@@ -50,7 +50,7 @@ def reduction_inputs(plate, *, camera=None, distortion=None) -> list[Path]:
     ``--distortion`` file.
     """
     from pipeline.config import CAMERA_DIR
-    from pipeline.io import plate_stem
+    from pipeline.plate_names import plate_stem
 
     plate = Path(plate)
     files = [plate]
@@ -174,8 +174,10 @@ def record_in_db(db, plate, out_dir, folder, error):
 WORKER_ENVIRON = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                   "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1", "PIPELINE_DETECT_THREADS": "1"}
 # imported once in the fork server, so that a worker (and a worker the nanny restarts) starts warm;
-# pipeline.batch last: its import there also loads what every worker's first plate would (_warm_fork_server)
-WORKER_PRELOAD = ["distributed", "pipeline.reduce", "pipeline.db.ingest", "pipeline.batch"]
+# pipeline.batch last: its import there also loads what every worker's first plate would (_warm_fork_server).
+# The database writer (SQLAlchemy, 0.2 s of the server's start, before any worker can fork) only with --db.
+WORKER_PRELOAD = ["distributed", "pipeline.reduce", "pipeline.batch"]
+DB_PRELOAD = "pipeline.db.ingest"
 KILLS_TO_FAIL = 2   # a plate whose worker died is tried once more; a plate that kills two workers has failed
 
 
@@ -213,7 +215,7 @@ def dask_setup(worker):
     _warm_fork_server({"catalog": None, "report": True})
 
 
-def _start_fork_server(catalog=None, report=True):
+def _start_fork_server(catalog=None, report=True, db=False):
     """Start multiprocessing's fork server with SIGINT ignored and the worker environment; idempotent.
 
     Local workers are forked from it (``distributed.worker.multiprocessing-method:
@@ -223,8 +225,8 @@ def _start_fork_server(catalog=None, report=True):
     process starts it, SIGINT is blocked here, not ignored, so that a Ctrl-C
     of that instant waits for the driver's handler instead of being lost
     (multiprocessing starts its resource tracker so). The server imports
-    ``WORKER_PRELOAD`` once: every worker starts with the pipeline imported
-    (a fresh interpreter costs seconds).
+    ``WORKER_PRELOAD`` once (with ``db``, the database writer too): every
+    worker starts with the pipeline imported (a fresh interpreter costs seconds).
     """
     import multiprocessing
     from multiprocessing import forkserver, resource_tracker
@@ -232,7 +234,8 @@ def _start_fork_server(catalog=None, report=True):
     import json
 
     os.environ.update(WORKER_ENVIRON)  # read by the BLAS libraries when the server loads them
-    multiprocessing.get_context("forkserver").set_forkserver_preload(WORKER_PRELOAD)
+    preload = WORKER_PRELOAD[:-1] + [DB_PRELOAD] * bool(db) + WORKER_PRELOAD[-1:]
+    multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
     os.environ[WARM_ENV] = json.dumps({"catalog": None if catalog is None else str(catalog), "report": bool(report)})
     # after a Ctrl-C the driver leaves at once (_leave_on_ctrl_c); multiprocessing's resource tracker then
     # removes the semaphores of the cluster it left, and need not warn about them on the terminal
@@ -323,7 +326,7 @@ def _probe_scheduler(address: str) -> None:
 
 
 def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT, cluster_config=None, catalog=None,
-            report=True):
+            report=True, db=False):
     """A dask.distributed Client and the cluster it owns (None for an existing scheduler).
 
     ``scheduler``: an address; ``cluster_config``: :func:`load_cluster_config`;
@@ -341,7 +344,7 @@ def _client(scheduler=None, workers=2, memory_limit=DEFAULT_MEMORY_LIMIT, cluste
         return Client(scheduler, timeout=CONNECT_TIMEOUT_S), None
     if cluster_config is None and workers < 1:
         raise PipelineError(f"--workers must be >= 1, got {workers}")
-    _start_fork_server(catalog, report)
+    _start_fork_server(catalog, report, db)
     with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
                           "distributed.scheduler.allowed-failures": 0,   # retried by _in_flight
                           "distributed.nanny.pre-spawn-environ": WORKER_ENVIRON}):
@@ -447,7 +450,7 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     if todo and scheduler is None and cluster_config is None and workers >= 1:
         # the fork server's imports and warm state (1.4 s) on the other core while this process imports Dask and
         # starts the scheduler: a local batch's start is the serial part of its wall time
-        _start_fork_server(catalog, report)
+        _start_fork_server(catalog, report, db is not None)
     if db is not None:
         from sqlalchemy.exc import SQLAlchemyError
 
@@ -460,7 +463,7 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     if not todo:
         return [], skipped
     out_dir.mkdir(parents=True, exist_ok=True)
-    client, cluster = _client(scheduler, workers, memory_limit, cluster_config, catalog, report)
+    client, cluster = _client(scheduler, workers, memory_limit, cluster_config, catalog, report, db is not None)
     results_ = []
     try:
         if on_start is not None:

@@ -35,8 +35,10 @@ _CACHE: dict = {}
 
 
 def default_catalog_path() -> Path:
-    """``catalogs/data/hip2.npz`` in the repository (built by ``catalog build``)."""
-    return REPO / "catalogs" / "data" / "hip2.npz"
+    """``catalogs/data/hip2.npz`` in the repository (built by ``catalog build``): ``config.DEFAULT_CATALOG``."""
+    from pipeline.config import DEFAULT_CATALOG
+
+    return DEFAULT_CATALOG
 
 
 def is_deep(path) -> bool:

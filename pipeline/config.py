@@ -14,6 +14,8 @@ from pipeline.errors import ConfigError
 
 REPO = Path(__file__).resolve().parent.parent
 CAMERA_DIR = REPO / "configs" / "cameras"
+# built by ``catalog build``; here, not in pipeline.catalog, so that naming it (provenance, batch) loads no catalogue code
+DEFAULT_CATALOG = REPO / "catalogs" / "data" / "hip2.npz"
 
 # key: (type, default or REQUIRED, meaning), checked by pipeline/schema.py
 REQUIRED = schema.REQUIRED

@@ -19,11 +19,8 @@ from astropy.time import Time
 
 from pipeline.config import YamlLoader as _ProjectLoader
 from pipeline.errors import PlateError
+from pipeline.plate_names import FITS_SUFFIXES, LIST_SUFFIXES, PLATE_SUFFIXES, plate_stem, plate_suffix
 
-FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fit.fz", ".fts.fz")  # .fz: fpack's tile compression
-IMAGE_SUFFIXES = FITS_SUFFIXES + (".tif", ".tiff")
-LIST_SUFFIXES = (".csv", ".ecsv")
-PLATE_SUFFIXES = IMAGE_SUFFIXES + LIST_SUFFIXES
 MAX_T_S = 86400.0   # an image or target more than a day from DATE-OBS is no second of this plate
 
 KEYWORDS = ("DATE-OBS", "SITELAT", "SITELONG", "SITEELEV", "PIXSIZE1", "PIXSIZE2", "SCANRES1", "SCANRES2",
@@ -93,20 +90,6 @@ class Plate:
     kind: str                      # "image" or "starlist"
     image: "np.ndarray | ScaledImage | None" = None  # img[row, col]; FITS scans memory-mapped
     stars: Table | None = None
-
-
-def plate_suffix(path) -> str:
-    """The plate-format suffix of a file name, lower case: ``.fits.fz`` for ``P001.fits.fz``, else the last."""
-    name = Path(path).name.lower()
-    known = [s for s in PLATE_SUFFIXES if name.endswith(s) and len(name) > len(s)]
-    return max(known, key=len) if known else Path(name).suffix
-
-
-def plate_stem(path) -> str:
-    """The plate's name: the file name without its plate suffix (``P001`` of ``P001.fits.fz``)."""
-    name = Path(path).name
-    suffix = plate_suffix(name)
-    return name[: len(name) - len(suffix)] if suffix else name
 
 
 def _number(src, kw, value, lo=-math.inf, hi=math.inf):

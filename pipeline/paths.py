@@ -75,7 +75,7 @@ class ReductionDir:
     def of_plate(cls, out_dir, plate_path) -> "ReductionDir":
         """The reduction folder of a plate file in ``out_dir``: named by the file's stem (``P001`` of
         ``P001.fits.fz``), whatever the plate's PLATENUM; every stage finds it so."""
-        from pipeline.io import plate_stem
+        from pipeline.plate_names import plate_stem
         return cls(out_dir, plate_stem(plate_path))
 
     solution = property(lambda self: self.root / "solution.json")

@@ -51,7 +51,7 @@ def catalog_checksum(path) -> str:
 
 def input_files(path) -> list[Path]:
     """The files a plate is read from: the plate file and its keyword sidecar ``<stem>.yaml`` if any."""
-    from pipeline.io import plate_stem
+    from pipeline.plate_names import plate_stem
 
     path = Path(path)
     side = path.with_name(plate_stem(path) + ".yaml")  # P001.yaml beside P001.fits.fz
@@ -101,8 +101,7 @@ def reduction_options(*, camera=None, degree=None, distortion=None, catalog=None
     current (:func:`outdated`). ``camera``: the config file named (by path, or
     by name in configs/cameras/), by checksum; None when TELESCOP picks it.
     """
-    from pipeline.catalog import default_catalog_path
-    from pipeline.config import CAMERA_DIR
+    from pipeline.config import CAMERA_DIR, DEFAULT_CATALOG
 
     cam = None
     if camera is not None:
@@ -110,7 +109,7 @@ def reduction_options(*, camera=None, degree=None, distortion=None, catalog=None
         if not path.suffix and not path.exists():
             path = CAMERA_DIR / f"{camera}.yaml"
         cam = _file_sha256(path) or f"unreadable {camera}"
-    cat = Path(catalog) if catalog is not None else default_catalog_path()
+    cat = Path(catalog) if catalog is not None else DEFAULT_CATALOG
     try:
         cat_sha = catalog_checksum(cat)    # a deep catalogue's directory too: batch sees it changed
     except OSError:

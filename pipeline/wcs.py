@@ -28,7 +28,7 @@ import numpy as np
 from astropy.io import fits
 
 from pipeline import directions, places
-from pipeline.io import FITS_SUFFIXES, plate_suffix
+from pipeline.plate_names import FITS_SUFFIXES, plate_suffix
 from pipeline.star_columns import column_filled
 
 TOLERANCE_PX = 0.05
@@ -408,7 +408,7 @@ def reduction_files(solution: dict, stars, kind="TPV", scan_header_too=False) ->
     files = {"plate.wcs": header_bytes(header), "stars.reg": ds9_regions(stars, oriented)}
     src = str(solution.get("source", ""))
     if scan_header_too and oriented.frame and plate_suffix(src) in FITS_SUFFIXES:
-        from pipeline.io import plate_stem
+        from pipeline.plate_names import plate_stem
 
         files[f"{plate_stem(src)}.wcs.hdr"] = header_bytes(merged_header(scan_header(src), header))
     return files, info, warnings
@@ -455,7 +455,7 @@ def run(args) -> int:
     from pathlib import Path
 
     from pipeline.errors import PipelineError
-    from pipeline.io import plate_stem
+    from pipeline.plate_names import plate_stem
     from pipeline.measure import load_reduction
 
     oriented, sol = load_reduction(args.reduction)

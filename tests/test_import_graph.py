@@ -98,7 +98,7 @@ def test_the_graph_is_read_as_the_modules_import():
     g = import_graph()
     # a top-level import, an import inside a function, a package's re-export
     assert "pipeline.errors" in g["pipeline.paths"]
-    assert "pipeline.io" in g["pipeline.paths"]                 # inside ReductionDir.of_plate
+    assert "pipeline.plate_names" in g["pipeline.paths"]        # inside ReductionDir.of_plate
     assert "pipeline.series.command" in g["pipeline.series"]
 
 

@@ -14,7 +14,8 @@ from astropy.io import fits
 from astropy.time import Time, TimeDelta
 
 from pipeline.errors import PlateError
-from pipeline.io import parse_keywords, plate_stem, read_plate
+from pipeline.io import parse_keywords, read_plate
+from pipeline.plate_names import plate_stem
 
 from _support import CORPUS, ROOT
 SITE = {"SITELAT": 52.380556, "SITELONG": 13.064167, "SITEELEV": 107.0}
