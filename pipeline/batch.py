@@ -576,11 +576,32 @@ def _run(args) -> int:
     return 1 if failed else 0
 
 
-# In the fork server (see _WARM at the top): the workers' shared warm state.
+def _leave_at_once():
+    """The fork server's exit, once the driver has gone: no interpreter teardown.
+
+    The server holds the driver's stdout and stderr (its workers write there),
+    so a reader of the batch's output (make, a pipe) sees its end only when
+    the server has gone too; the teardown of an interpreter with Dask and the
+    pipeline loaded is 0.3 s of that. The server has nothing to flush or close:
+    its workers (forked children, which never run these exit hooks) are gone.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(0)
+
+
+# In the fork server (see _WARM at the top): the workers' shared warm state, and a quick exit (registered after
+# the exit hooks of every module loaded here, so it runs first).
 if _WARM is not None:
+    import atexit as _atexit
+
     try:
         import json as _json
 
         _warm_fork_server(_json.loads(_WARM))
     except Exception:  # noqa: BLE001  only a head start: a worker loads whatever is missing on its first plate
         pass
+    _atexit.register(_leave_at_once)

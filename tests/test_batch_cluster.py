@@ -15,7 +15,7 @@ from astropy.table import Table
 from test_batch import _strip
 
 from pipeline import db
-from pipeline.batch import load_cluster_config, run_batch
+from pipeline.batch import WARM_ENV, load_cluster_config, run_batch
 from pipeline.cli import main
 from pipeline.errors import PipelineError
 
@@ -197,6 +197,20 @@ def test_workers_start_warm_and_single_threaded(plates, tmp_path):
     held = [json.loads(r.summary) for r in done]
     for h in held:   # also on the first plate a worker gets
         assert h["iers"] and h["catalogues"] == 1 and h["detect_threads"] == 1 and h["blas"] == "1", h
+
+
+def test_the_fork_server_leaves_without_its_interpreters_teardown():
+    """The fork server holds the batch's stdout and stderr (its workers write there), so a reader of the
+    batch's output (make, a pipe) sees the end only once it has gone: it skips the exit hooks and the
+    teardown of an interpreter with the pipeline loaded (0.3 s after the driver's last line, seen by
+    bench/batch.py). A process started as the server is (WARM_ENV set) ends by SystemExit, as the server
+    ends when the driver has left: no exit hook registered before its warm-up runs."""
+    code = ("import atexit; atexit.register(print, 'teardown'); import pipeline.batch; print('warm', flush=True); "
+            "raise SystemExit(3)")
+    env = {**os.environ, "PYTHONPATH": str(REPO), WARM_ENV: json.dumps({"catalog": None, "report": False})}
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, capture_output=True, text=True,
+                         timeout=120)
+    assert (out.stdout, out.returncode) == ("warm\n", 0), out.stderr
 
 
 def _warm_state():
