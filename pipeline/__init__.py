@@ -38,7 +38,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
 
-
 def _offline(iers):
     """Nothing is fetched at run time: the tables of astropy-iers-data serve."""
     iers.conf.auto_download = False

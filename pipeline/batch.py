@@ -234,7 +234,7 @@ def _start_fork_server(catalog=None, report=True, db=False):
     import json
 
     os.environ.update(WORKER_ENVIRON)  # read by the BLAS libraries when the server loads them
-    preload = WORKER_PRELOAD[:-1] + [DB_PRELOAD] * bool(db) + WORKER_PRELOAD[-1:]
+    preload = WORKER_PRELOAD[:-1] + ([DB_PRELOAD] if db else []) + WORKER_PRELOAD[-1:]   # pipeline.batch last
     multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
     os.environ[WARM_ENV] = json.dumps({"catalog": None if catalog is None else str(catalog), "report": bool(report)})
     # after a Ctrl-C the driver leaves at once (_leave_on_ctrl_c); multiprocessing's resource tracker then
@@ -448,7 +448,7 @@ def run_batch(plates, out_dir, *, scheduler=None, workers=2, memory_limit=DEFAUL
     submitted = set(todo)   # one set: with 100,000 plates a set per plate would be 10^10 steps
     skipped = [p for p in plates if p not in submitted]
     if todo and scheduler is None and cluster_config is None and workers >= 1:
-        # the fork server's imports and warm state (1.4 s) on the other core while this process imports Dask and
+        # the fork server's imports and warm state (1.3 s) on the other core while this process imports Dask and
         # starts the scheduler: a local batch's start is the serial part of its wall time
         _start_fork_server(catalog, report, db is not None)
     if db is not None:
