@@ -307,7 +307,7 @@ def test_point_weights_from_the_end_points_errors(base_cfg):
     d = {e["id"]: e for e in base_cfg["distances"]}
     dists = [dict(d[i], height_difference=d[i]["axis"] != "z") for i in (3, 7, 13)]
     C = stereo.equation_covariance(dists, [])
-    _, p, labels = stereo.equations(dists, [], B, C_K := 0.1)
+    _, p, labels = stereo.equations(dists, [], B, 0.1)   # camera constant 0.1 m: the weights do not depend on it
     assert labels == ["3 (5)", "3 (5a)", "7 (6)", "7 (6a)", "13 (7)"]
     np.testing.assert_allclose(stereo.K_PAPER / np.diag(C), p, rtol=1e-12)
     y1, y2, z = 18 - 12, 18 + 12, -2.0
