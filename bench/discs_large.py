@@ -22,24 +22,33 @@ from pipeline.detect import detect_stars  # noqa: E402
 from detect.test_saturated import N_CAT, PIX_UM, _isolated, old_plate  # noqa: E402
 
 
+def blended(col, row, mag, disc):
+    """Catalogue discs with another star brighter than mag 10.5 inside the disc or 3 px beyond its rim."""
+    return np.array([np.any((np.hypot(col - col[i], row - row[i]) < disc[i] / 2 + 3) & (mag < 10.5)
+                            & (np.arange(len(col)) != i)) for i in range(N_CAT)])
+
+
+def match(tab, col, row):
+    """Kept detections within 3 px of the catalogue discs: ``(m, jj)``, ``m`` over the N_CAT, ``jj`` table rows."""
+    k = np.flatnonzero(~np.asarray(tab["artefact"]) & ~np.asarray(tab["edge"]))
+    d, j = cKDTree(np.column_stack([np.asarray(tab["col"])[k], np.asarray(tab["row"])[k]])).query(
+        np.column_stack([col[:N_CAT], row[:N_CAT]]))
+    m = d < 3.0
+    return m, k[j[m]]
+
+
 def main(seeds):
     for seed in seeds:
         t0 = time.perf_counter()
         counts, col, row, mag, info = old_plate(seed)
         tab = detect_stars(counts, pixsize_um=PIX_UM, polarity="auto")
-        k = np.flatnonzero(~np.asarray(tab["artefact"]) & ~np.asarray(tab["edge"]))
-        d, j = cKDTree(np.column_stack([np.asarray(tab["col"])[k], np.asarray(tab["row"])[k]])).query(
-            np.column_stack([col[:N_CAT], row[:N_CAT]]))
-        m = d < 3.0
-        jj = k[j[m]]
+        m, jj = match(tab, col, row)
         dx, dy = np.asarray(tab["col"])[jj] - col[:N_CAT][m], np.asarray(tab["row"])[jj] - row[:N_CAT][m]
         sx, sy = (np.asarray(tab[c])[jj] / PIX_UM for c in ("sigma_x_um", "sigma_y_um"))
         p = np.r_[dx / sx, dy / sy]
         disc = info["disc_px"]
-        blended = np.array([np.any((np.hypot(col - col[i], row - row[i]) < disc[i] / 2 + 3) & (mag < 10.5)
-                                   & (np.arange(len(col)) != i)) for i in range(N_CAT)])
         two = lambda a: np.r_[a[:N_CAT][m], a[:N_CAT][m]]  # noqa: E731
-        iso, ub = two(_isolated(col, row, mag, disc)), two(~blended)
+        iso, ub = two(_isolated(col, row, mag, disc)), two(~blended(col, row, mag, disc))
         big = two((disc >= 30) & (disc <= 70))
         vf = lambda s: f"{int(s.sum()) // 2} discs, {np.mean(p[s] ** 2):.3f}"  # noqa: E731
         print(f"seed {seed}: all {vf(np.ones_like(p, bool))}; isolated {vf(iso)}; unblended {vf(ub)}; "

@@ -196,7 +196,22 @@ def _measure_discs(ctx, src, own, discs, meas, raw_win, R0, C0, level_b, rms_b, 
         return
     d = measure_discs(ctx, raw_win, src.row[ids[k]], src.col[ids[k]], level_b, rms_b, fwhm_px, HALO_PX - 4,
                       r_half[src.label[ids[k]]])
-    ok = d["ok"]
+    # A source of a disc whose Gaussian fit failed is left on the windowed centroid, which on a clipped top
+    # is not determined (the window lies on flat pixels wherever it sits: it stopped 0.2-3 px from the star,
+    # its error from the scanner's noise 0.003-0.02 px, pulls of 10-590 on the 1975-like plate). Such a
+    # source takes the edge fit whenever its contour is a clipped disc's (filled and flat), if smaller than
+    # the disc rule's radius too; where it is not (a pair of discs merged at half the top, a hair), the
+    # source is SATURATED and its error no smaller than the contour's (its 2 theta term: 2-17 px) or, with
+    # no contour fitted, than half the half-maximum radius of its component.
+    nofit = ~meas["fit_ok"][k]
+    ok = d["ok"] | (d["shape_ok"] & nofit)
+    lost = nofit & ~ok
+    if lost.any():
+        kl = k[lost]
+        floor = np.where(d["fitted"][lost], d["s_col"][lost], 0.5 * r_half[src.label[ids[kl]]])
+        meas["sx"][kl] = np.hypot(meas["sx"][kl], floor)
+        meas["sy"][kl] = np.hypot(meas["sy"][kl], floor)
+        meas["saturated"][kl] = True
     k = k[ok]
     meas["row"][k] = d["row"][ok] + R0
     meas["col"][k] = d["col"][ok] + C0

@@ -292,7 +292,11 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
     with np.errstate(invalid="ignore", divide="ignore"):
         flat = (core_px & (st > 0.8 * top[:, None, None])).sum(axis=(1, 2)) / np.maximum(core_px.sum(axis=(1, 2)), 1)
     ok &= flat >= MIN_FLAT
+    # The same contour tests without the radius one (a clipped disc smaller than DISC_RADIUS_FWHM kernel FWHM,
+    # which keeps its Gaussian fit where that fit succeeds), and whether the contour was fitted at all.
+    shape_ok = f["ok"] & (top > 0) & (f["radius"] > 0) & (fill >= MIN_FILL) & (flat >= MIN_FLAT)
     noise = rms_b[rows // BLOCK, cols // BLOCK].astype(np.float64)
     return {"row": f["row"] - h + rows, "col": f["col"] - h + cols, "s_row": sigma, "s_col": sigma,
             "radius": f["radius"], "ell": f["ell"], "top": top, "flux": np.where(ap, st, 0.0).sum(axis=(1, 2)),
-            "flux_err": noise * np.sqrt(ap.sum(axis=(1, 2))), "ok": ok}
+            "flux_err": noise * np.sqrt(ap.sum(axis=(1, 2))), "ok": ok,
+            "shape_ok": shape_ok, "fitted": f["ok"] & np.isfinite(sigma) & (f["radius"] > 0)}

@@ -124,6 +124,22 @@ def test_every_disc_blends_included_has_honest_errors(plate):
     assert 0.8 <= np.mean(pull ** 2) <= 1.25
 
 
+def test_a_bright_star_the_disc_fit_cannot_take_keeps_no_formal_error():
+    """Seed 11's star #86 (mag 7.4, a 26 px disc) merges at half its top with the disc of a mag-7.9 star 30 px
+    away: one contour round both (fill 0.79, flatness 0.73: no disc's), and its Gaussian fit fails. It was
+    left on the windowed centroid, which on a clipped top stops wherever the window lies: 3.1 px off with
+    an error of 0.006 px, a pull of 500 (all discs of that plate: variance factor 414). Now such a source is
+    SATURATED and its error no smaller than its failed contour's."""
+    counts, col, row, mag, info = old_plate(11)
+    r0, c0 = int(row[86]) - 250, int(col[86]) - 250
+    tab = detect_stars(counts[r0:r0 + 500, c0:c0 + 500], pixsize_um=PIX_UM, polarity="negative")
+    dc, dr = np.asarray(tab["col"]) + c0 - col[86], np.asarray(tab["row"]) + r0 - row[86]
+    j = int(np.argmin(np.hypot(dc, dr)))
+    assert np.hypot(dc[j], dr[j]) < 5.0 and tab["saturated"][j]
+    pull = np.array([dc[j] / tab["sigma_x_um"][j], dr[j] / tab["sigma_y_um"][j]]) * PIX_UM
+    assert np.all(np.abs(pull) < 3.0), pull
+
+
 def test_the_kernel_is_the_stars_not_the_bumps(plate):
     counts, col, row, mag, info, tab = plate
     # The field stars (exponential wings of 5 px) are 7-12 px wide; bumps on the discs ~3 px.
