@@ -64,6 +64,8 @@ class _OfflineIers:
 
         _sys.meta_path.remove(self)          # once, and not asked again for the search below
         spec = importlib.util.find_spec(name)
+        if spec is None or spec.loader is None:
+            return None
         run = spec.loader.exec_module
 
         def exec_module(module):
