@@ -27,6 +27,7 @@ import numpy as np
 
 from catalogs.catalog import COLUMNS, Catalog
 from catalogs.query import ConeIndex
+from pipeline.config import DEFAULT_CATALOG
 from pipeline.errors import PipelineError
 
 REPO = Path(__file__).resolve().parent.parent
@@ -36,8 +37,6 @@ _CACHE: dict = {}
 
 def default_catalog_path() -> Path:
     """``catalogs/data/hip2.npz`` in the repository (built by ``catalog build``): ``config.DEFAULT_CATALOG``."""
-    from pipeline.config import DEFAULT_CATALOG
-
     return DEFAULT_CATALOG
 
 
