@@ -525,14 +525,58 @@ def _leave_on_ctrl_c(signum, frame):
 
     Not a KeyboardInterrupt: raised inside Dask's start-up or shutdown it can
     be swallowed, or leave half-started clusters for atexit hooks that print
-    tracebacks. Nothing is lost: the workers write whole folders or none and
-    leave when the driver is gone (they watch its pipe), and a scheduler
-    elsewhere drops the tasks of a client that went away.
+    tracebacks. Nothing is lost: the workers write whole folders or none; the
+    local ones are ended first, by their fork server (:func:`_end_local_workers`),
+    any others leave when the driver is gone (they watch its pipe), and a
+    scheduler elsewhere drops the tasks of a client that went away.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # a second Ctrl-C must not cut the line short
+    _end_local_workers()
     sys.stderr.write("interrupted\n")
     sys.stderr.flush()
     os._exit(130)
+
+
+END_SIGNAL = signal.SIGUSR1     # the driver to its fork server: end, and every worker forked from you
+END_WAIT_S = 2.0
+
+
+def _end_local_workers():
+    """Before the driver's one line: the local workers ended (SIGKILL, by the fork server they were forked from).
+
+    Left to see the driver gone, a worker that is past its start may first
+    log its failed heartbeat to the scheduler that lived in the driver, a
+    traceback after "interrupted". Its plate is lost either way: a folder is
+    written whole or not at all. Bounded: a server that does not end within
+    ``END_WAIT_S`` is left to end as the driver's pipe closes.
+    """
+    import multiprocessing.forkserver as mpfs
+
+    logging.disable(logging.CRITICAL)   # the cluster's threads here, seeing workers or server end, say nothing
+    pid = getattr(mpfs._forkserver, "_forkserver_pid", None)   # noqa: SLF001  (Python 3.11, pinned)
+    if pid is None:
+        return
+    try:
+        os.kill(pid, END_SIGNAL)   # still in its imports: the signal's default, the server alone ends (no workers yet)
+        t_end = time.monotonic() + END_WAIT_S
+        while time.monotonic() < t_end and os.waitpid(pid, os.WNOHANG) == (0, 0):
+            time.sleep(0.005)
+    except (OSError, ChildProcessError):   # gone already, or reaped by multiprocessing
+        pass
+
+
+def _end_with_workers(signum, frame):
+    """The fork server's END_SIGNAL: its children, the workers, killed, then the server itself."""
+    if os.getpid() != _SERVER_PID:    # a worker inherits this handler; the driver ends it through its server
+        return
+    me = str(os.getpid())
+    for d in Path("/proc").iterdir():   # the server's children (Linux; elsewhere they end as the pipe closes)
+        try:
+            if d.name.isdigit() and (d / "stat").read_text().rsplit(")", 1)[1].split()[1] == me:
+                os.kill(int(d.name), signal.SIGKILL)
+        except (OSError, IndexError):
+            pass
+    os._exit(0)
 
 
 def run(args) -> int:
@@ -605,3 +649,5 @@ if _WARM is not None:
     except Exception:  # noqa: BLE001  only a head start: a worker loads whatever is missing on its first plate
         pass
     _atexit.register(_leave_at_once)
+    _SERVER_PID = os.getpid()
+    signal.signal(END_SIGNAL, _end_with_workers)
