@@ -455,8 +455,8 @@ def run(args) -> int:
     from pathlib import Path
 
     from pipeline.errors import PipelineError
-    from pipeline.plate_names import plate_stem
     from pipeline.measure import load_reduction
+    from pipeline.plate_names import plate_stem
 
     oriented, sol = load_reduction(args.reduction)
     kind = "SIP" if args.sip else "TPV"
