@@ -21,8 +21,9 @@ component, mostly do not):
   flux), a second disc or a star on the wings does;
 * **centre from the edge**: the half-maximum contour, where the profile is
   steepest and the clipped top does not matter, is found along
-  :data:`N_RAYS` rays (bilinear samples every 0.25 px, the last crossing of
-  the half level going outward from the centre, interpolated) and
+  :data:`N_RAYS` rays (bilinear samples every 0.25 px; the first pass the
+  first crossing of the half level going outward from the centre, the later
+  ones, near the radius found, the last; interpolated) and
   ``r(theta) = R + a cos + b sin + c cos 2 theta + d sin 2 theta`` is
   fitted (elliptical discs allowed), rays beyond 3 robust sigma (a
   neighbour, a hair across the edge) left out; the centre moves by
@@ -118,14 +119,16 @@ def _bilinear(stack, rr, cc):
             + (flat[base + s] * (1 - fc) + flat[base + s + 1] * fc) * fr)
 
 
-def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES):
+def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES, innermost=False):
     """Radius where each ray from ``(r0, c0)`` of each stamp last falls below ``level`` going outward.
 
     ``stack`` (n, s, s): sky-subtracted stamps; all other arguments per stamp.
     Returns ``(n, N_RAYS)`` radii, NaN where a ray never crosses. The
     outermost sample above the level whose next one is below is the edge
-    (noise inside the disc and bumps beyond it do not matter); the crossing
-    is interpolated linearly between samples.
+    (noise inside the disc and bumps beyond it do not matter); with
+    ``innermost``, the first sample whose next one is below (a ray that runs
+    on into a neighbour's disc stops at this disc's edge, not at the far
+    edge of the other); the crossing is interpolated linearly between samples.
     """
     t = np.linspace(0.0, 1.0, n_samples)
     rad = r_lo[:, None] + (r_hi - r_lo)[:, None] * t[None, :]                     # (n, m)
@@ -133,7 +136,10 @@ def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES):
     cc = c0[:, None, None] + np.cos(THETA)[None, :, None] * rad[:, None, :]
     v = _bilinear(stack, rr, cc)
     above = v >= level[:, None, None]
-    inside = np.flip(np.maximum.accumulate(np.flip(above, axis=2), axis=2), axis=2)
+    if innermost:
+        inside = np.minimum.accumulate(above, axis=2)
+    else:
+        inside = np.flip(np.maximum.accumulate(np.flip(above, axis=2), axis=2), axis=2)
     k = inside.sum(axis=2) - 1                                                    # last sample inside
     ok = (k >= 0) & (k < n_samples - 1)
     k = np.clip(k, 0, n_samples - 2)
@@ -206,7 +212,11 @@ def fit_discs(stack, r0, c0, top, r_max, fraction=0.5, radius0=None, n_pass=N_PA
     sig = sig_h = ell = amp2 = np.full(n, np.nan)
     for _ in range(n_pass):
         if radius is None:
-            r = _crossings(stack, r0, c0, level, np.zeros(n), r_top)
+            # The first radius from the innermost crossings: the outermost, over the whole reach, put the rays
+            # that run into a neighbour's disc on its far edge, and with enough of them the fit took the pair's
+            # contour (amp2 of 10 px) and failed its tests, the source left on a Gaussian fit of the clipped top
+            # (1.3 px off, pull 15). The passes after it, within ``width_px`` of that radius, take the outermost.
+            r = _crossings(stack, r0, c0, level, np.zeros(n), r_top, innermost=True)
         else:
             rad = np.where(np.isfinite(radius), radius, 0.5 * r_top)
             r = _crossings(stack, r0, c0, level, np.maximum(rad - width_px, 0.0),

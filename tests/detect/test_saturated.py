@@ -140,6 +140,24 @@ def test_a_bright_star_the_disc_fit_cannot_take_keeps_no_formal_error():
     assert np.all(np.abs(pull) < 3.0), pull
 
 
+def test_a_disc_whose_rays_run_into_a_neighbour_keeps_its_own_edge():
+    """Seed 15's star #40 (mag 6.8, a 32 px disc; a mag-8.3 disc 45 px away, a mag-11.8 star 14 px from its
+    centre). The first pass took each ray's outermost crossing over the whole reach: the rays towards the
+    neighbour ended on its far edge, the contour was the pair's (radius 26.6 px for 16, 2 theta 11 px,
+    fill 0.51), failed the disc tests, and the source kept a Gaussian fit of its clipped top: 1.31 px off
+    with an error of 0.09 px, a pull of 14 (that plate's isolated discs: variance factor 2.8). The first
+    radius now comes from the innermost crossings."""
+    counts, col, row, mag, info = old_plate(15)
+    r0, c0 = max(int(row[40]) - 250, 0), int(col[40]) - 250      # 280 px from the plate's edge
+    tab = detect_stars(counts[r0:r0 + 500, c0:c0 + 500], pixsize_um=PIX_UM, polarity="negative")
+    dc, dr = np.asarray(tab["col"]) + c0 - col[40], np.asarray(tab["row"]) + r0 - row[40]
+    j = int(np.argmin(np.hypot(dc, dr)))
+    assert tab["saturated"][j]
+    assert np.hypot(dc[j], dr[j]) < 0.3            # 0.23 px (the Gaussian fit: 1.31)
+    pull = np.array([dc[j] / tab["sigma_x_um"][j], dr[j] / tab["sigma_y_um"][j]]) * PIX_UM
+    assert np.all(np.abs(pull) < 3.0), pull
+
+
 def test_the_kernel_is_the_stars_not_the_bumps(plate):
     counts, col, row, mag, info, tab = plate
     # The field stars (exponential wings of 5 px) are 7-12 px wide; bumps on the discs ~3 px.
