@@ -9,6 +9,8 @@ a disc moves the disc's contour by a shift that no contour reveals. A reduction 
 stars about each disc (after identification, a deep catalogue) can predict that shift; here it is not
 subtracted, its square is added to the disc's variance (per coordinate):
 
+    sub:     the shift subtracted, ``x - k p_x``, the detector's sigma kept (with the median offsets before
+             and after: how much of the offset the prediction explains)
     comp:    sigma_x^2 = sigma_det^2 + (k p_x)^2 + var_mc(p_x)
     iso:     sigma_x^2 = sigma_det^2 + (k^2 |p|^2 + var_mc(p_x) + var_mc(p_y)) / 2
     compmax, isomax: the same with max(sigma_det^2, ...) in place of the sum
@@ -38,13 +40,16 @@ the catalogue positions; MAGCUT: only companions brighter than that catalogue ma
   the centre moved by ``(a, b)`` over five passes; ``R_i`` set so that the model's radius is the measured
   one.
 
-Margins: ``in3`` companions more than 3 px inside the measured half-top contour (``s_j < R - 3``), ``rim3``
+Margins: ``in3`` companions more than 3 px inside the measured half-top contour (``s_j < R - 3``), ``inh``
+more than ``INSIDE_H`` halo scales inside (``s_j < R - INSIDE_H h``), ``rim3``
 within ``R + 3``, ``wide`` all whose wing at the nearest point of the rim moves the contour by more than
 0.005 px (``s_j < R + R(m_j) + h ln(h / 0.005)``).
 
-Fixed on seeds 3-6 (FIXED): ``num-in3-10.5:isomax:1``, i.e.
+Fixed on seeds 3-6 first: ``num-in3-10.5:isomax:1``, i.e.
 ``sigma_x^2 = sigma_y^2 = max(sigma_det^2, |p|^2 / 2)`` with ``p`` from the numerical contour of the
-catalogue's stars brighter than 10.5 more than 3 px inside the disc's half-top contour.
+catalogue's stars brighter than 10.5 more than 3 px inside the disc's half-top contour. The pipeline's
+(FIXED, pipeline/disc_halos.py) has no magnitude cut and the margin ``inh``: companions more than
+``INSIDE_H`` halo scales inside; the contour model is the pipeline's ``contour_shift_px``.
 """
 import argparse
 import sys
@@ -58,17 +63,15 @@ import numpy as np  # noqa: E402
 from scipy.special import i1  # noqa: E402
 
 from discs_large import blended, match  # noqa: E402
+from pipeline.disc_halos import INSIDE_H, contour_shift_px, halo_line  # noqa: E402
 from detect.test_saturated import N_CAT, PIX_UM, _isolated, old_plate  # noqa: E402
 
 MAG_NOISE = 0.2
 N_MC = 20
 N_RAYS = 72
-THETA = np.linspace(0.0, 2.0 * np.pi, N_RAYS, endpoint=False)
-X5 = np.column_stack([np.ones(N_RAYS), np.cos(THETA), np.sin(THETA), np.cos(2 * THETA), np.sin(2 * THETA)])
-STEP_PX = 0.1
 WIDE_PX = 0.005
-FIXED = ("num-in3-10.5", "isomax", 1.0, False)
-PREDICTORS = ("lin-rim3", "lin-in3", "num-in3", "num-rim3", "num-wide",
+FIXED = ("num-inh", "isomax", 1.0, False)     # the pipeline's (pipeline/disc_halos.py)
+PREDICTORS = ("lin-rim3", "lin-in3", "num-in3", "num-inh", "num-rim3", "num-wide",
               "lin-in3-10.5", "num-in3-10.5", "num-rim3-10.5", "num-wide-10.5")
 
 
@@ -98,79 +101,6 @@ def table(z):
     return Tab({c[2:]: z[c] for c in z if c.startswith("t_")})
 
 
-def calibrate(R, mag):
-    """``R = a + b mag`` over the discs, 3-sigma clipped: ``(a, b, h)``."""
-    use = np.isfinite(R)
-    for _ in range(5):
-        b, a = np.polyfit(mag[use], R[use], 1)
-        e = R - (a + b * mag)
-        s = 1.4826 * np.median(np.abs(e[use]))
-        new = np.isfinite(R) & (np.abs(e) < 3 * s)
-        if (new == use).all():
-            break
-        use = new
-    return a, b, -b / (0.4 * np.log(10.0))
-
-
-def _fit(r, s_noise):
-    """The detector's ray fit (``pipeline.detect.disc._fit_rays``) on model radii, the noise's robust sigma added."""
-    use = np.isfinite(r)
-    coef = None
-    for _ in range(4):
-        if use.sum() < 12:
-            return None
-        coef = np.linalg.lstsq(X5[use], r[use], rcond=None)[0]
-        e = r - X5 @ coef
-        med = np.median(e[use])
-        mad = np.hypot(1.4826 * np.median(np.abs(e[use] - med)), s_noise)
-        new = np.isfinite(r) & (np.abs(e) <= max(3.0 * mad, 0.05))
-        if (new == use).all():
-            break
-        use = new
-    return coef
-
-
-def num_shift(R_meas, h, rj, sj, s_noise, w, n_pass=5):
-    """Predicted centre (col, row offsets, px) of a disc of measured radius ``R_meas`` with companions.
-
-    ``rj``: each companion's radius at the disc's level (``R(m_j)``, may be negative), ``sj (n, 2)`` its
-    offset (col, row). NaN when the model's contour cannot be fitted.
-    """
-    Ri = R_meas
-    c = np.zeros(2)
-    R = R_meas
-    t = np.arange(-w, w + STEP_PX / 2, STEP_PX)
-    for it in range(n_pass + 2):
-        rad = np.maximum(R + t, 0.0)                                      # (m,)
-        px = c[0] + np.cos(THETA)[:, None] * rad[None, :]                 # (rays, m)
-        py = c[1] + np.sin(THETA)[:, None] * rad[None, :]
-        g = np.exp((Ri - np.hypot(px, py)) / h)
-        for (sx, sy), rr in zip(sj, rj):
-            g += np.exp((rr - np.hypot(px - sx, py - sy)) / h)
-        above = g >= 1.0
-        inside = np.flip(np.maximum.accumulate(np.flip(above, axis=1), axis=1), axis=1)
-        k = inside.sum(axis=1) - 1
-        ok = (k >= 0) & (k < t.size - 1)
-        k = np.clip(k, 0, t.size - 2)
-        idx = np.arange(N_RAYS)
-        g0, g1 = g[idx, k], g[idx, k + 1]
-        # log-linear between samples (exact for one exponential)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            f = np.clip(np.log(g0) / (np.log(g0) - np.log(g1)), 0.0, 1.0)
-        r = np.where(ok, rad[k] + f * STEP_PX, np.nan)
-        coef = _fit(r, s_noise)
-        if coef is None:
-            return np.full(2, np.nan)
-        c = c + coef[1:3]
-        R = coef[0]
-        if it < 2:
-            # the level: the model's radius is the measured one (the first two passes)
-            Ri += R_meas - R
-            c = np.zeros(2)
-            R = R_meas
-    return c
-
-
 def lin_shift(h, eps, sj):
     s = np.hypot(sj[:, 0], sj[:, 1])
     if s.size == 0:
@@ -185,7 +115,8 @@ def predict(z, m, jj, mag_cat, predictor, margin, mag_cut=np.inf, rng=None, n_mc
     """Predicted shifts (n_matched, 2) and, with ``n_mc``, their variance per coordinate over magnitude redraws."""
     col, row = z["col"], z["row"]
     R_meas = np.where(z["t_saturated"][jj], z["t_fwhm_px"][jj] / 2.0, np.nan)   # a Gaussian fit's is no disc's
-    a, b, h = calibrate(R_meas, mag_cat[:N_CAT][m])
+    line = halo_line(R_meas, mag_cat[:N_CAT][m])
+    a, b, h = line.a_px, line.b_px_per_mag, line.h_px
     sig = z["t_sigma_x_um"][jj] / PIX_UM
     w = 3.0 + float(z["fwhm_kernel_px"])
     n_eff = np.minimum(N_RAYS, 2 * np.pi * R_meas / 2.0)
@@ -209,6 +140,8 @@ def predict(z, m, jj, mag_cat, predictor, margin, mag_cut=np.inf, rng=None, n_mc
                 near = d[others] < R_meas[n] + 3.0
             elif margin == "in3":
                 near = d[others] < R_meas[n] - 3.0
+            elif margin == "inh":     # the pipeline's (pipeline/disc_halos.py): INSIDE_H halo scales inside
+                near = d[others] < R_meas[n] - INSIDE_H * h
             else:
                 near = d[others] < R_meas[n] + rj + h * np.log(h / WIDE_PX)
             near &= mg[others] < mag_cut
@@ -217,7 +150,7 @@ def predict(z, m, jj, mag_cat, predictor, margin, mag_cut=np.inf, rng=None, n_mc
             if predictor == "lin":
                 est.append(lin_shift(h, 10.0 ** (-0.4 * (mg[o] - mg[i])), sj))
             else:
-                est.append(num_shift(R_meas[n], h, rj[near], sj, s_noise, w, n_pass=5 if not est else 3))
+                est.append(contour_shift_px(R_meas[n], h, rj[near], sj, s_noise, w))
         est = np.array(est)
         if not np.all(np.isfinite(est[0])):
             n_fail += 1
@@ -291,6 +224,16 @@ def main():
                                         np.random.default_rng(2000 + seed), N_MC if mc else 0)
         for pm, form, k, mc in variants:
             p, var, h, n_fail = preds[pm, mc]
+            if form == "sub":
+                # the predicted shift taken out, the detector's errors kept: what the prediction explains
+                res = dxy - k * p
+                pull = np.r_[res[:, 0] / sdet[:, 0], res[:, 1] / sdet[:, 1]]
+                rows[(pm, form, k, mc), seed] = line(pull) + (h, n_fail)
+                med = lambda d, g: np.median(np.hypot(d[g, 0], d[g, 1]))  # noqa: E731
+                print(f"  {pm}:sub:{k:g} median offset (px), before -> after: " + ", ".join(
+                    f"{g} {med(dxy, groups[g]):.3f} -> {med(res, groups[g]):.3f}" for g in ("all", "unbl", "blend")),
+                    flush=True)
+                continue
             if form.startswith("comp"):
                 c2 = (k * p) ** 2 + var
             else:

@@ -61,6 +61,8 @@ COLUMNS = {
     "snr": ("", "signal-to-noise ratio of the detection"),
     "flags": ("", "bit flags of the detection (meta flag_bits names them)"),
     "saturated": ("", "true where the image's core is saturated"),
+    "disc_confusion_um": ("um", "a saturated disc's confusion error from the catalogue's stars inside it, per "
+                                "coordinate; sigma_x_um and sigma_y_um are at least this (solution disc_confusion)"),
     "blended": ("", "true where the image is blended with a neighbour"),
     "edge": ("", "true where the image touches the edge of the exposed area or the scan"),
     "artefact": ("", "true where the image is no star image (dust, hair, scratch, plate edge)"),

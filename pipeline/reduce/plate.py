@@ -25,6 +25,7 @@ from pipeline.config import Camera
 from pipeline.errors import PipelineError, PlateError
 from pipeline.io import Plate, read_plate
 from pipeline.progress import bar, step
+from pipeline.reduce.discs import confusion
 from pipeline.reduce.identification import Images, OneEpoch, approximate_axis, epochs_of, identify_blind
 from pipeline.reduce.inputs import (certificate_of, load_distortion, resolve_camera, star_table, usable_stars,
                                     weather_for)
@@ -107,7 +108,18 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     run.cat, run.index = open_catalog(catalog_path)
     matched = _identify(run)
     matched, adjusted = _adjust(run, matched)
-    return _assemble(run, matched, adjusted, catalog_path, wcs_kind, wcs_header)
+    reduction = _assemble(run, matched, adjusted, catalog_path, wcs_kind, wcs_header)
+    # saturated discs: the catalogue's stars inside them, placed by this adjustment, raise their errors;
+    # the plate is adjusted again with them (pipeline/reduce/discs.py)
+    block = confusion(run, matched, reduction.solution)
+    if block and block["applied"] and block["errors_raised"]:
+        step("pipeline.reduce", f"{run.meta.source}: discs' confusion errors ({block['errors_raised']} of "
+                                f"{block['discs']} raised): adjusted again", run.t0)
+        matched, adjusted = _adjust(run, matched)
+        reduction = _assemble(run, matched, adjusted, catalog_path, wcs_kind, wcs_header)
+    if block:
+        reduction.solution["disc_confusion"] = block
+    return reduction
 
 
 def _read(path, camera, degree, distortion) -> _Run:
