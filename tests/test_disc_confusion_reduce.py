@@ -6,6 +6,7 @@ from astropy.table import Table
 
 from pipeline.disc_halos import INSIDE_H
 from pipeline.reduce import reduce_plate
+from pipeline.report import plate_report
 from pipeline.simulate import deepsky
 from pipeline.simulate.run import simulate_series
 
@@ -70,3 +71,7 @@ def test_a_catalogue_star_inside_a_disc_raises_its_error(scan, tmp_path):
     assert np.all(np.asarray(t["disc_confusion_um"])[others] == 0.0)
     same = np.arange(len(t)) != j                                      # one detection, the same table
     assert np.array_equal(np.asarray(t["sigma_x_um"])[same], np.asarray(t0["sigma_x_um"])[same])
+    # what the reader sees: the report's section, with the count raised
+    html = plate_report(red)
+    assert 'id="disc-confusion"' in html and 'href="#disc-confusion"' in html
+    assert html.count('id="disc-confusion"') == 1 and "errors raised" in html
