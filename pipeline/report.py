@@ -424,7 +424,9 @@ def plate_context(solution: dict, stars, *, image=None, colour=None, directions=
         if progress is not None:
             progress(k, len(figures))
     cmp = s.get("classical_comparison") or {}
-    blocks = {k: block(s[k]) for k in ("targets", "provenance", "disc_confusion") if s.get(k)}
+    blocks = {k: block(s[k]) for k in ("targets", "provenance") if s.get(k)}
+    if (s.get("disc_confusion") or {}).get("applied"):   # a modern scan's saturated cores: nothing to say
+        blocks["disc_confusion"] = block(s["disc_confusion"])
     from pipeline.trails.epochs import trail_rows
 
     trails = trail_rows(stars)

@@ -75,3 +75,14 @@ def test_a_catalogue_star_inside_a_disc_raises_its_error(scan, tmp_path):
     html = plate_report(red)
     assert 'id="disc-confusion"' in html and 'href="#disc-confusion"' in html
     assert html.count('id="disc-confusion"') == 1 and "errors raised" in html
+
+
+def test_a_modern_scans_saturated_cores_are_no_discs(tmp_path):
+    """The test camera's scan: its saturated images are Gaussian cores 1.4-1.8 px in radius, growing by 0.18 px
+    per magnitude (a halo scale of 0.19 px): no halo, no term, one adjustment, and nothing in the report."""
+    simulate_series("configs/series/test-small.yaml", tmp_path, only=["ts-004"])
+    red = reduce_plate(tmp_path / "plates" / "ts-004.fits")
+    block = red.solution["disc_confusion"]
+    assert block["applied"] is False and block["saturated_images"] >= 8 and "no discs" in block["why"]
+    assert "disc_confusion_um" not in red.stars.colnames
+    assert 'id="disc-confusion"' not in plate_report(red)

@@ -32,9 +32,9 @@ def confusion(run, matched, solution) -> dict | None:
     R = np.asarray(stars["fwhm_px"], float)[det][disc] / 2.0
     line = disc_halos.halo_line(R, own_cat.mag)
     if line is None:
-        return {"applied": False, "discs": int(disc.sum()),
-                "why": f"the discs' radii do not grow with brightness as a halo of >= {disc_halos.MIN_HALO_PX} px "
-                       f"would (saturated cores)"}
+        return {"applied": False, "saturated_images": int(disc.sum()),
+                "why": f"their radii do not grow with brightness as a halo of >= {disc_halos.MIN_HALO_PX} px "
+                       f"would: saturated cores, no discs"}
     oriented = directions.from_solution(solution)
     from pipeline.catalog import field_stars
     # each disc's companions, from the whole catalogue (no depth cut) about its star's place
