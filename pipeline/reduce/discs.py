@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline import directions, disc_halos, places
+from pipeline import disc_halos, places
 
 CONE_PAD = 1.5          # catalogue cones about a disc: this many of its radii
 
 
-def confusion(run, matched, solution) -> dict | None:
+def confusion(run, matched, orient) -> dict | None:
     """Raise the errors of the identified discs of ``matched.stars`` (in place) by their catalogue
     companions' confusion term; the ``disc_confusion`` block of solution.json, or None where it does not
-    apply (a star list, fewer than ``disc_halos.MIN_DISCS`` identified discs, no halo line)."""
+    apply (a star list, fewer than ``disc_halos.MIN_DISCS`` identified discs, no halo line).
+
+    ``orient``: a callable giving the adjusted plate (:class:`pipeline.directions.OrientedPlate`), made
+    only for a plate with a halo."""
     stars, det = matched.stars, matched.det
     if (not run.meta.pixsize_um or run.meta.tracking == "fixed" or run.index is None
             or not {"saturated", "fwhm_px"} <= set(stars.colnames)):
@@ -35,7 +38,7 @@ def confusion(run, matched, solution) -> dict | None:
         return {"applied": False, "saturated_images": int(disc.sum()),
                 "why": f"their radii do not grow with brightness as a halo of >= {disc_halos.MIN_HALO_PX} px "
                        f"would: saturated cores, no discs"}
-    oriented = directions.from_solution(solution)
+    oriented = orient()
     from pipeline.catalog import field_stars
     # each disc's companions, from the whole catalogue (no depth cut) about its star's place
     rows, p, n_comp = det[disc], np.zeros((disc.sum(), 2)), np.zeros(disc.sum(), int)

@@ -108,15 +108,14 @@ def reduce_plate(path, *, camera=None, degree=None, distortion=None, catalog_pat
     run.cat, run.index = open_catalog(catalog_path)
     matched = _identify(run)
     matched, adjusted = _adjust(run, matched)
-    reduction = _assemble(run, matched, adjusted, catalog_path, wcs_kind, wcs_header)
     # saturated discs: the catalogue's stars inside them, placed by this adjustment, raise their errors;
     # the plate is adjusted again with them (pipeline/reduce/discs.py)
-    block = confusion(run, matched, reduction.solution)
+    block = confusion(run, matched, lambda: _oriented(run, matched, adjusted))
     if block and block["applied"] and block["errors_raised"]:
         step("pipeline.reduce", f"{run.meta.source}: discs' confusion errors ({block['errors_raised']} of "
                                 f"{block['discs']} raised): adjusted again", run.t0)
         matched, adjusted = _adjust(run, matched)
-        reduction = _assemble(run, matched, adjusted, catalog_path, wcs_kind, wcs_header)
+    reduction = _assemble(run, matched, adjusted, catalog_path, wcs_kind, wcs_header)
     if block:
         reduction.solution["disc_confusion"] = block
     return reduction
@@ -238,6 +237,17 @@ def _adjusted(run: _Run, matched: _Matched, obs, cat_cov, select=True, fits=None
         result = formal if final == held else at(obs, final)
         return _Adjusted(*result, obs, {"source": "none", "model": None, "notes": [f"not estimated: {exc}"]})
     return _Adjusted(*result, obs_m, emodel)
+
+
+def _oriented(run: _Run, matched: _Matched, adjusted: _Adjusted) -> directions.OrientedPlate:
+    """The adjusted plate to measure on, from the parts of solution.json that make it (not the star table,
+    the directions and the WCS of :func:`_assemble`)."""
+    fit, obs = adjusted.fit, adjusted.obs
+    return directions.from_solution({
+        **solution_of(run.meta, run.cam, matched.stars, matched.ident, fit, adjusted.trials, run.fixed, obs, 0.0,
+                      cert=run.cert, selection=adjusted.selection, emodel=adjusted.emodel,
+                      axis_from_blind=run.axis_from_blind),
+        **directions.solution_blocks(fit, obs, run.fixed, run.plate)})
 
 
 def _assemble(run: _Run, matched: _Matched, adjusted: _Adjusted, catalog_path, wcs_kind, wcs_header) -> Reduction:
