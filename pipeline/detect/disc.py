@@ -215,7 +215,7 @@ def fit_discs(stack, r0, c0, top, r_max, fraction=0.5, radius0=None, n_pass=N_PA
             # The first radius from the innermost crossings: the outermost, over the whole reach, put the rays
             # that run into a neighbour's disc on its far edge, and with enough of them the fit took the pair's
             # contour (amp2 of 10 px) and failed its tests, the source left on a Gaussian fit of the clipped top
-            # (1.3 px off, pull 15). The passes after it, within ``width_px`` of that radius, take the outermost.
+            # (1.3 px off, pull 12). The passes after it, within ``width_px`` of that radius, take the outermost.
             r = _crossings(stack, r0, c0, level, np.zeros(n), r_top, innermost=True)
         else:
             rad = np.where(np.isfinite(radius), radius, 0.5 * r_top)

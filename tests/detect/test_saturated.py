@@ -145,7 +145,7 @@ def test_a_disc_whose_rays_run_into_a_neighbour_keeps_its_own_edge():
     centre). The first pass took each ray's outermost crossing over the whole reach: the rays towards the
     neighbour ended on its far edge, the contour was the pair's (radius 26.6 px for 16, 2 theta 11 px,
     fill 0.51), failed the disc tests, and the source kept a Gaussian fit of its clipped top: 1.31 px off
-    with an error of 0.09 px, a pull of 14 (that plate's isolated discs: variance factor 2.8). The first
+    with errors of 0.09 and 0.11 px, a pull of 12 (that plate's isolated discs: variance factor 2.26). The first
     radius now comes from the innermost crossings."""
     counts, col, row, mag, info = old_plate(15)
     r0, c0 = max(int(row[40]) - 250, 0), int(col[40]) - 250      # 280 px from the plate's edge
