@@ -63,12 +63,11 @@ import numpy as np  # noqa: E402
 from scipy.special import i1  # noqa: E402
 
 from discs_large import blended, match  # noqa: E402
-from pipeline.disc_halos import INSIDE_H, contour_shift_px, halo_line  # noqa: E402
+from pipeline.disc_halos import INSIDE_H, contour_noise_px, contour_shift_px, halo_line  # noqa: E402
 from detect.test_saturated import N_CAT, PIX_UM, _isolated, old_plate  # noqa: E402
 
 MAG_NOISE = 0.2
 N_MC = 20
-N_RAYS = 72
 WIDE_PX = 0.005
 FIXED = ("num-inh", "isomax", 1.0, False)     # the pipeline's (pipeline/disc_halos.py)
 PREDICTORS = ("lin-rim3", "lin-in3", "num-in3", "num-inh", "num-rim3", "num-wide",
@@ -119,10 +118,7 @@ def predict(z, m, jj, mag_cat, predictor, margin, mag_cut=np.inf, rng=None, n_mc
     a, b, h = line.a_px, line.b_px_per_mag, line.h_px
     sig = z["t_sigma_x_um"][jj] / PIX_UM
     w = 3.0 + float(z["fwhm_kernel_px"])
-    n_eff = np.minimum(N_RAYS, 2 * np.pi * R_meas / 2.0)
-    # the contour's noise per ray: the plate's lower quartile of sigma_det sqrt(n_eff / 2) (a disc's own
-    # sigma_det also holds its 2 theta and two-level terms, large where discs merge)
-    s_noise = np.nanpercentile(sig * np.sqrt(n_eff / 2.0), 25)
+    s_noise = contour_noise_px(sig, R_meas)
     idx = np.flatnonzero(m)
     p = np.zeros((idx.size, 2))
     var = np.zeros((idx.size, 2))

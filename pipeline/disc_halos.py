@@ -96,30 +96,13 @@ def halo_line(radius_px, mag, k_sigma: float = 3.0) -> HaloLine | None:
     return HaloLine(float(a), float(b), int(use.sum()))
 
 
-def _rays():
-    """The detector's rays and their design matrix (imported here: the detector's package loads OpenCV,
-    which a star list's reduction does without)."""
-    from pipeline.detect.disc import THETA, X_RAYS
-    return THETA, X_RAYS
-
-
-def _fit_contour(r, s_noise_px):
-    """The detector's ray fit (``R + a cos + b sin + c cos 2 + d sin 2``, 3 robust sigma) on model radii;
-    the contour noise ``s_noise_px`` joins the robust sigma, else a noise-free model clips its own shape."""
-    X_RAYS = _rays()[1]
-    use = np.isfinite(r)
-    coef = None
-    for _ in range(4):
-        if use.sum() < 12:
-            return None
-        coef = np.linalg.lstsq(X_RAYS[use], r[use], rcond=None)[0]
-        e = r - X_RAYS @ coef
-        mad = np.hypot(1.4826 * np.median(np.abs(e[use] - np.median(e[use]))), s_noise_px)
-        new = np.isfinite(r) & (np.abs(e) <= max(3.0 * mad, 0.05))
-        if (new == use).all():
-            break
-        use = new
-    return coef
+def contour_noise_px(sigma_px, radius_px) -> float:
+    """The plate's contour noise per ray, px: the lower quartile over its discs of ``sigma sqrt(n_eff / 2)``
+    (``sigma_px`` their errors per coordinate, px; ``n_eff`` the detector's independent rays). A disc's own
+    error also holds its 2 theta and two-level terms, large where discs merge: hence the quartile."""
+    from pipeline.detect.disc import N_RAYS, RAY_SPACING_PX
+    n_eff = np.minimum(N_RAYS, 2.0 * np.pi * np.asarray(radius_px, float) / RAY_SPACING_PX)
+    return float(np.nanpercentile(np.asarray(sigma_px, float) * np.sqrt(n_eff / 2.0), 25))
 
 
 def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_px: float,
@@ -130,9 +113,10 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
     ``comp_dxy_px`` (n, 2): its offset from the disc's star. Rays are sampled within ``width_px`` of the
     radius. NaN where the model's contour cannot be fitted.
     """
+    # the detector's rays and fit, imported here: its package loads OpenCV, which a star list does without
+    from pipeline.detect.disc import THETA, fit_rays
     comp_R = np.asarray(comp_R_px, float)
     sx, sy = np.asarray(comp_dxy_px, float).reshape(-1, 2).T
-    THETA = _rays()[0]
     t = np.arange(-width_px, width_px + STEP_PX / 2, STEP_PX)
     Ri, c, R = float(R_px), np.zeros(2), float(R_px)
     cos, sin = np.cos(THETA)[:, None], np.sin(THETA)[:, None]
@@ -150,8 +134,8 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
         g0, g1 = np.take_along_axis(g, k[:, None], 1)[:, 0], np.take_along_axis(g, k[:, None] + 1, 1)[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.clip(np.log(g0) / (np.log(g0) - np.log(g1)), 0.0, 1.0)     # exact for one exponential
-        coef = _fit_contour(np.where(ok, rad[k] + f * STEP_PX, np.nan), s_noise_px)
-        if coef is None:
+        coef = fit_rays(np.where(ok, rad[k] + f * STEP_PX, np.nan)[None], noise_px=s_noise_px)[0][0]
+        if not np.isfinite(coef).all():
             return np.full(2, np.nan)
         c, R = c + coef[1:3], coef[0]
         if it < 2:

@@ -6,7 +6,7 @@ from scipy.special import i1
 
 from pipeline.detect import detect_stars
 from pipeline.disc_halos import (INSIDE_H, LN10_04, HaloLine, confusion_shifts_px, confusion_sigma,
-                                 contour_shift_px, halo_line)
+                                 contour_noise_px, contour_shift_px, halo_line)
 
 H = 5.0
 MIN_KEEP = 5            # discs: too few for a line
@@ -78,9 +78,8 @@ def test_the_catalogues_companions_make_the_blends_errors_honest():
     assert line.h_px == pytest.approx(5.0, abs=0.3)             # the simulator's halo_scale_px
     sig = np.asarray(tab["sigma_x_um"])[jj] / PIX_UM
     own = np.flatnonzero(m)
-    n_eff = np.minimum(72, 2 * np.pi * R / 2.0)
     p, n_comp = confusion_shifts_px(np.column_stack([col[own], row[own]]), R, np.column_stack([col, row]),
-                                    mag_cat, own, line, float(np.nanpercentile(sig * np.sqrt(n_eff / 2), 25)))
+                                    mag_cat, own, line, contour_noise_px(sig, R))
     dxy = np.column_stack([np.asarray(tab["col"])[jj] - col[own], np.asarray(tab["row"])[jj] - row[own]])
     vf = lambda s: np.mean((dxy / s[:, None]) ** 2)  # noqa: E731
     assert vf(sig) > 4.0                                         # the detector alone: 5.4

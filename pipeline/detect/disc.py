@@ -152,10 +152,12 @@ def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES, innermost=
     return np.where(ok, rk + f * step[:, None], np.nan)
 
 
-def _fit_rays(r):
+def fit_rays(r, noise_px=0.0):
     """``r(theta) = R + a cos + b sin + c cos 2 + d sin 2`` per stamp, rays beyond 3 robust sigma left out.
 
-    Returns ``(coef (n, 5), s_r (n,), n_used (n,))``.
+    ``noise_px`` joins the robust sigma in quadrature: a noise-free model contour
+    (:mod:`pipeline.disc_halos`) would otherwise clip its own shape.
+    Returns ``(coef (n, 5), s_r (n,), n_used (n,), s_h (n,))``.
     """
     n = r.shape[0]
     use = np.isfinite(r)
@@ -174,7 +176,7 @@ def _fit_rays(r):
         em = np.where(use, e, np.nan)
         em[~use.any(axis=1) | ~good] = 0.0
         med = np.nanmedian(em, axis=1)
-        mad = 1.4826 * np.nanmedian(np.abs(em - med[:, None]), axis=1)
+        mad = np.hypot(1.4826 * np.nanmedian(np.abs(em - med[:, None]), axis=1), noise_px)
         new = np.isfinite(r) & (np.abs(e) <= np.maximum(3.0 * mad, 0.05)[:, None])
         new &= (new.sum(axis=1) >= 12)[:, None] | ~good[:, None]
         if (new == use).all():
@@ -221,7 +223,7 @@ def fit_discs(stack, r0, c0, top, r_max, fraction=0.5, radius0=None, n_pass=N_PA
             rad = np.where(np.isfinite(radius), radius, 0.5 * r_top)
             r = _crossings(stack, r0, c0, level, np.maximum(rad - width_px, 0.0),
                            np.minimum(rad + width_px, r_top), N_NEAR)
-        coef, s_r, n_used, s_h = _fit_rays(r)
+        coef, s_r, n_used, s_h = fit_rays(r)
         fine = np.isfinite(coef).all(axis=1)
         ok &= fine
         coef = np.where(fine[:, None], coef, 0.0)
@@ -273,7 +275,7 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
     # a star on the rim) has no one centre, its position is uncertain by
     # about the departure (the 2 theta amplitude, px).
     # Both terms are counted beyond what the contours' own noise makes of them (``sf``: the centre's error
-    # from the contour's harmonics, :func:`_fit_rays`). Contours at two levels differ by ``d = g - f``:
+    # from the contour's harmonics, :func:`fit_rays`). Contours at two levels differ by ``d = g - f``:
     # a neighbour's wing or the sky's slope shifts a contour in inverse proportion to its level
     # (``dr = wing / |dI/dr|`` on an exponential profile), so the half-level centre is off by about
     # ``d`` itself, half of ``|d|^2`` in each coordinate, less the noise's ``E|d|^2 = 2 (sf^2 + sg^2)``. The 2 theta

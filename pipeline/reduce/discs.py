@@ -31,8 +31,9 @@ def confusion(run, matched, orient) -> dict | None:
     disc = np.asarray(stars["saturated"], bool)[det] & np.isfinite(np.asarray(stars["fwhm_px"], float)[det])
     if disc.sum() < disc_halos.MIN_DISCS:
         return None
+    rows = det[disc]
     own_cat = matched.sub.subset(matched.ident.cat_index[disc])
-    R = np.asarray(stars["fwhm_px"], float)[det][disc] / 2.0
+    R = np.asarray(stars["fwhm_px"], float)[rows] / 2.0
     line = disc_halos.halo_line(R, own_cat.mag)
     if line is None:
         return {"applied": False, "saturated_images": int(disc.sum()),
@@ -41,14 +42,13 @@ def confusion(run, matched, orient) -> dict | None:
     oriented = orient()
     from pipeline.catalog import field_stars
     # each disc's companions, from the whole catalogue (no depth cut) about its star's place
-    rows, p, n_comp = det[disc], np.zeros((disc.sum(), 2)), np.zeros(disc.sum(), int)
+    p, n_comp = np.zeros((rows.size, 2)), np.zeros(rows.size, int)
     sx = np.asarray(stars["sigma_x_um"], float)[rows]
     sy = np.asarray(stars["sigma_y_um"], float)[rows]
-    n_eff = np.minimum(72, np.pi * R)
-    s_noise = float(np.nanpercentile(np.hypot(sx, sy) / np.sqrt(2) / pix_um * np.sqrt(n_eff / 2), 25))
+    s_noise = disc_halos.contour_noise_px(np.hypot(sx, sy) / np.sqrt(2) / pix_um, R)
     radius_deg = np.degrees(R * pix_um / 1000.0 / run.cam.c_mm) * CONE_PAD
     epoch = run.meta.epoch
-    for i in range(disc.sum()):
+    for i in range(rows.size):
         cone = field_stars(run.index, float(own_cat.ra_deg[i]), float(own_cat.dec_deg[i]), float(radius_deg[i]),
                            _no_limit(run.cam), epoch_jyear=epoch.jyear)
         if len(cone) < 2:
