@@ -63,6 +63,7 @@ import numpy as np  # noqa: E402
 from scipy.special import i1  # noqa: E402
 
 from discs_large import blended, match  # noqa: E402
+from pipeline.detect.disc import edge_window_px  # noqa: E402
 from pipeline.disc_halos import INSIDE_H, contour_noise_px, contour_shift_px, halo_line  # noqa: E402
 from detect.test_saturated import N_CAT, PIX_UM, _isolated, old_plate  # noqa: E402
 
@@ -117,7 +118,7 @@ def predict(z, m, jj, mag_cat, predictor, margin, mag_cut=np.inf, rng=None, n_mc
     line = halo_line(R_meas, mag_cat[:N_CAT][m])
     a, b, h = line.a_px, line.b_px_per_mag, line.h_px
     sig = z["t_sigma_x_um"][jj] / PIX_UM
-    w = 3.0 + float(z["fwhm_kernel_px"])
+    w = edge_window_px(float(z["fwhm_kernel_px"]))
     s_noise = contour_noise_px(sig, R_meas)
     idx = np.flatnonzero(m)
     p = np.zeros((idx.size, 2))

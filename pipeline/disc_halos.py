@@ -25,9 +25,9 @@ rim a companion also bends the contour, and the detector's two-level and 2
 theta terms hold it already.
 
 Measured on the 1975-like plate (``bench/discs_confusion.py --only
-num-in3:isomax:1``, the rendered stars as the catalogue with 0.2 mag of
-noise), all discs of seeds 3-18: variance factors 0.72-1.34 against 0.91-5.39
-from the detector alone, 13 of the 16 plates within 0.8-1.25 against 8 (docs/detect.md).
+num-inh:isomax:1``, the rendered stars as the catalogue with 0.2 mag of
+noise), all discs of seeds 3-18: variance factors 0.79-1.25 against 0.91-30.8
+from the detector alone, 14 of the 16 plates within 0.8-1.25 against 5 (docs/detect.md).
 """
 from __future__ import annotations
 
@@ -111,7 +111,7 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
 
     ``comp_R_px`` (n,): each companion's radius at the disc's level (:meth:`HaloLine.radius_px`);
     ``comp_dxy_px`` (n, 2): its offset from the disc's star. Rays are sampled within ``width_px`` of the
-    radius. NaN where the model's contour cannot be fitted.
+    radius (the detector's band: :func:`pipeline.detect.disc.edge_window_px`). NaN where the model's contour cannot be fitted.
     """
     # the detector's rays and fit, imported here: its package loads OpenCV, which a star list does without
     from pipeline.detect.disc import THETA, fit_rays
@@ -146,14 +146,18 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
 
 
 def confusion_shifts_px(disc_xy_px, disc_R_px, cat_xy_px, cat_mag, own, line: HaloLine,
-                        s_noise_px: float) -> tuple[np.ndarray, np.ndarray]:
+                        s_noise_px: float, fwhm_kernel_px: float) -> tuple[np.ndarray, np.ndarray]:
     """Predicted shifts (n, 2) px of discs from the catalogue's stars inside them, and their counts (n,).
 
     ``disc_xy_px`` (n, 2): each disc's place (its catalogue star's, projected); ``disc_R_px`` its measured
     half-top radius; ``cat_xy_px`` (m, 2), ``cat_mag`` (m,): the catalogue's stars about the plate,
-    projected, emulsion magnitudes; ``own`` (n,): the row of each disc's own star in them (left out).
+    projected, emulsion magnitudes; ``own`` (n,): the row of each disc's own star in them (left out);
+    ``fwhm_kernel_px``: the detection's kernel FWHM, which sets the band its rays search
+    (:func:`pipeline.detect.disc.edge_window_px`).
     Companions: more than :data:`INSIDE_H` halo scales inside the contour. Zero where there are none.
     """
+    from pipeline.detect.disc import edge_window_px
+    width = edge_window_px(fwhm_kernel_px)
     disc_xy, cat_xy = np.asarray(disc_xy_px, float), np.asarray(cat_xy_px, float)
     R = np.asarray(disc_R_px, float)
     h = line.h_px
@@ -165,7 +169,7 @@ def confusion_shifts_px(disc_xy_px, disc_R_px, cat_xy_px, cat_mag, own, line: Ha
         if near.size == 0:
             continue
         n_comp[i] = near.size
-        p[i] = contour_shift_px(R[i], h, rj_all[near], cat_xy[near] - disc_xy[i], s_noise_px, 3.0 + 2.0 * h)
+        p[i] = contour_shift_px(R[i], h, rj_all[near], cat_xy[near] - disc_xy[i], s_noise_px, width)
     return np.nan_to_num(p), n_comp
 
 

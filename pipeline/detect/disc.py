@@ -38,13 +38,17 @@ component, mostly do not):
   whose mean square is the centre's variance per coordinate. The total
   scatter ``s_r sqrt(2 / n_eff)`` (kept where too few rays allow the
   harmonics) also counts the high harmonics of a pixel grid's stair, which
-  move no centre. Added in quadrature, each *beyond what that noise makes of
-  it*: the shift between the contours at 1/2 and :data:`LEVEL_2` of the top
-  (a neighbour's wing or the sky's slope moves a contour in inverse
-  proportion to its level, so the half-level centre is off by about that
-  shift), and half the 2 theta term (two merged discs, a star on the rim).
+  move no centre. Added in quadrature, the larger of two traces of a
+  disturbance, each *beyond what that noise makes of it*: the shift between
+  the contours at 1/2 and :data:`LEVEL_2` of the top (a neighbour's wing or
+  the sky's slope moves a contour in inverse proportion to its level, so the
+  half-level centre is off by about that shift), and half the 2 theta term
+  (two merged discs, a star on the rim).
   A star inside the disc itself moves the centre by a pure shift of the
   contour, which no shape reveals: such blends keep too small an error.
+* **stamps about the disc**: the first fit starts at the source's peak,
+  which on a flat top lies anywhere within it; the disc is fitted again in
+  a stamp about the first fit's centre, so that the far rim is inside.
 
 **Why a star inside the disc cannot be seen** (the limit, not a gap in the
 method). Halos of one emulsion share their scale ``h``: beyond the clipped
@@ -79,6 +83,13 @@ N_RAYS = 72
 RAY_SPACING_PX = 2.0     # independent edge samples at most one per this length of the contour
 N_PASS = 5
 LEVEL_2 = 0.25           # a second contour, at this fraction of the top: its centre's shift joins the error
+
+
+def edge_window_px(fwhm_px):
+    """Half-width (px) of the band about a disc's radius in which its later passes look for the edge: 3 px
+    plus the kernel FWHM ``fwhm_px``. A model of the detector's contour (:mod:`pipeline.disc_halos`) must
+    look in the same band: a neighbour whose light lifts the rays beyond it is left out, not followed."""
+    return 3.0 + float(fwhm_px)
 
 
 def disc_components(lab, n, weight, fwhm_px):
@@ -253,17 +264,40 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
     n = rows.size
     h = int(r_max_px)
     rows, cols = np.asarray(rows, int), np.asarray(cols, int)
-    st, inside = extract_stamps(raw_win, rows, cols, h)
-    st = ctx.work(st)
-    lv, g_r, g_c = sky_plane(level_b, rows, cols)
     d = np.arange(-h, h + 1, dtype=float)
-    st -= lv[:, None, None] + g_r[:, None, None] * d[None, :, None] + g_c[:, None, None] * d[None, None, :]
-    st[~inside] = 0.0
+
+    def stamps(r, c):
+        """Sky-subtracted stamps about window pixels ``r, c``, zero outside the window."""
+        st, inside = extract_stamps(raw_win, r, c, h)
+        st = ctx.work(st)
+        lv, g_r, g_c = sky_plane(level_b, r, c)
+        st -= lv[:, None, None] + g_r[:, None, None] * d[None, :, None] + g_c[:, None, None] * d[None, None, :]
+        st[~inside] = 0.0
+        return st, inside
+
+    st, inside = stamps(rows, cols)
     # The top: the median of the 5 x 5 pixels at the peak (a clipped top's
     # scanner noise is symmetric there; a maximum would be its highest bump).
     top = np.median(st[:, h - 2:h + 3, h - 2:h + 3].reshape(n, -1), axis=1)
     reach = np.minimum(float(h), 1.6 * np.asarray(r_est, float) + 3.0 * fwhm_px)
-    f = fit_discs(st, np.full(n, float(h)), np.full(n, float(h)), top, reach, width_px=3.0 + fwhm_px)
+    centre = np.full(n, float(h))
+    f = fit_discs(st, centre, centre, top, reach, width_px=edge_window_px(fwhm_px))
+    # A clipped top's peak is wherever its highest bump (or, noise-free, its first pixel) lies, up to a radius
+    # from the centre; a stamp about it cuts the far rim and the band searched beyond it, and what lifts the
+    # contour there is lost (a mag-9 star 26 px from a 32 px disc's centre, noise-free: the disc moved 0.37 px
+    # towards +row, 0.97 towards -row, 0.66 along the columns, as the model has it). The disc is fitted
+    # again in a stamp about the first fit's centre.
+    step_r = np.rint(np.where(f["ok"], f["row"] - h, 0.0)).astype(int)
+    step_c = np.rint(np.where(f["ok"], f["col"] - h, 0.0)).astype(int)
+    again = np.flatnonzero((step_r != 0) | (step_c != 0))
+    if again.size:
+        rows = np.clip(rows + step_r, 0, raw_win.shape[0] - 1)
+        cols = np.clip(cols + step_c, 0, raw_win.shape[1] - 1)
+        st[again], inside[again] = stamps(rows[again], cols[again])
+        f2 = fit_discs(st[again], centre[again], centre[again], top[again], reach[again],
+                       width_px=edge_window_px(fwhm_px))
+        for key, v in f2.items():
+            f[key][again] = v
     ok = f["ok"] & (top > 0) & (f["radius"] > DISC_RADIUS_FWHM * fwhm_px)
     # The contour at another level: what moves the centre coherently (a
     # neighbour's wing, an asymmetric halo, the sky's slope) leaves no
@@ -281,12 +315,15 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
     # ``d`` itself, half of ``|d|^2`` in each coordinate, less the noise's ``E|d|^2 = 2 (sf^2 + sg^2)``. The 2 theta
     # amplitude stands for what the same disturbance puts into the centre's harmonic (its share per
     # coordinate, half), less its noise ``E amp2^2 = 2 sf^2``. Added whole, these terms doubled the
-    # variance of an isolated disc (variance factor 0.52 on the 1975-like plate).
+    # variance of an isolated disc (variance factor 0.52 on the 1975-like plate). They are two traces
+    # of one disturbance (a neighbour's wing both parts the contours and bends them), so the larger
+    # counts, not their sum: summed, the discs of 16 such plates, with the reduction's confusion term,
+    # had variance factors of 0.73-1.15 (10 of 16 within 0.8-1.25), the larger alone 0.79-1.25 (14).
     sf = np.where(np.isfinite(f["sigma_h"]), f["sigma_h"], f["sigma"])
     sg = np.where(g["ok"] & np.isfinite(g["sigma_h"]), g["sigma_h"], 0.0)
     shift2 = 0.5 * np.maximum(4.0 * shift ** 2 - 2.0 * (sf ** 2 + sg ** 2), 0.0)
     amp2 = 0.5 * np.maximum(f["amp2"] ** 2 - 2.0 * sf ** 2, 0.0)
-    sigma = np.sqrt(sf ** 2 + shift2 + amp2)
+    sigma = np.sqrt(sf ** 2 + np.maximum(shift2, amp2))
     # Flux: the sky-subtracted sum within the disc's radius plus 3 kernel FWHM.
     d2 = (d[None, :, None] - f["row"][:, None, None] + h) ** 2 + (d[None, None, :] - f["col"][:, None, None] + h) ** 2
     ap = inside & (d2 <= (f["radius"] + 3.0 * fwhm_px)[:, None, None] ** 2)

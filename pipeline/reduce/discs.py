@@ -19,12 +19,14 @@ CONE_PAD = 1.5          # catalogue cones about a disc: this many of its radii
 def confusion(run, matched, orient) -> dict | None:
     """Raise the errors of the identified discs of ``matched.stars`` (in place) by their catalogue
     companions' confusion term; the ``disc_confusion`` block of solution.json, or None where it does not
-    apply (a star list, fewer than ``disc_halos.MIN_DISCS`` identified discs, no halo line).
+    apply (a star list, or a table without the detector's kernel FWHM, fewer than ``disc_halos.MIN_DISCS``
+    identified discs, no halo line).
 
     ``orient``: a callable giving the adjusted plate (:class:`pipeline.directions.OrientedPlate`), made
     only for a plate with a halo."""
     stars, det = matched.stars, matched.det
-    if (not run.meta.pixsize_um or run.meta.tracking == "fixed" or run.index is None
+    fwhm_kernel = stars.meta.get("fwhm_kernel_px")    # the detector's: a star list read in has none
+    if (not run.meta.pixsize_um or run.meta.tracking == "fixed" or run.index is None or fwhm_kernel is None
             or not {"saturated", "fwhm_px"} <= set(stars.colnames)):
         return None
     pix_um = float(np.mean(run.meta.pixsize_um))
@@ -60,7 +62,7 @@ def confusion(run, matched, orient) -> dict | None:
         if own.size != 1:
             continue
         p[i], n_comp[i] = (a[0] for a in disc_halos.confusion_shifts_px(xy[own], R[i:i + 1], xy, cone.mag, own,
-                                                                          line, s_noise))
+                                                                          line, s_noise, float(fwhm_kernel)))
     term_um = disc_halos.confusion_sigma(0.0, p * pix_um)
     raised = term_um > np.minimum(sx, sy)
     if raised.any():      # the star table changes only where an error does (and the plate is adjusted again)

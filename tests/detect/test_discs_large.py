@@ -52,7 +52,7 @@ def test_large_disc_errors_have_a_variance_factor_of_one(measured):
     sel = (m["disc"] >= 30) & (m["disc"] <= 70) & ~m["blended"] & (m["d"] < 3)
     pull = np.r_[m["dx"][sel] / m["sx"][sel], m["dy"][sel] / m["sy"][sel]]
     vf = float(np.mean(pull ** 2))
-    # measured: 0.94, 0.89, 0.94 at seeds 3, 4, 5 (65, 60, 69 discs); before, with the 2 theta and
+    # measured: 1.00, 0.93, 1.01, 1.05 at seeds 3-6 (64, 59, 68, 70 discs); before, with the 2 theta and
     # two-contour terms added whole: 0.52 for the isolated discs of seed 3
     assert 0.8 <= vf <= 1.25, vf
     assert abs(np.mean(pull)) < 0.25

@@ -93,8 +93,8 @@ def test_disc_centres_and_errors_are_honest(plate):
     # Errors from the contour's harmonics, a second contour and the departure from a circle beyond their
     # noise: pulls of unit size (the formal Gaussian errors were 10x too small on the real plate). A star
     # brighter than 10.5 inside a disc (or 3 px beyond its rim) is a blend no contour reveals: of the 101
-    # discs 27 are, with a variance factor of 4.3 (one, a mag-9.3 star 3.2 px from a 33 px disc's centre,
-    # gives pulls of 10 and 7); the other 74: 0.875, the 56 isolated ones 1.02 (before: 0.52).
+    # discs 28 are, with a variance factor of 4.2 (one, a mag-9.3 star 3.2 px from a 33 px disc's centre,
+    # gives pulls of 10 and 7); the other 73: 0.94, the 56 isolated ones 1.11 (before: 0.52).
     disc = info["disc_px"]
     blended = np.array([np.any((np.hypot(col - col[i], row - row[i]) < disc[i] / 2 + 3) & (mag < 10.5)
                                & (np.arange(len(col)) != i)) for i in range(N_CAT)])[m]
@@ -106,9 +106,9 @@ def test_disc_centres_and_errors_are_honest(plate):
 
 
 @pytest.mark.xfail(strict=True, reason="a star inside a saturated disc moves every contour alike (halos of one "
-                   "scale: tests/detect/test_disc_blends.py), so 27 of the 101 discs keep errors too small "
-                   "(variance factor 4.3; all discs 1.79, of which one disc, a mag-9.3 star 3.2 px from the "
-                   "centre of a mag-6.7 one, carries chi2/2 = 76 of 181: 1.05 without it): docs/detect.md")
+                   "scale: tests/detect/test_disc_blends.py), so 28 of the 101 discs keep errors too small "
+                   "(variance factor 4.2; all discs 1.85, of which one disc, a mag-9.3 star 3.2 px from the "
+                   "centre of a mag-6.7 one, carries chi2/2 = 76 of 187: 1.11 without it): docs/detect.md")
 def test_every_disc_blends_included_has_honest_errors(plate):
     """The check before the error model was refitted: all discs, blends included (it passed then at 0.99 rms
     because the isolated discs' errors were twice too large, 0.52, and hid the blends)."""
