@@ -111,7 +111,8 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
 
     ``comp_R_px`` (n,): each companion's radius at the disc's level (:meth:`HaloLine.radius_px`);
     ``comp_dxy_px`` (n, 2): its offset from the disc's star. Rays are sampled within ``width_px`` of the
-    radius (the detector's band: :func:`pipeline.detect.disc.edge_window_px`). NaN where the model's contour cannot be fitted.
+    radius (the detector's band: :func:`pipeline.detect.disc.edge_window_px`). NaN where the model's contour
+    cannot be fitted.
     """
     # the detector's rays and fit, imported here: its package loads OpenCV, which a star list does without
     from pipeline.detect.disc import THETA, fit_rays

@@ -284,8 +284,8 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
     f = fit_discs(st, centre, centre, top, reach, width_px=edge_window_px(fwhm_px))
     # A clipped top's peak is wherever its highest bump (or, noise-free, its first pixel) lies, up to a radius
     # from the centre; a stamp about it cuts the far rim and the band searched beyond it, and what lifts the
-    # contour there is lost (a mag-9 star 26 px from a 32 px disc's centre, noise-free: the disc moved 0.37 px
-    # towards +row, 0.97 towards -row, 0.66 along the columns, as the model has it). The disc is fitted
+    # contour there is lost (a mag-9 star 26 px from a 32 px disc's centre, noise-free: the disc moved 0.38 px
+    # towards +row, 0.81 towards -row, 0.67 along the columns, for the model's 0.65-0.67). The disc is fitted
     # again in a stamp about the first fit's centre.
     step_r = np.rint(np.where(f["ok"], f["row"] - h, 0.0)).astype(int)
     step_c = np.rint(np.where(f["ok"], f["col"] - h, 0.0)).astype(int)
