@@ -15,11 +15,19 @@ import signal as _signal
 import sys as _sys
 
 
+SIGINTS_IN_MAIN = []    # Ctrl-Cs raised as KeyboardInterrupt inside ``cli.main``
+
+
 def _interrupted_at_start(signum, frame):
     """Ctrl-C of ``python -m pipeline``: KeyboardInterrupt inside ``cli.main`` (its one line, exit 130);
-    before main runs (the imports take seconds) or after it returned, the same line and exit at once."""
+    before main runs (the imports take seconds) or after it returned, the same line and exit at once.
+
+    Raised in the middle of an import, the KeyboardInterrupt can be lost and leave a module half made,
+    whose next import fails instead (``cannot import name 'AuthenticationError' from partially initialized
+    module 'multiprocessing'``, 0.2 s into a batch): ``cli.main`` reads :data:`SIGINTS_IN_MAIN` to tell."""
     while frame is not None:
         if frame.f_code.co_name == "main" and frame.f_code.co_filename.endswith(_os.path.join("pipeline", "cli.py")):
+            SIGINTS_IN_MAIN.append(signum)
             raise KeyboardInterrupt
         frame = frame.f_back
     _signal.signal(_signal.SIGINT, _signal.SIG_IGN)   # a second Ctrl-C must not cut the line short

@@ -165,20 +165,28 @@ def main(argv=None) -> int:
             traceback.print_exc()
         return EXIT_USER
     except KeyboardInterrupt:  # one line; every output is written whole or not at all (pipeline/files.py)
-        if from_command_line:   # a second Ctrl-C (a terminal's, or the cluster's processes') must not cut it short
-            import signal
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        print("interrupted", file=sys.stderr)
-        if debug:
-            traceback.print_exc()
-        return EXIT_INTERRUPT
+        return _interrupted(from_command_line, debug)
     except SystemExit as exc:  # argparse: --help (0) and usage errors (2)
         return exc.code if isinstance(exc.code, int) else EXIT_USER
     except Exception as exc:  # the catch-all: never a traceback unless asked for
+        import pipeline
+        if pipeline.SIGINTS_IN_MAIN:    # a Ctrl-C lost in an import, whose half-made module failed next
+            return _interrupted(from_command_line, debug)
         print(internal_error_line(exc), file=sys.stderr)
         if debug:
             traceback.print_exc()
         return EXIT_INTERNAL
+
+
+def _interrupted(from_command_line: bool, debug: bool) -> int:
+    """Ctrl-C: the one line, exit 130."""
+    if from_command_line:   # a second Ctrl-C (a terminal's, or the cluster's processes') must not cut it short
+        import signal
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    print("interrupted", file=sys.stderr)
+    if debug:
+        traceback.print_exc()
+    return EXIT_INTERRUPT
 
 
 if __name__ == "__main__":

@@ -362,3 +362,30 @@ def test_wcs_from_another_folder_and_sip_beside_tpv(scan_reduction, tmp_path):
     scan = fits.getheader(folder.parents[1] / "data" / "plates" / "ts-004.fits")
     assert sip["DATE-OBS"] == scan["DATE-OBS"]  # the scan's header, found from elsewhere
     assert (folder / "plate-sip.wcs").is_file()
+
+
+def test_a_ctrl_c_lost_in_an_import_is_still_an_interrupt(monkeypatch, capsys):
+    """A KeyboardInterrupt raised in the middle of an import can be lost, and the half-made module's next
+    import fails instead (CI, 0.2 s into a batch: ``ImportError: cannot import name 'AuthenticationError'
+    from partially initialized module 'multiprocessing'``, exit 3). Once main has seen a Ctrl-C, whatever
+    fails after it is the interrupt: one line, 130; without one the same error is an internal error."""
+    import argparse
+
+    import pipeline
+    from pipeline import cli
+
+    def half_imported(args):
+        raise ImportError("cannot import name 'AuthenticationError' from partially initialized module "
+                          "'multiprocessing' (most likely due to a circular import)")
+
+    def parser(command):
+        p = argparse.ArgumentParser()
+        p.set_defaults(func=half_imported)
+        return p
+
+    monkeypatch.setattr(cli, "build_parser", parser)
+    assert cli.main([]) == cli.EXIT_INTERNAL
+    assert capsys.readouterr().err.startswith("internal error: ImportError")
+    monkeypatch.setattr(pipeline, "SIGINTS_IN_MAIN", [2])
+    assert cli.main([]) == cli.EXIT_INTERRUPT
+    assert capsys.readouterr().err.strip().splitlines() == ["interrupted"]
