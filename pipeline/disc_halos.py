@@ -115,7 +115,7 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
     cannot be fitted.
     """
     # the detector's rays and fit, imported here: its package loads OpenCV, which a star list does without
-    from pipeline.detect.disc import THETA, fit_rays
+    from pipeline.detect.disc import THETA, edge_sample, fit_rays
     comp_R = np.asarray(comp_R_px, float)
     sx, sy = np.asarray(comp_dxy_px, float).reshape(-1, 2).T
     t = np.arange(-width_px, width_px + STEP_PX / 2, STEP_PX)
@@ -127,11 +127,7 @@ def contour_shift_px(R_px: float, h_px: float, comp_R_px, comp_dxy_px, s_noise_p
         g = np.exp((Ri - np.hypot(px, py)) / h_px)
         for x, y, rj in zip(sx, sy, comp_R):
             g += np.exp((rj - np.hypot(px - x, py - y)) / h_px)
-        above = g >= 1.0
-        inside = np.flip(np.maximum.accumulate(np.flip(above, axis=1), axis=1), axis=1)
-        k = inside.sum(axis=1) - 1
-        ok = (k >= 0) & (k < t.size - 1)
-        k = np.clip(k, 0, t.size - 2)
+        k, ok = edge_sample(g >= 1.0)
         g0, g1 = np.take_along_axis(g, k[:, None], 1)[:, 0], np.take_along_axis(g, k[:, None] + 1, 1)[:, 0]
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.clip(np.log(g0) / (np.log(g0) - np.log(g1)), 0.0, 1.0)     # exact for one exponential

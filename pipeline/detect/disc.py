@@ -130,6 +130,21 @@ def _bilinear(stack, rr, cc):
             + (flat[base + s] * (1 - fc) + flat[base + s + 1] * fc) * fr)
 
 
+def edge_sample(above, innermost=False):
+    """Per ray (the last axis: samples going outward), the sample at the edge: the outermost above the
+    level whose next one is below, or with ``innermost`` the first such. Returns ``(k, ok)``: ``k``
+    clipped to a sample with a next one, ``ok`` where the ray does cross (it starts above the level and
+    ends below). The detector's rays (:func:`_crossings`) and its model's (:mod:`pipeline.disc_halos`)
+    take their edge alike."""
+    if innermost:
+        inside = np.minimum.accumulate(above, axis=-1)
+    else:
+        inside = np.flip(np.maximum.accumulate(np.flip(above, axis=-1), axis=-1), axis=-1)
+    k = inside.sum(axis=-1) - 1                                                   # last sample inside
+    n_samples = above.shape[-1]
+    return np.clip(k, 0, n_samples - 2), (k >= 0) & (k < n_samples - 1)
+
+
 def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES, innermost=False):
     """Radius where each ray from ``(r0, c0)`` of each stamp last falls below ``level`` going outward.
 
@@ -146,14 +161,7 @@ def _crossings(stack, r0, c0, level, r_lo, r_hi, n_samples=N_SAMPLES, innermost=
     rr = r0[:, None, None] + np.sin(THETA)[None, :, None] * rad[:, None, :]        # (n, rays, m)
     cc = c0[:, None, None] + np.cos(THETA)[None, :, None] * rad[:, None, :]
     v = _bilinear(stack, rr, cc)
-    above = v >= level[:, None, None]
-    if innermost:
-        inside = np.minimum.accumulate(above, axis=2)
-    else:
-        inside = np.flip(np.maximum.accumulate(np.flip(above, axis=2), axis=2), axis=2)
-    k = inside.sum(axis=2) - 1                                                    # last sample inside
-    ok = (k >= 0) & (k < n_samples - 1)
-    k = np.clip(k, 0, n_samples - 2)
+    k, ok = edge_sample(v >= level[:, None, None], innermost)
     v0 = np.take_along_axis(v, k[:, :, None], axis=2)[:, :, 0]
     v1 = np.take_along_axis(v, k[:, :, None] + 1, axis=2)[:, :, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -280,8 +288,8 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
     # scanner noise is symmetric there; a maximum would be its highest bump).
     top = np.median(st[:, h - 2:h + 3, h - 2:h + 3].reshape(n, -1), axis=1)
     reach = np.minimum(float(h), 1.6 * np.asarray(r_est, float) + 3.0 * fwhm_px)
-    centre = np.full(n, float(h))
-    f = fit_discs(st, centre, centre, top, reach, width_px=edge_window_px(fwhm_px))
+    centre, band = np.full(n, float(h)), edge_window_px(fwhm_px)
+    f = fit_discs(st, centre, centre, top, reach, width_px=band)
     # A clipped top's peak is wherever its highest bump (or, noise-free, its first pixel) lies, up to a radius
     # from the centre; a stamp about it cuts the far rim and the band searched beyond it, and what lifts the
     # contour there is lost (a mag-9 star 26 px from a 32 px disc's centre, noise-free: the disc moved 0.38 px
@@ -294,8 +302,7 @@ def measure_discs(ctx, raw_win, rows, cols, level_b, rms_b, fwhm_px, r_max_px, r
         rows = np.clip(rows + step_r, 0, raw_win.shape[0] - 1)
         cols = np.clip(cols + step_c, 0, raw_win.shape[1] - 1)
         st[again], inside[again] = stamps(rows[again], cols[again])
-        f2 = fit_discs(st[again], centre[again], centre[again], top[again], reach[again],
-                       width_px=edge_window_px(fwhm_px))
+        f2 = fit_discs(st[again], centre[again], centre[again], top[again], reach[again], width_px=band)
         for key, v in f2.items():
             f[key][again] = v
     ok = f["ok"] & (top > 0) & (f["radius"] > DISC_RADIUS_FWHM * fwhm_px)
